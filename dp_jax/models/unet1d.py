@@ -1,0 +1,215 @@
+"""Conditional 1-D temporal U-Net denoiser (the CNN backbone of Diffusion Policy).
+
+Layout is channels-last throughout: sequences are (B, T, C), where PyTorch's
+reference uses (B, C, T). Convolutions pad explicitly with ``k // 2`` zeros on
+both sides so output lengths and values match ``torch.nn.Conv1d(padding=k//2)``
+(Flax's ``'SAME'`` pads asymmetrically for strided convs and would not).
+
+Parameters are always float32 (Flax's default ``param_dtype``); ``dtype`` only
+sets the compute dtype, so the same checkpoint can be run in bfloat16.
+"""
+
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Dtype = Any
+
+# torch.nn.Conv1d / nn.Linear / nn.ConvTranspose1d draw weights from
+# kaiming_uniform(a=sqrt(5)) = U(+-1/sqrt(fan_in)), i.e. variance 1/(3 fan_in).
+# Matching it keeps the reference's training dynamics. Biases start at zero.
+torch_kernel_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+
+
+def sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
+    """Transformer-style sinusoidal embedding of diffusion timesteps.
+
+    Args:
+      t: (B,) integer or float timesteps.
+      dim: embedding size (even).
+    Returns:
+      (B, dim) float32 array, ``concat(sin(t * f), cos(t * f))`` with
+      ``f_i = exp(-i * log(10000) / (dim/2 - 1))``.
+    """
+    half = dim // 2
+    freqs = jnp.exp(jnp.arange(half, dtype=jnp.float32) * -(jnp.log(10000.0) / (half - 1)))
+    args = jnp.asarray(t, jnp.float32)[:, None] * freqs[None, :]
+    return jnp.concatenate([jnp.sin(args), jnp.cos(args)], axis=-1)
+
+
+class Conv1d(nn.Module):
+    """``torch.nn.Conv1d(C_in, features, k, stride, padding=k//2)``, channels-last.
+
+    (B, T, C_in) -> (B, floor((T + 2*(k//2) - k) / stride) + 1, features).
+    """
+
+    features: int
+    kernel_size: int
+    stride: int = 1
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        pad = self.kernel_size // 2
+        return nn.Conv(
+            self.features,
+            kernel_size=(self.kernel_size,),
+            strides=(self.stride,),
+            padding=((pad, pad),),
+            dtype=self.dtype,
+            kernel_init=torch_kernel_init,
+        )(x)
+
+
+class ConvTranspose1d(nn.Module):
+    """``torch.nn.ConvTranspose1d(C_in, features, k, stride, padding)``, channels-last.
+
+    (B, T, C_in) -> (B, (T - 1) * stride - 2 * padding + k, features); with the
+    U-Net's k=4, s=2, p=1 this is exactly 2T. Kernel (k, C_in, features) plus
+    bias (features,): the same parameter count as PyTorch.
+
+    PyTorch semantics: y[o] += x[i] @ w[j] for every o = i*stride - padding + j.
+    That equals a stride-1 correlation of the stride-dilated input, padded by
+    k-1-padding on each side, with the kernel flipped in time.
+    """
+
+    features: int
+    kernel_size: int = 4
+    stride: int = 2
+    padding: int = 1
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        # PyTorch stores this weight as (C_in, C_out, k) and takes fan_in from
+        # dim 1, i.e. C_out * k; in_axis=-1 reproduces that on our layout.
+        init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform", in_axis=-1, out_axis=-2)
+        kernel = self.param("kernel", init, (self.kernel_size, x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        edge = self.kernel_size - 1 - self.padding
+        y = jax.lax.conv_general_dilated(
+            x,
+            jnp.flip(kernel, axis=0),
+            window_strides=(1,),
+            padding=((edge, edge),),
+            lhs_dilation=(self.stride,),
+            dimension_numbers=("NWC", "WIO", "NWC"),
+        )
+        return y + bias
+
+
+class Conv1dBlock(nn.Module):
+    """Conv1d(k, padding k//2) -> GroupNorm(n_groups) -> Mish. (B, T, C_in) -> (B, T, features)."""
+
+    features: int
+    kernel_size: int
+    n_groups: int = 8
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        x = Conv1d(self.features, self.kernel_size, dtype=self.dtype)(x)
+        # epsilon matches torch.nn.GroupNorm (Flax's default is 1e-6).
+        x = nn.GroupNorm(num_groups=self.n_groups, epsilon=1e-5, dtype=self.dtype)(x)
+        return jax.nn.mish(x)
+
+
+class ConditionalResidualBlock1D(nn.Module):
+    """Two Conv1dBlocks with FiLM conditioning in between, plus a residual path.
+
+    x: (B, T, C_in), cond: (B, D_cond) -> (B, T, features).
+    FiLM: Mish(cond) -> Dense(2 * features) -> (scale, bias); h = scale * h + bias,
+    broadcast over time. The residual is a 1x1 conv when C_in != features.
+    """
+
+    features: int
+    kernel_size: int = 3
+    n_groups: int = 8
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, cond: jax.Array) -> jax.Array:
+        h = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype, name="block0")(x)
+        film = nn.Dense(2 * self.features, dtype=self.dtype, kernel_init=torch_kernel_init, name="cond_encoder")(
+            jax.nn.mish(cond)
+        )
+        scale, bias = jnp.split(film[:, None, :], 2, axis=-1)
+        h = scale * h + bias
+        h = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype, name="block1")(h)
+        if x.shape[-1] != self.features:
+            x = Conv1d(self.features, 1, dtype=self.dtype, name="residual_conv")(x)
+        return h + x
+
+
+class ConditionalUnet1D(nn.Module):
+    """FiLM-conditioned 1-D U-Net over the action horizon.
+
+    Down level i (channels down_dims[i]): two residual blocks, then a stride-2
+    conv (not at the deepest level). Mid: two residual blocks. Up levels, from
+    deep to shallow, for channels down_dims[-2], ..., down_dims[0]: concat the
+    skip, two residual blocks, ConvTranspose1d(4, 2, 1) doubling the length.
+    Head: Conv1dBlock -> 1x1 conv to the action dim.
+
+    As in the reference, every down level pushes a skip, but only the deepest
+    len(down_dims) - 1 are consumed: the up path concatenates at resolutions
+    T/4 and T/2 (for 3 levels) and upsamples *after* each up level, so the
+    full-resolution skip goes unused and all up levels upsample.
+    """
+
+    down_dims: Sequence[int] = (256, 512, 1024)
+    kernel_size: int = 5
+    n_groups: int = 8
+    diffusion_step_embed_dim: int = 256
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, sample: jax.Array, timestep: jax.Array, global_cond: jax.Array) -> jax.Array:
+        """
+        Args:
+          sample: (B, T, Da) noisy actions; T divisible by 2**(len(down_dims)-1).
+          timestep: (B,) or scalar diffusion step (int or float).
+          global_cond: (B, C) observation features.
+        Returns:
+          (B, T, Da) prediction (noise or sample), in ``dtype``.
+        """
+        batch, horizon, action_dim = sample.shape
+        n_down = len(self.down_dims) - 1
+        if horizon % (2**n_down):
+            raise ValueError(
+                f"horizon T={horizon} must be divisible by 2**{n_down}={2**n_down} "
+                f"for down_dims={tuple(self.down_dims)}"
+            )
+
+        dsed = self.diffusion_step_embed_dim
+        timestep = jnp.broadcast_to(jnp.asarray(timestep), (batch,))
+        step = sinusoidal_embedding(timestep, dsed).astype(self.dtype)
+        step = nn.Dense(4 * dsed, dtype=self.dtype, kernel_init=torch_kernel_init, name="step_dense0")(step)
+        step = nn.Dense(dsed, dtype=self.dtype, kernel_init=torch_kernel_init, name="step_dense1")(jax.nn.mish(step))
+        cond = jnp.concatenate([step, global_cond.astype(self.dtype)], axis=-1)
+
+        def res_block(features, name):
+            return ConditionalResidualBlock1D(features, self.kernel_size, self.n_groups, self.dtype, name=name)
+
+        x = sample.astype(self.dtype)
+        skips = []
+        for i, dim in enumerate(self.down_dims):
+            x = res_block(dim, f"down{i}_res0")(x, cond)
+            x = res_block(dim, f"down{i}_res1")(x, cond)
+            skips.append(x)
+            if i < n_down:
+                x = Conv1d(dim, 3, stride=2, dtype=self.dtype, name=f"down{i}_downsample")(x)
+
+        x = res_block(self.down_dims[-1], "mid_res0")(x, cond)
+        x = res_block(self.down_dims[-1], "mid_res1")(x, cond)
+
+        for i, dim in enumerate(reversed(self.down_dims[:-1])):
+            x = jnp.concatenate([x, skips.pop()], axis=-1)
+            x = res_block(dim, f"up{i}_res0")(x, cond)
+            x = res_block(dim, f"up{i}_res1")(x, cond)
+            x = ConvTranspose1d(dim, 4, 2, 1, dtype=self.dtype, name=f"up{i}_upsample")(x)
+
+        x = Conv1dBlock(self.down_dims[0], self.kernel_size, self.n_groups, self.dtype, name="final_block")(x)
+        return Conv1d(action_dim, 1, dtype=self.dtype, name="final_conv")(x)

@@ -1,0 +1,251 @@
+"""Tests for dp_jax.models.vision: the ResNet-18 encoder, its SpatialSoftmax head and the image crops."""
+
+import math
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dp_jax.models.vision import (
+    ResNet18Encoder,
+    center_crop,
+    center_offsets,
+    random_crop,
+    spatial_soft_argmax,
+)
+
+STAGES = ((64, 1), (128, 2), (256, 2), (512, 2))  # (channels, stride) of torchvision's ResNet-18 stages
+
+
+def _count(tree) -> int:
+    return sum(math.prod(leaf.shape) for leaf in jax.tree.leaves(tree))
+
+
+def _out_size(size: int, kernel: int, stride: int, padding: int) -> int:
+    """PyTorch's Conv2d / MaxPool2d output size."""
+    return (size + 2 * padding - kernel) // stride + 1
+
+
+@pytest.fixture(scope="module")
+def model():
+    return ResNet18Encoder()
+
+
+@pytest.fixture(scope="module")
+def params(model):
+    # The params do not depend on the image size (SpatialSoftmax has no per-position weights), so one
+    # initialisation serves both the 84x84 and the 76x76 checks.
+    return model.init(jax.random.PRNGKey(0), jnp.zeros((1, 76, 76, 3)))
+
+
+def test_param_count_matches_resnet18_formula(model):
+    def conv(k, c_in, c_out):
+        return k * k * c_in * c_out
+
+    def norm(c):  # affine GroupNorm: a scale and a bias per channel, the same as BatchNorm's affine params
+        return 2 * c
+
+    trunk = conv(7, 3, 64) + norm(64)
+    c_in = 64
+    for c, stride in STAGES:
+        for block in range(2):
+            block_in = c_in if block == 0 else c
+            trunk += conv(3, block_in, c) + norm(c) + conv(3, c, c) + norm(c)
+            if block == 0 and (stride != 1 or c_in != c):
+                trunk += conv(1, c_in, c) + norm(c)
+        c_in = c
+    head = (512 * 32 + 32) + (64 * 64 + 64)  # 1x1 keypoint conv with bias, then Dense(64 -> 64)
+    assert trunk == 11_176_512  # torchvision resnet18 without fc
+
+    shapes = jax.eval_shape(model.init, jax.random.PRNGKey(0), jnp.zeros((1, 84, 84, 3)))
+    assert _count(shapes["params"]) == trunk + head == 11_197_088
+    assert set(shapes) == {"params"}  # no BatchNorm statistics left anywhere
+
+
+@pytest.mark.parametrize("size, final", [(84, 3), (76, 3)])
+def test_output_and_feature_map_sizes_match_torchvision(model, params, size, final):
+    images = jax.random.uniform(jax.random.PRNGKey(1), (2, size, size, 3), minval=-1.0, maxval=1.0)
+    out, state = model.apply(params, images, mutable=["intermediates"])
+    assert out.shape == (2, 64)
+    assert np.all(np.isfinite(out))
+
+    inter = {name: value[0].shape for name, value in state["intermediates"].items()}
+    s = _out_size(size, 7, 2, 3)
+    assert inter["stem"] == (2, s, s, 64)
+    s = _out_size(s, 3, 2, 1)
+    assert inter["maxpool"] == (2, s, s, 64)
+    for stage, (c, stride) in enumerate(STAGES, start=1):
+        s = _out_size(s, 3, stride, 1)
+        assert inter[f"layer{stage}"] == (2, s, s, c)
+    assert s == final
+
+
+def test_stem_pads_like_pytorch(model, params):
+    """Stem conv and max pool pad symmetrically, as PyTorch does.
+
+    For 84x84, 'SAME' padding gives the same feature-map sizes but pads stride-2 layers unevenly ((2, 3) for
+    the 7x7 conv, (0, 1) for the pool), so the values are checked against a numpy reference.
+    """
+    captured = {}
+
+    def record(next_fun, args, kwargs, context):
+        out = next_fun(*args, **kwargs)
+        if isinstance(context.module, nn.Conv) and context.module.name == "stem_conv":
+            captured["conv_in"], captured["conv_out"] = np.asarray(args[0]), np.asarray(out)
+        return out
+
+    images = jax.random.uniform(jax.random.PRNGKey(10), (1, 84, 84, 3), minval=-1.0, maxval=1.0)
+    with nn.intercept_methods(record):
+        _, state = model.apply(params, images, mutable=["intermediates"])
+
+    kernel = np.asarray(params["params"]["stem_conv"]["kernel"])  # (7, 7, 3, 64)
+    x = np.pad(captured["conv_in"], ((0, 0), (3, 3), (3, 3), (0, 0)))
+    n = _out_size(84, 7, 2, 3)
+    want = sum(
+        x[:, i : i + 2 * n : 2, j : j + 2 * n : 2, :] @ kernel[i, j] for i in range(7) for j in range(7)
+    )
+    np.testing.assert_allclose(captured["conv_out"], want, atol=1e-4)
+
+    stem = np.asarray(state["intermediates"]["stem"][0])
+    x = np.pad(stem, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-np.inf)
+    n = _out_size(stem.shape[1], 3, 2, 1)
+    want = np.max([x[:, i : i + 2 * n : 2, j : j + 2 * n : 2, :] for i in range(3) for j in range(3)], axis=0)
+    np.testing.assert_array_equal(state["intermediates"]["maxpool"][0], want)
+
+
+def _numpy_spatial_soft_argmax(features: np.ndarray) -> np.ndarray:
+    """Loop-based reference: per image and keypoint, softmax over positions, then expected (x, y)."""
+    b, h, w, k = features.shape
+    xs, ys = np.linspace(-1, 1, w), np.linspace(-1, 1, h)
+    out = np.zeros((b, k, 2))
+    for i in range(b):
+        for j in range(k):
+            logits = features[i, :, :, j].astype(np.float64)
+            p = np.exp(logits - logits.max())
+            p /= p.sum()
+            out[i, j] = [(p * xs[None, :]).sum(), (p * ys[:, None]).sum()]
+    return out
+
+
+def test_spatial_soft_argmax_matches_numpy():
+    # Non-square map, so swapping x and y or H and W would show.
+    features = 3.0 * jax.random.normal(jax.random.PRNGKey(2), (3, 5, 7, 4))
+    got = spatial_soft_argmax(features)
+    assert got.shape == (3, 4, 2)
+    np.testing.assert_allclose(got, _numpy_spatial_soft_argmax(np.asarray(features)), atol=1e-5)
+
+
+def test_spatial_soft_argmax_peak_returns_its_coordinates():
+    h, w = 5, 7
+    peaks = [(0, 0), (4, 6), (1, 5), (3, 2)]  # (row, col) per keypoint
+    features = np.zeros((1, h, w, len(peaks)), np.float32)
+    for k, (r, c) in enumerate(peaks):
+        features[0, r, c, k] = 100.0  # softmax of this map is one-hot to float32 precision
+    got = np.asarray(spatial_soft_argmax(jnp.asarray(features)))[0]
+    want = [(np.linspace(-1, 1, w)[c], np.linspace(-1, 1, h)[r]) for r, c in peaks]
+    np.testing.assert_allclose(got, want, atol=1e-6)
+
+
+def test_group_norms_use_channels_over_16_groups(model, params):
+    calls = []
+
+    def record(next_fun, args, kwargs, context):
+        out = next_fun(*args, **kwargs)
+        if isinstance(context.module, nn.GroupNorm):
+            calls.append((context.module.num_groups, context.module.epsilon, out))
+        return out
+
+    images = jax.random.uniform(jax.random.PRNGKey(3), (2, 84, 84, 3), minval=-1.0, maxval=1.0)
+    with nn.intercept_methods(record):
+        model.apply(params, images)
+
+    assert len(calls) == 1 + 2 * 8 + 3  # stem, two per block, three downsample shortcuts
+    assert {out.shape[-1] for _, _, out in calls} == {64, 128, 256, 512}
+    for groups, eps, out in calls:
+        c = out.shape[-1]
+        assert groups == c // 16 and eps == 1e-5
+        # At init (scale 1, bias 0) every run of 16 channels is normalised on its own; with larger groups a
+        # 16-channel slice would not have zero mean and unit variance.
+        grouped = np.asarray(out).reshape(out.shape[0], -1, c // 16, 16)
+        np.testing.assert_allclose(grouped.mean(axis=(1, 3)), 0.0, atol=1e-4)
+        np.testing.assert_allclose(grouped.var(axis=(1, 3)), 1.0, atol=1e-2)
+
+
+def test_bfloat16_compute_keeps_float32_params():
+    model = ResNet18Encoder(dtype=jnp.bfloat16)
+    images = jnp.zeros((2, 84, 84, 3))
+    shapes = jax.eval_shape(model.init, jax.random.PRNGKey(0), images)
+    assert {leaf.dtype for leaf in jax.tree.leaves(shapes)} == {jnp.dtype(jnp.float32)}
+    out = jax.eval_shape(model.apply, shapes, images)
+    assert out.shape == (2, 64) and out.dtype == jnp.bfloat16
+
+
+def _find_offset(image: np.ndarray, crop: np.ndarray) -> list[tuple[int, int]]:
+    h, w = crop.shape[:2]
+    return [
+        (t, l)
+        for t in range(image.shape[0] - h + 1)
+        for l in range(image.shape[1] - w + 1)
+        if np.array_equal(image[t : t + h, l : l + w], crop)
+    ]
+
+
+_jit_random_crop = jax.jit(random_crop, static_argnums=(2, 3))
+
+
+def test_random_crop_slices_its_own_image_at_independent_offsets():
+    images = np.asarray(jax.random.normal(jax.random.PRNGKey(4), (16, 12, 13, 3)))
+    crops = np.asarray(_jit_random_crop(jax.random.PRNGKey(5), jnp.asarray(images), 8, 9))
+    assert crops.shape == (16, 8, 9, 3)
+    offsets = []
+    for image, crop in zip(images, crops):
+        found = _find_offset(image, crop)  # searches only valid offsets of this very image
+        assert len(found) == 1
+        offsets.append(found[0])
+    # 25 possible offsets, 16 draws: all alike or few distinct would mean one offset for the whole batch.
+    assert len(set(offsets)) >= 6
+    assert len({t for t, _ in offsets}) > 1 and len({l for _, l in offsets}) > 1
+
+
+def test_random_crop_is_deterministic_per_key():
+    images = jax.random.normal(jax.random.PRNGKey(6), (16, 12, 12, 3))
+    a = _jit_random_crop(jax.random.PRNGKey(7), images, 8, 8)
+    b = _jit_random_crop(jax.random.PRNGKey(7), images, 8, 8)
+    c = _jit_random_crop(jax.random.PRNGKey(8), images, 8, 8)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_random_crop_reaches_every_offset():
+    # Pixels encode their own (row, col), so a crop's top-left pixel is its offset.
+    h, w, ch, cw = 9, 10, 6, 6
+    rows, cols = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    image = np.stack([rows, cols], axis=-1).astype(np.float32)
+    images = jnp.asarray(np.broadcast_to(image, (512, h, w, 2)))
+    crops = np.asarray(_jit_random_crop(jax.random.PRNGKey(9), images, ch, cw))
+    seen = {(int(t), int(l)) for t, l in crops[:, 0, 0]}
+    # Both ends included: an off-by-one in the offset range would miss the last row or column.
+    assert seen == {(t, l) for t in range(h - ch + 1) for l in range(w - cw + 1)}
+
+
+@pytest.mark.parametrize(
+    "image_size, crop_size, offsets",
+    [
+        ((96, 96), (84, 84), (6, 6)),  # Push-T
+        ((84, 84), (76, 76), (4, 4)),  # robomimic
+        # Odd margins, where Python's round-half-to-even matters: round(1.5) = 2 and round(3.5) = 4 differ from
+        # floor; round(0.5) = 0 and round(2.5) = 2 differ from rounding halves up.
+        ((7, 8), (4, 7), (2, 0)),  # margins 3, 1
+        ((9, 10), (4, 3), (2, 4)),  # margins 5, 7
+    ],
+)
+def test_center_crop_offsets_follow_torchvision(image_size, crop_size, offsets):
+    assert center_offsets(image_size, crop_size) == offsets
+    h, w = image_size
+    rows, cols = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    images = jnp.asarray(np.stack([rows, cols], axis=-1)[None].repeat(2, axis=0), jnp.float32)
+    crops = jax.jit(center_crop, static_argnums=(1, 2))(images, *crop_size)
+    t, l = offsets
+    np.testing.assert_array_equal(crops, images[:, t : t + crop_size[0], l : l + crop_size[1]])
