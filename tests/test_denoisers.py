@@ -19,6 +19,7 @@ from dp_jax.models.unet1d import ConditionalUnet1D, Conv1d, ConvTranspose1d, sin
 # The CPU test box compiles RBG keys much faster than threefry; model init is
 # jitted for the same reason (one compile instead of one per parameter shape).
 KEY = jax.random.key(0, impl="rbg")
+RNG = np.random.default_rng(0)
 
 
 def init(model, *args):
@@ -106,40 +107,40 @@ def test_unet_param_count_matches_reference(global_cond_dim, down_dims, dsed, mi
 @pytest.fixture(scope="module")
 def small_unet():
     model = ConditionalUnet1D(down_dims=(16, 32, 64), kernel_size=5, n_groups=8, diffusion_step_embed_dim=32)
-    sample = jax.random.normal(jax.random.key(1), (2, 8, 3))
-    cond = jax.random.normal(jax.random.key(2), (2, 7))
+    sample = RNG.normal(size=(2, 8, 3)).astype(np.float32)
+    cond = RNG.normal(size=(2, 7)).astype(np.float32)
     params = init(model, sample, jnp.array([0, 5]), cond)
-    return model, params, sample, cond
+    return model, params, sample, cond, jax.jit(model.apply)
 
 
 def test_unet_output_shape(small_unet):
-    model, params, sample, cond = small_unet
-    out = model.apply(params, sample, jnp.array([3, 90]), cond)
+    _, params, sample, cond, apply = small_unet
+    out = apply(params, sample, jnp.array([3, 90]), cond)
     assert out.shape == sample.shape
     assert out.dtype == jnp.float32
     assert np.all(np.isfinite(out))
 
 
 def test_unet_rejects_bad_horizon(small_unet):
-    model, params, _, cond = small_unet
+    model, params, _, cond, _ = small_unet
     with pytest.raises(ValueError, match="divisible by 2\\*\\*2=4"):
         model.apply(params, jnp.zeros((2, 10, 3)), jnp.array([0, 1]), cond)
 
 
 def test_unet_conditioning_changes_output(small_unet):
-    model, params, sample, cond = small_unet
+    _, params, sample, cond, apply = small_unet
     t = jnp.array([3, 3])
-    base = model.apply(params, sample, t, cond)
-    assert not np.allclose(base, model.apply(params, sample, t, cond + 1.0), atol=1e-4)
-    assert not np.allclose(base, model.apply(params, sample, t + 40, cond), atol=1e-4)
+    base = apply(params, sample, t, cond)
+    assert not np.allclose(base, apply(params, sample, t, cond + 1.0), atol=1e-4)
+    assert not np.allclose(base, apply(params, sample, t + 40, cond), atol=1e-4)
 
 
 def test_unet_bf16_compute_keeps_f32_params():
     model = ConditionalUnet1D(down_dims=(16, 32), kernel_size=3, diffusion_step_embed_dim=16, dtype=jnp.bfloat16)
-    sample, cond = jnp.ones((1, 4, 2)), jnp.ones((1, 3))
-    params = init(model, sample, jnp.array([1]), cond)
+    args = jnp.ones((1, 4, 2)), jnp.ones((1,)), jnp.ones((1, 3))
+    params = jax.eval_shape(model.init, KEY, *args)
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(params))
-    assert model.apply(params, sample, jnp.array([1]), cond).dtype == jnp.bfloat16
+    assert jax.eval_shape(model.apply, params, *args).dtype == jnp.bfloat16
 
 
 def numpy_conv1d(x, w, b, stride):
@@ -153,11 +154,11 @@ def numpy_conv1d(x, w, b, stride):
 @pytest.mark.parametrize("kernel_size, stride, length", [(5, 1, 7), (3, 2, 8), (3, 2, 7), (1, 1, 4)])
 def test_conv1d_matches_torch_padding(kernel_size, stride, length):
     # (3, 2, 8) also distinguishes this from Flax 'SAME', which would pad (0, 1).
-    x = np.asarray(jax.random.normal(jax.random.key(3), (2, length, 3)))
+    x = RNG.normal(size=(2, length, 3)).astype(np.float32)
     layer = Conv1d(4, kernel_size, stride=stride)
     params = layer.init(KEY, x)
     p = params["params"]["Conv_0"]
-    bias = np.asarray(jax.random.normal(jax.random.key(4), (4,)))  # init bias is zero; make it matter
+    bias = RNG.normal(size=4).astype(np.float32)  # init bias is zero; make it matter
     params = {"params": {"Conv_0": {"kernel": p["kernel"], "bias": bias}}}
     out = np.asarray(layer.apply(params, x))
     expected = numpy_conv1d(x, np.asarray(p["kernel"]), bias, stride)
@@ -180,12 +181,12 @@ def numpy_conv_transpose1d(x, w, b, stride, padding):
 
 
 def test_conv_transpose1d_matches_torch():
-    x = np.asarray(jax.random.normal(jax.random.key(5), (2, 5, 3)))
+    x = RNG.normal(size=(2, 5, 3)).astype(np.float32)
     layer = ConvTranspose1d(4, kernel_size=4, stride=2, padding=1)
     params = layer.init(KEY, x)
     kernel = params["params"]["kernel"]
     assert kernel.shape == (4, 3, 4) and n_params(params) == conv(3, 4, 4)
-    bias = np.asarray(jax.random.normal(jax.random.key(6), (4,)))
+    bias = RNG.normal(size=4).astype(np.float32)
     out = np.asarray(layer.apply({"params": {"kernel": kernel, "bias": bias}}, x))
     assert out.shape == (2, 10, 4)  # exactly 2T
     np.testing.assert_allclose(out, numpy_conv_transpose1d(x, np.asarray(kernel), bias, 2, 1), rtol=1e-5, atol=1e-5)
@@ -217,24 +218,27 @@ T, TO, DA, DC = 6, 3, 3, 4
 
 @functools.lru_cache(maxsize=None)
 def small_transformer(causal_attn=True):
+    """(model, params, sample, cond, jitted apply); causal_attn only changes masks, so params are shared."""
     model = TransformerDenoiser(horizon=T, n_obs_steps=TO, n_layer=2, n_head=2, n_emb=16, causal_attn=causal_attn)
-    sample = jax.random.normal(jax.random.key(7), (1, T, DA))
-    cond = jax.random.normal(jax.random.key(8), (1, TO, DC))
+    if not causal_attn:
+        return (model, *small_transformer(True)[1:4], jax.jit(model.apply, static_argnames="train"))
+    sample = RNG.normal(size=(1, T, DA)).astype(np.float32)
+    cond = RNG.normal(size=(1, TO, DC)).astype(np.float32)
     params = init(model, sample, jnp.array([4]), cond)
-    return model, params, sample, cond
+    return model, params, sample, cond, jax.jit(model.apply, static_argnames="train")
 
 
-def dependence(model, params, sample, cond):
+def dependence(model, params, sample, cond, apply):
     """|d out[t] / d sample[t']| as (T, T) and |d out[t] / d cond[j]| as (T, To)."""
     t = jnp.array([4])
-    js, jc = jax.jit(jax.jacrev(lambda s, c: model.apply(params, s, t, c), argnums=(0, 1)))(sample, cond)
+    js, jc = jax.jacrev(lambda s, c: apply(params, s, t, c), argnums=(0, 1))(sample, cond)
     js, jc = js[0, :, :, 0], jc[0, :, :, 0]  # (T, Da, T, Da), (T, Da, To, Dc)
     return np.abs(js).max(axis=(1, 3)), np.abs(jc).max(axis=(1, 3))
 
 
 def test_transformer_output_shape_and_length_check():
-    model, params, sample, cond = small_transformer()
-    assert model.apply(params, sample, jnp.array([4]), cond).shape == (1, T, DA)
+    model, params, sample, cond, apply = small_transformer()
+    assert apply(params, sample, jnp.array([4]), cond).shape == (1, T, DA)
     with pytest.raises(ValueError):
         model.apply(params, sample[:, :-1], jnp.array([4]), cond)
 
@@ -259,28 +263,27 @@ def test_transformer_non_causal_sees_everything():
 
 
 def test_transformer_dropout_only_in_train():
-    model, params, sample, cond = small_transformer()
+    _, params, sample, cond, apply = small_transformer()
     t = jnp.array([4])
-    eval_out = model.apply(params, sample, t, cond)
-    np.testing.assert_array_equal(eval_out, model.apply(params, sample, t, cond, train=False))
-    a = model.apply(params, sample, t, cond, train=True, rngs={"dropout": jax.random.key(1)})
-    b = model.apply(params, sample, t, cond, train=True, rngs={"dropout": jax.random.key(2)})
+    eval_out = apply(params, sample, t, cond)
+    np.testing.assert_array_equal(eval_out, apply(params, sample, t, cond, train=False))
+    a = apply(params, sample, t, cond, train=True, rngs={"dropout": jax.random.key(1, impl="rbg")})
+    b = apply(params, sample, t, cond, train=True, rngs={"dropout": jax.random.key(2, impl="rbg")})
     assert not np.allclose(a, b) and not np.allclose(a, eval_out)
 
 
 def test_transformer_init_statistics():
-    model = TransformerDenoiser(horizon=10, n_obs_steps=2, n_layer=1)
-    params = init(model, jnp.zeros((1, 10, 2)), jnp.zeros((1,)), jnp.zeros((1, 2, 20)))["params"]
-    kernel = np.asarray(params["layer0"]["linear1"]["kernel"])
+    params = small_transformer()[1]["params"]
+    kernel = np.asarray(params["layer0"]["linear1"]["kernel"])  # 1024 draws
     assert abs(kernel.std() - 0.02) < 2e-3
-    assert abs(np.asarray(params["pos_emb"]).std() - 0.02) < 3e-3
+    pos = np.concatenate([np.ravel(params["pos_emb"]), np.ravel(params["cond_pos_emb"])])  # 160 draws
+    assert abs(pos.std() - 0.02) < 4e-3
     assert np.all(np.asarray(params["layer0"]["linear1"]["bias"]) == 0)
     assert np.all(np.asarray(params["ln_f"]["scale"]) == 1)
 
 
 def test_weight_decay_mask():
-    model, params, sample, cond = small_transformer()
-    params = params["params"]
+    params = small_transformer()[1]["params"]
     mask = weight_decay_mask(params)
     assert jax.tree.structure(mask) == jax.tree.structure(params)
     flat = {jax.tree_util.keystr(p): m for p, m in jax.tree_util.tree_leaves_with_path(mask)}
@@ -294,8 +297,8 @@ def test_weight_decay_mask():
 
     # With zero gradients adamw only decays: masked-out leaves must stay put.
     opt = optax.adamw(1.0, weight_decay=0.1, mask=weight_decay_mask)
-    updates, _ = opt.update(jax.tree.map(jnp.zeros_like, params), opt.init(params), params)
-    new = optax.apply_updates(params, updates)
+    step = jax.jit(lambda p: optax.apply_updates(p, opt.update(jax.tree.map(jnp.zeros_like, p), opt.init(p), p)[0]))
+    new = step(params)
     np.testing.assert_allclose(new["pos_emb"], params["pos_emb"])
     np.testing.assert_allclose(new["ln_f"]["scale"], params["ln_f"]["scale"])
     np.testing.assert_allclose(new["head"]["kernel"], 0.9 * params["head"]["kernel"], rtol=1e-6)

@@ -39,7 +39,7 @@ def _conv(features: int, kernel: int, stride: int, padding: int, dtype: Dtype, n
         features,
         (kernel, kernel),
         strides=(stride, stride),
-        padding="SAME",
+        padding=((padding, padding), (padding, padding)),
         use_bias=False,
         kernel_init=_conv_init,
         dtype=dtype,
