@@ -62,7 +62,8 @@ def create_train_state(policy: DiffusionPolicy, optimizer: optax.GradientTransfo
                        example_obs: Mapping[str, jax.Array]) -> TrainState:
   init_rng, state_rng = jax.random.split(rng)
   params = policy.init(init_rng, example_obs)
-  return TrainState(step=jnp.zeros((), jnp.int32), params=params, ema_params=params,
+  ema_params = jax.tree.map(lambda p: jnp.array(p, copy=True), params)  # own buffers: the state is donated
+  return TrainState(step=jnp.zeros((), jnp.int32), params=params, ema_params=ema_params,
                     opt_state=optimizer.init(params), rng=jax.random.key_data(state_rng))
 
 
