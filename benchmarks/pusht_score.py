@@ -12,13 +12,12 @@ import datetime
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax  # noqa: E402
-from absl import app, flags  # noqa: E402
+from absl import flags  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 
 from dp_jax import cli, evaluate, train  # noqa: E402
@@ -31,39 +30,45 @@ _EVAL_EPISODES = flags.DEFINE_integer("eval_episodes", 50, "Test episodes (seeds
 
 
 def main(argv):
-  del argv
-  config = _CONFIG.value
-  summary = train.train_and_evaluate(config, _WORKDIR.value)
-  policy, params, config, step = evaluate.load_policy(_WORKDIR.value)
-  r = evaluate.evaluate_policy(policy, params, config, Path(_WORKDIR.value) / f"eval_{step}",
-                               num_episodes=_EVAL_EPISODES.value, video_episodes=0)
-  result = {
-      "config": f"pusht {config.obs_type} {config.policy.backbone}",
-      "mean_score": r["mean_score"],
-      "success_rate": r["success_rate"],
-      "n_episodes": r["n_episodes"],
-      "seeds": r["seeds"],
-      "episode_max_reward": r["episode_max_reward"],
-      "sampler": r["sampler"],
-      "num_inference_steps": r["num_inference_steps"],
-      "train_steps": summary["train_steps"],
-      "train_wall_s": summary["train_wall_s"],
-      "samples_per_s": summary["samples_per_s"],
-      "batch_size": config.train.batch_size,
-      "compute_dtype": config.policy.compute_dtype,
-      "eval_wall_s": r["eval_wall_s"],
-      "device": jax.devices()[0].device_kind,
-      "jax_version": jax.__version__,
-      "commit": _COMMIT.value,
-      "date": datetime.date.today().isoformat(),
-  }
-  out = Path(_RESULT.value)
-  out.parent.mkdir(parents=True, exist_ok=True)
-  tmp = out.with_name(out.name + ".tmp")
-  tmp.write_text(json.dumps(result, indent=2))
-  os.replace(tmp, out)
-  print(json.dumps({k: v for k, v in result.items() if k not in ("seeds", "episode_max_reward")}, indent=2))
+    del argv
+    config = _CONFIG.value
+    summary = train.train_and_evaluate(config, _WORKDIR.value)
+    policy, params, config, step = evaluate.load_policy(_WORKDIR.value)
+    r = evaluate.evaluate_policy(
+        policy,
+        params,
+        config,
+        Path(_WORKDIR.value) / f"eval_{step}",
+        num_episodes=_EVAL_EPISODES.value,
+        video_episodes=0,
+    )
+    result = {
+        "config": f"pusht {config.obs_type} {config.policy.backbone}",
+        "mean_score": r["mean_score"],
+        "success_rate": r["success_rate"],
+        "n_episodes": r["n_episodes"],
+        "seeds": r["seeds"],
+        "episode_max_reward": r["episode_max_reward"],
+        "sampler": r["sampler"],
+        "num_inference_steps": r["num_inference_steps"],
+        "train_steps": summary["train_steps"],
+        "train_wall_s": summary["train_wall_s"],
+        "samples_per_s": summary["samples_per_s"],
+        "batch_size": config.train.batch_size,
+        "compute_dtype": config.policy.compute_dtype,
+        "eval_wall_s": r["eval_wall_s"],
+        "device": jax.devices()[0].device_kind,
+        "jax_version": jax.__version__,
+        "commit": _COMMIT.value,
+        "date": datetime.date.today().isoformat(),
+    }
+    out = Path(_RESULT.value)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    os.replace(tmp, out)
+    print(json.dumps({k: v for k, v in result.items() if k not in ("seeds", "episode_max_reward")}, indent=2))
 
 
 if __name__ == "__main__":
-  cli.run(main)
+    cli.run(main)

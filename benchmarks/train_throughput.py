@@ -33,62 +33,72 @@ _OUT = flags.DEFINE_string("out", None, "JSON output path.")
 
 
 def dataset_path(variant: str) -> str:
-  d = Path(_DATASET_DIR.value)
-  obs = "image" if "image" in variant else "keypoint"
-  for name in (f"pusht_{obs}.zarr", "pusht_cchi_v7_replay.zarr"):
-    if (d / name).exists():
-      return str(d / name)
-  raise FileNotFoundError(f"{d}: no pusht_{obs}.zarr or pusht_cchi_v7_replay.zarr")
+    d = Path(_DATASET_DIR.value)
+    obs = "image" if "image" in variant else "keypoint"
+    for name in (f"pusht_{obs}.zarr", "pusht_cchi_v7_replay.zarr"):
+        if (d / name).exists():
+            return str(d / name)
+    raise FileNotFoundError(f"{d}: no pusht_{obs}.zarr or pusht_cchi_v7_replay.zarr")
 
 
 def measure(variant: str, dtype: str) -> dict:
-  config = pusht.get_config(variant)
-  config.dataset.path = dataset_path(variant)
-  config.policy.compute_dtype = dtype
-  config.train.steps_per_call = _STEPS_PER_CALL.value
-  config.train.num_steps = 100 * _STEPS_PER_CALL.value
-  mesh = training.make_mesh()
-  data = datasets.load_training_data(config)
-  policy = DiffusionPolicy.from_config(config, data.stats, data.action_dim)
-  optimizer = training.make_optimizer(config)
-  example = {k: v[:1] for k, v in data.example_obs.items()}
-  state = jax.jit(lambda r: training.create_train_state(policy, optimizer, r, example))(jax.random.PRNGKey(0))
-  state = training.replicate(state, mesh)
-  device_data = training.replicate(data.device_data, mesh)
-  step = training.make_train_step(policy, optimizer, config, mesh)
-  t0 = time.perf_counter()
-  state, m = step(state, device_data)
-  jax.block_until_ready(m)
-  compile_s = time.perf_counter() - t0
-  t0 = time.perf_counter()
-  for _ in range(_CALLS.value):
+    config = pusht.get_config(variant)
+    config.dataset.path = dataset_path(variant)
+    config.policy.compute_dtype = dtype
+    config.train.steps_per_call = _STEPS_PER_CALL.value
+    config.train.num_steps = 100 * _STEPS_PER_CALL.value
+    mesh = training.make_mesh()
+    data = datasets.load_training_data(config)
+    policy = DiffusionPolicy.from_config(config, data.stats, data.action_dim)
+    optimizer = training.make_optimizer(config)
+    example = {k: v[:1] for k, v in data.example_obs.items()}
+    state = jax.jit(lambda r: training.create_train_state(policy, optimizer, r, example))(jax.random.PRNGKey(0))
+    state = training.replicate(state, mesh)
+    device_data = training.replicate(data.device_data, mesh)
+    step = training.make_train_step(policy, optimizer, config, mesh)
+    t0 = time.perf_counter()
     state, m = step(state, device_data)
-  jax.block_until_ready(m)
-  wall = time.perf_counter() - t0
-  n_steps = _CALLS.value * config.train.steps_per_call
-  return {
-      "variant": variant, "dtype": dtype, "batch_size": config.train.batch_size,
-      "n_params": int(sum(x.size for x in jax.tree.leaves(state.params))),
-      "compile_s": compile_s, "ms_per_step": 1e3 * wall / n_steps,
-      "samples_per_s": n_steps * config.train.batch_size / wall, "final_loss": float(m["loss"][-1]),
-  }
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(_CALLS.value):
+        state, m = step(state, device_data)
+    jax.block_until_ready(m)
+    wall = time.perf_counter() - t0
+    n_steps = _CALLS.value * config.train.steps_per_call
+    return {
+        "variant": variant,
+        "dtype": dtype,
+        "batch_size": config.train.batch_size,
+        "n_params": int(sum(x.size for x in jax.tree.leaves(state.params))),
+        "compile_s": compile_s,
+        "ms_per_step": 1e3 * wall / n_steps,
+        "samples_per_s": n_steps * config.train.batch_size / wall,
+        "final_loss": float(m["loss"][-1]),
+    }
 
 
 def main(argv):
-  del argv
-  rows = []
-  for variant in _VARIANTS.value:
-    for dtype in _DTYPES.value:
-      r = measure(variant, dtype)
-      rows.append(r)
-      print(f"{variant:22s} {dtype:9s} batch {r['batch_size']:4d}  {r['ms_per_step']:8.2f} ms/step  "
-            f"{r['samples_per_s']:9.0f} samples/s  compile {r['compile_s']:.0f}s  loss {r['final_loss']:.3f}",
-            flush=True)
-  result = {"device": jax.devices()[0].device_kind, "jax_version": jax.__version__,
-            "date": datetime.date.today().isoformat(), "rows": rows}
-  if _OUT.value:
-    Path(_OUT.value).write_text(json.dumps(result, indent=2))
+    del argv
+    rows = []
+    for variant in _VARIANTS.value:
+        for dtype in _DTYPES.value:
+            r = measure(variant, dtype)
+            rows.append(r)
+            print(
+                f"{variant:22s} {dtype:9s} batch {r['batch_size']:4d}  {r['ms_per_step']:8.2f} ms/step  "
+                f"{r['samples_per_s']:9.0f} samples/s  compile {r['compile_s']:.0f}s  loss {r['final_loss']:.3f}",
+                flush=True,
+            )
+    result = {
+        "device": jax.devices()[0].device_kind,
+        "jax_version": jax.__version__,
+        "date": datetime.date.today().isoformat(),
+        "rows": rows,
+    }
+    if _OUT.value:
+        Path(_OUT.value).write_text(json.dumps(result, indent=2))
 
 
 if __name__ == "__main__":
-  app.run(main)
+    app.run(main)

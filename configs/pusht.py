@@ -17,102 +17,102 @@ VARIANTS = ("keypoint", "image", "keypoint_transformer", "image_transformer", "s
 
 
 def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
-  variant = variant or "keypoint"
-  if variant not in VARIANTS:
-    raise ValueError(f"configs/pusht.py: unknown variant {variant!r} (choose from {', '.join(VARIANTS)})")
-  obs_type = "image" if "image" in variant else "keypoint"
-  backbone = "transformer" if "transformer" in variant else "unet"
+    variant = variant or "keypoint"
+    if variant not in VARIANTS:
+        raise ValueError(f"configs/pusht.py: unknown variant {variant!r} (choose from {', '.join(VARIANTS)})")
+    obs_type = "image" if "image" in variant else "keypoint"
+    backbone = "transformer" if "transformer" in variant else "unet"
 
-  c = ml_collections.ConfigDict()
-  c.task = "pusht"
-  c.obs_type = obs_type
-  c.seed = 0
+    c = ml_collections.ConfigDict()
+    c.task = "pusht"
+    c.obs_type = obs_type
+    c.seed = 0
 
-  c.dataset = ml_collections.ConfigDict()
-  # The paper's human demonstrations (206 episodes); README says where to get them.
-  c.dataset.path = "data/pusht/pusht_cchi_v7_replay.zarr"
-  c.dataset.val_ratio = 0.02
-  c.dataset.max_train_episodes = 90
-  c.dataset.split_seed = 42
+    c.dataset = ml_collections.ConfigDict()
+    # The paper's human demonstrations (206 episodes); README says where to get them.
+    c.dataset.path = "data/pusht/pusht_cchi_v7_replay.zarr"
+    c.dataset.val_ratio = 0.02
+    c.dataset.max_train_episodes = 90  # 0: all episodes
+    c.dataset.split_seed = 42
 
-  c.horizon = 16  # Tp: predicted actions
-  c.n_obs_steps = 2  # To
-  c.n_action_steps = 8  # Ta: executed actions
+    c.horizon = 16  # Tp: predicted actions
+    c.n_obs_steps = 2  # To
+    c.n_action_steps = 8  # Ta: executed actions
 
-  c.policy = ml_collections.ConfigDict()
-  c.policy.backbone = backbone
-  c.policy.image_keys = ("image",) if obs_type == "image" else ()
-  c.policy.lowdim_keys = ("agent_pos",) if obs_type == "image" else ("obs",)
-  c.policy.crop_shape = (84, 84)  # random crop in training, center crop in evaluation
-  c.policy.unet = ml_collections.ConfigDict()
-  c.policy.unet.down_dims = (512, 1024, 2048) if obs_type == "image" else (256, 512, 1024)
-  c.policy.unet.kernel_size = 5
-  c.policy.unet.n_groups = 8
-  c.policy.unet.diffusion_step_embed_dim = 128 if obs_type == "image" else 256
-  c.policy.transformer = ml_collections.ConfigDict()
-  c.policy.transformer.n_layer = 8
-  c.policy.transformer.n_head = 4
-  c.policy.transformer.n_emb = 256
-  c.policy.transformer.p_drop_emb = 0.0
-  c.policy.transformer.p_drop_attn = 0.3 if obs_type == "keypoint" else 0.1
-  c.policy.transformer.causal_attn = True
-  c.policy.compute_dtype = "float32"  # or "bfloat16": bf16 compute, fp32 master weights and EMA
+    c.policy = ml_collections.ConfigDict()
+    c.policy.backbone = backbone
+    c.policy.image_keys = ("image",) if obs_type == "image" else ()
+    c.policy.lowdim_keys = ("agent_pos",) if obs_type == "image" else ("obs",)
+    c.policy.crop_shape = (84, 84)  # random crop in training, center crop in evaluation
+    c.policy.unet = ml_collections.ConfigDict()
+    c.policy.unet.down_dims = (512, 1024, 2048) if obs_type == "image" else (256, 512, 1024)
+    c.policy.unet.kernel_size = 5
+    c.policy.unet.n_groups = 8
+    c.policy.unet.diffusion_step_embed_dim = 128 if obs_type == "image" else 256
+    c.policy.transformer = ml_collections.ConfigDict()
+    c.policy.transformer.n_layer = 8
+    c.policy.transformer.n_head = 4
+    c.policy.transformer.n_emb = 256
+    c.policy.transformer.p_drop_emb = 0.0
+    c.policy.transformer.p_drop_attn = 0.3 if obs_type == "keypoint" else 0.1
+    c.policy.transformer.causal_attn = True
+    c.policy.compute_dtype = "float32"  # or "bfloat16": bf16 compute, fp32 master weights and EMA
 
-  c.diffusion = ml_collections.ConfigDict()
-  c.diffusion.num_train_steps = 100
-  c.diffusion.beta_schedule = "squaredcos_cap_v2"
-  c.diffusion.clip_sample = True
-  c.diffusion.sampler = "ddpm"  # or "ddim"
-  c.diffusion.num_inference_steps = 100
+    c.diffusion = ml_collections.ConfigDict()
+    c.diffusion.num_train_steps = 100
+    c.diffusion.beta_schedule = "squaredcos_cap_v2"
+    c.diffusion.clip_sample = True
+    c.diffusion.sampler = "ddpm"  # or "ddim"
+    c.diffusion.num_inference_steps = 100
 
-  c.optim = ml_collections.ConfigDict()
-  if backbone == "unet":
-    c.optim.learning_rate = 1e-4
-    c.optim.b1, c.optim.b2 = 0.95, 0.999
-    c.optim.weight_decay = 1e-6
-    c.optim.warmup_steps = 500
-  else:
-    c.optim.learning_rate = 1e-4
-    c.optim.b1, c.optim.b2 = 0.9, 0.95
-    c.optim.weight_decay = 1e-1 if obs_type == "keypoint" else 1e-3
-    c.optim.warmup_steps = 1000
-  c.optim.eps = 1e-8
+    c.optim = ml_collections.ConfigDict()
+    if backbone == "unet":
+        c.optim.learning_rate = 1e-4
+        c.optim.b1, c.optim.b2 = 0.95, 0.999
+        c.optim.weight_decay = 1e-6
+        c.optim.warmup_steps = 500
+    else:
+        c.optim.learning_rate = 1e-4
+        c.optim.b1, c.optim.b2 = 0.9, 0.95
+        c.optim.weight_decay = 1e-1 if obs_type == "keypoint" else 1e-3
+        c.optim.warmup_steps = 1000
+    c.optim.eps = 1e-8
 
-  c.ema = ml_collections.ConfigDict()
-  c.ema.power = 0.75
-  c.ema.max_decay = 0.9999
+    c.ema = ml_collections.ConfigDict()
+    c.ema.power = 0.75
+    c.ema.max_decay = 0.9999
 
-  c.train = ml_collections.ConfigDict()
-  c.train.batch_size = 64 if obs_type == "image" else 256
-  c.train.num_steps = 60_000 if obs_type == "image" else 40_000
-  c.train.steps_per_call = 50  # optimizer steps per compiled call
-  c.train.log_every = 500
-  c.train.checkpoint_every = 5_000
-  c.train.max_checkpoints = 2
+    c.train = ml_collections.ConfigDict()
+    c.train.batch_size = 64 if obs_type == "image" else 256
+    c.train.num_steps = 60_000 if obs_type == "image" else 40_000
+    c.train.steps_per_call = 50  # optimizer steps per compiled call
+    c.train.log_every = 500
+    c.train.checkpoint_every = 5_000
+    c.train.max_checkpoints = 2
 
-  c.eval = ml_collections.ConfigDict()
-  c.eval.every_steps = 0  # periodic rollouts during training; 0 disables
-  c.eval.num_episodes = 50
-  c.eval.first_seed = 100_000
-  c.eval.max_steps = 300
-  c.eval.video_episodes = 4
+    c.eval = ml_collections.ConfigDict()
+    c.eval.every_steps = 0  # periodic rollouts during training; 0 disables
+    c.eval.num_episodes = 50
+    c.eval.first_seed = 100_000
+    c.eval.max_steps = 300
+    c.eval.video_episodes = 4
 
-  if variant.startswith("smoke"):
-    c.dataset.path = "../shared/data/pusht/pusht_small.zarr"
-    c.dataset.val_ratio = 0.0
-    c.dataset.max_train_episodes = None
-    c.policy.unet.down_dims = (32, 64, 128)
-    c.policy.unet.diffusion_step_embed_dim = 32
-    c.diffusion.sampler = "ddim"
-    c.diffusion.num_inference_steps = 4
-    c.train.batch_size = 16
-    c.train.num_steps = 40
-    c.train.steps_per_call = 5
-    c.train.log_every = 10
-    c.train.checkpoint_every = 20
-    c.optim.warmup_steps = 10
-    c.eval.every_steps = 0
-    c.eval.num_episodes = 2
-    c.eval.max_steps = 16
-    c.eval.video_episodes = 2
-  return c
+    if variant.startswith("smoke"):
+        c.dataset.path = "../shared/data/pusht/pusht_small.zarr"
+        c.dataset.val_ratio = 0.0
+        c.dataset.max_train_episodes = 0  # 0: all episodes
+        c.policy.unet.down_dims = (32, 64, 128)
+        c.policy.unet.diffusion_step_embed_dim = 32
+        c.diffusion.sampler = "ddim"
+        c.diffusion.num_inference_steps = 4
+        c.train.batch_size = 16
+        c.train.num_steps = 40
+        c.train.steps_per_call = 5
+        c.train.log_every = 10
+        c.train.checkpoint_every = 20
+        c.optim.warmup_steps = 10
+        c.eval.every_steps = 0
+        c.eval.num_episodes = 2
+        c.eval.max_steps = 16
+        c.eval.video_episodes = 2
+    return c

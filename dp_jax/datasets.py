@@ -16,86 +16,103 @@ from dp_jax.training import DeviceData
 PUSHT_DATA_HINT = (
     "get the Push-T demonstrations from the Diffusion Policy site "
     "(https://diffusion-policy.cs.columbia.edu/data/training/pusht.zip), unzip them and pass "
-    "--config.dataset.path=<dir>/pusht_cchi_v7_replay.zarr")
+    "--config.dataset.path=<dir>/pusht_cchi_v7_replay.zarr"
+)
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainingData:
-  buffer: ReplayBuffer
-  train_windows: np.ndarray  # (N_train, Tp) int32 buffer indices
-  val_windows: np.ndarray  # (N_val, Tp) int32
-  stats: dict  # {key: {"scale", "offset", ...}} for "action" and each low-dim observation key
-  obs_keys: tuple[str, ...]
-  n_obs_steps: int
-  n_train_episodes: int
+    buffer: ReplayBuffer
+    train_windows: np.ndarray  # (N_train, Tp) int32 buffer indices
+    val_windows: np.ndarray  # (N_val, Tp) int32
+    stats: dict  # {key: {"scale", "offset", ...}} for "action" and each low-dim observation key
+    obs_keys: tuple[str, ...]
+    n_obs_steps: int
+    n_train_episodes: int
 
-  @property
-  def action_dim(self) -> int:
-    return self.buffer.data["action"].shape[-1]
+    @property
+    def action_dim(self) -> int:
+        return self.buffer.data["action"].shape[-1]
 
-  @property
-  def n_train_windows(self) -> int:
-    return self.train_windows.shape[0]
+    @property
+    def n_train_windows(self) -> int:
+        return self.train_windows.shape[0]
 
-  @property
-  def device_data(self) -> DeviceData:
-    arrays = {k: self.buffer.data[k] for k in self.obs_keys + ("action",)}
-    return DeviceData(arrays=arrays, windows=self.train_windows)
+    @property
+    def device_data(self) -> DeviceData:
+        arrays = {k: self.buffer.data[k] for k in self.obs_keys + ("action",)}
+        return DeviceData(arrays=arrays, windows=self.train_windows)
 
-  @property
-  def example_obs(self) -> dict:
-    """Raw observations of the first window, (1, To, ...)."""
-    rows = self.train_windows[:1, :self.n_obs_steps]
-    return {k: self.buffer.data[k][rows] for k in self.obs_keys}
+    @property
+    def example_obs(self) -> dict:
+        """Raw observations of the first window, (1, To, ...)."""
+        rows = self.train_windows[:1, : self.n_obs_steps]
+        return {k: self.buffer.data[k][rows] for k in self.obs_keys}
 
-  def meta_json(self) -> dict:
-    """What a checkpoint needs besides arrays: statistics and the observation/action spec."""
-    return {
-        "stats": normalizer.stats_to_json(self.stats),
-        "obs_shapes": {k: list(self.buffer.data[k].shape[1:]) for k in self.obs_keys},
-        "obs_dtypes": {k: str(self.buffer.data[k].dtype) for k in self.obs_keys},
-        "action_dim": self.action_dim,
-    }
+    def meta_json(self) -> dict:
+        """What a checkpoint needs besides arrays: statistics and the observation/action spec."""
+        return {
+            "stats": normalizer.stats_to_json(self.stats),
+            "obs_shapes": {k: list(self.buffer.data[k].shape[1:]) for k in self.obs_keys},
+            "obs_dtypes": {k: str(self.buffer.data[k].dtype) for k in self.obs_keys},
+            "action_dim": self.action_dim,
+        }
 
 
 def load_replay_buffer(config: ml_collections.ConfigDict) -> ReplayBuffer:
-  path = Path(config.dataset.path)
-  if config.task == "pusht":
-    from dp_jax.data.pusht import load_pusht
-    if not path.exists():
-      raise DatasetError(f"dataset not found: {path}; {PUSHT_DATA_HINT}")
-    return load_pusht(path, config.obs_type)
-  raise ValueError(f"config.task: unknown task {config.task!r}")
+    path = Path(config.dataset.path)
+    if config.task == "pusht":
+        from dp_jax.data.pusht import load_pusht
+
+        if not path.exists():
+            raise DatasetError(f"dataset not found: {path}; {PUSHT_DATA_HINT}")
+        return load_pusht(path, config.obs_type)
+    raise ValueError(f"config.task: unknown task {config.task!r}")
 
 
 def check_config(config: ml_collections.ConfigDict) -> None:
-  t = config.train
-  for name in ("log_every", "checkpoint_every", "num_steps"):
-    if t[name] % t.steps_per_call:
-      raise ValueError(f"config.train.{name}={t[name]} must be a multiple of "
-                       f"config.train.steps_per_call={t.steps_per_call}")
-  if config.eval.every_steps % t.steps_per_call:
-    raise ValueError(f"config.eval.every_steps={config.eval.every_steps} must be a multiple of "
-                     f"config.train.steps_per_call={t.steps_per_call}")
-  if config.n_obs_steps + config.n_action_steps - 1 > config.horizon:
-    raise ValueError(f"config: n_obs_steps + n_action_steps - 1 = "
-                     f"{config.n_obs_steps + config.n_action_steps - 1} exceeds horizon={config.horizon}")
+    t = config.train
+    for name in ("log_every", "checkpoint_every", "num_steps"):
+        if t[name] % t.steps_per_call:
+            raise ValueError(
+                f"config.train.{name}={t[name]} must be a multiple of "
+                f"config.train.steps_per_call={t.steps_per_call}"
+            )
+    if config.eval.every_steps % t.steps_per_call:
+        raise ValueError(
+            f"config.eval.every_steps={config.eval.every_steps} must be a multiple of "
+            f"config.train.steps_per_call={t.steps_per_call}"
+        )
+    if config.n_obs_steps + config.n_action_steps - 1 > config.horizon:
+        raise ValueError(
+            f"config: n_obs_steps + n_action_steps - 1 = "
+            f"{config.n_obs_steps + config.n_action_steps - 1} exceeds horizon={config.horizon}"
+        )
 
 
 def load_training_data(config: ml_collections.ConfigDict) -> TrainingData:
-  check_config(config)
-  buffer = load_replay_buffer(config)
-  d = config.dataset
-  train_mask, val_mask = sequence.episode_split(buffer.n_episodes, d.val_ratio, d.max_train_episodes,
-                                                d.split_seed)
-  windows = dict(horizon=config.horizon, pad_before=config.n_obs_steps - 1, pad_after=config.n_action_steps - 1)
-  train_windows = sequence.window_index_table(buffer.episode_ends, episode_mask=train_mask, **windows)
-  val_windows = sequence.window_index_table(buffer.episode_ends, episode_mask=val_mask, **windows)
-  if train_windows.shape[0] == 0:
-    raise DatasetError(f"{d.path}: no training windows of horizon {config.horizon}")
-  lowdim_keys = tuple(config.policy.lowdim_keys)
-  # Statistics over the whole buffer, as the reference does for Push-T.
-  stats = {k: normalizer.fit_limits(buffer.data[k].reshape(buffer.n_steps, -1)) for k in lowdim_keys + ("action",)}
-  return TrainingData(buffer=buffer, train_windows=train_windows, val_windows=val_windows, stats=stats,
-                      obs_keys=tuple(config.policy.image_keys) + lowdim_keys, n_obs_steps=config.n_obs_steps,
-                      n_train_episodes=int(train_mask.sum()))
+    check_config(config)
+    buffer = load_replay_buffer(config)
+    d = config.dataset
+    train_mask, val_mask = sequence.episode_split(
+        buffer.n_episodes, d.val_ratio, d.max_train_episodes or None, d.split_seed
+    )
+    windows = dict(horizon=config.horizon, pad_before=config.n_obs_steps - 1, pad_after=config.n_action_steps - 1)
+    train_windows = sequence.window_index_table(buffer.episode_ends, episode_mask=train_mask, **windows)
+    val_windows = sequence.window_index_table(buffer.episode_ends, episode_mask=val_mask, **windows)
+    if train_windows.shape[0] == 0:
+        raise DatasetError(f"{d.path}: no training windows of horizon {config.horizon}")
+    lowdim_keys = tuple(config.policy.lowdim_keys)
+    # Statistics over the whole buffer, as the reference does for Push-T.
+    stats = {
+        k: normalizer.fit_limits(buffer.data[k].reshape(buffer.n_steps, -1)) for k in lowdim_keys + ("action",)
+    }
+    return TrainingData(
+        buffer=buffer,
+        train_windows=train_windows,
+        val_windows=val_windows,
+        stats=stats,
+        obs_keys=tuple(config.policy.image_keys) + lowdim_keys,
+        n_obs_steps=config.n_obs_steps,
+        n_train_episodes=int(train_mask.sum()),
+    )

@@ -113,9 +113,7 @@ def inference_timesteps(num_train_steps: int, num_inference_steps: int) -> np.nd
       (N,) int32; the step after t is t - K // N (negative after the last step).
     """
     if not 1 <= num_inference_steps <= num_train_steps:
-        raise ValueError(
-            f"num_inference_steps must be in [1, {num_train_steps}], got {num_inference_steps}"
-        )
+        raise ValueError(f"num_inference_steps must be in [1, {num_train_steps}], got {num_inference_steps}")
     step_ratio = num_train_steps // num_inference_steps
     return (np.arange(num_inference_steps) * step_ratio)[::-1].astype(np.int32)
 

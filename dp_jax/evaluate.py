@@ -23,93 +23,128 @@ from absl import app, flags
 from dp_jax import checkpoint, cli, normalizer, training
 from dp_jax.policy import DiffusionPolicy
 
-def load_policy(workdir: str | Path, step: int | None = None) -> tuple[DiffusionPolicy, dict, ml_collections.ConfigDict, int]:
-  """-> (policy, EMA params, config, step) from a checkpoint; needs no training config or dataset."""
-  ckpt = checkpoint.Checkpointer(workdir, read_only=True)
-  step, config_json, meta = ckpt.load_json(step)
-  config = ml_collections.ConfigDict(config_json)
-  stats = normalizer.stats_from_json(meta["stats"])
-  policy = DiffusionPolicy.from_config(config, stats, meta["action_dim"])
-  example_obs = {k: jnp.zeros((1, config.n_obs_steps, *shape), meta["obs_dtypes"][k])
-                 for k, shape in meta["obs_shapes"].items()}
-  optimizer = training.make_optimizer(config)
-  abstract = jax.eval_shape(lambda r: training.create_train_state(policy, optimizer, r, example_obs),
-                            jax.random.PRNGKey(0))
-  state = ckpt.restore(abstract, step)
-  ckpt.close()
-  return policy, state.ema_params, config, step
+
+def load_policy(
+    workdir: str | Path, step: int | None = None
+) -> tuple[DiffusionPolicy, dict, ml_collections.ConfigDict, int]:
+    """-> (policy, EMA params, config, step) from a checkpoint; needs no training config or dataset."""
+    ckpt = checkpoint.Checkpointer(workdir, read_only=True)
+    step, config_json, meta = ckpt.load_json(step)
+    config = ml_collections.ConfigDict(config_json)
+    stats = normalizer.stats_from_json(meta["stats"])
+    policy = DiffusionPolicy.from_config(config, stats, meta["action_dim"])
+    example_obs = {
+        k: jnp.zeros((1, config.n_obs_steps, *shape), meta["obs_dtypes"][k])
+        for k, shape in meta["obs_shapes"].items()
+    }
+    optimizer = training.make_optimizer(config)
+    abstract = jax.eval_shape(
+        lambda r: training.create_train_state(policy, optimizer, r, example_obs), jax.random.PRNGKey(0)
+    )
+    state = ckpt.restore(abstract, step)
+    ckpt.close()
+    return policy, state.ema_params, config, step
 
 
 def make_policy_fn(policy: DiffusionPolicy, params, batch_size: int, rng: jax.Array, **sampler_kwargs):
-  """A numpy-in, numpy-out policy for simulators: obs {key: (n, To, ...)} -> actions (n, Ta, Da).
+    """A numpy-in, numpy-out policy for simulators: obs {key: (n, To, ...)} -> actions (n, Ta, Da).
 
-  Batches are padded to batch_size so the compiled sampler is reused as episodes finish.
-  """
-  predict = jax.jit(lambda p, o, r: policy.predict_action(p, o, r, **sampler_kwargs)["action"])
-  calls = [0]
+    Batches are padded to batch_size so the compiled sampler is reused as episodes finish.
+    """
+    predict = jax.jit(lambda p, o, r: policy.predict_action(p, o, r, **sampler_kwargs)["action"])
+    calls = [0]
 
-  def policy_fn(obs: dict) -> np.ndarray:
-    n = next(iter(obs.values())).shape[0]
-    padded = {k: np.concatenate([v, np.repeat(v[-1:], batch_size - n, axis=0)]) if n < batch_size else v
-              for k, v in obs.items()}
-    key = jax.random.fold_in(rng, calls[0])
-    calls[0] += 1
-    return np.asarray(predict(params, padded, key))[:n]
+    def policy_fn(obs: dict) -> np.ndarray:
+        n = next(iter(obs.values())).shape[0]
+        padded = {
+            k: np.concatenate([v, np.repeat(v[-1:], batch_size - n, axis=0)]) if n < batch_size else v
+            for k, v in obs.items()
+        }
+        key = jax.random.fold_in(rng, calls[0])
+        calls[0] += 1
+        return np.asarray(predict(params, padded, key))[:n]
 
-  return policy_fn
+    return policy_fn
 
 
-def evaluate_policy(policy: DiffusionPolicy, params, config: ml_collections.ConfigDict, out_dir: str | Path,
-                    num_episodes: int | None = None, video_episodes: int | None = None,
-                    sampler: str | None = None, steps: int | None = None, seed: int = 0) -> dict:
-  """Rolls the policy out in the task's reference simulator; writes results.json (and rollouts.mp4)."""
-  if config.task != "pusht":
-    raise ValueError(f"evaluation for task {config.task!r} is not available")
-  from envs import pusht_reference  # the simulator is imported only here: dp_jax itself needs none
+def evaluate_policy(
+    policy: DiffusionPolicy,
+    params,
+    config: ml_collections.ConfigDict,
+    out_dir: str | Path,
+    num_episodes: int | None = None,
+    video_episodes: int | None = None,
+    sampler: str | None = None,
+    steps: int | None = None,
+    seed: int = 0,
+) -> dict:
+    """Rolls the policy out in the task's reference simulator; writes results.json (and rollouts.mp4)."""
+    if config.task != "pusht":
+        raise ValueError(f"evaluation for task {config.task!r} is not available")
+    from envs import pusht_reference  # the simulator is imported only here: dp_jax itself needs none
 
-  out_dir = Path(out_dir)
-  out_dir.mkdir(parents=True, exist_ok=True)
-  num_episodes = num_episodes or config.eval.num_episodes
-  video_episodes = config.eval.video_episodes if video_episodes is None else video_episodes
-  seeds = list(range(config.eval.first_seed, config.eval.first_seed + num_episodes))
-  kwargs = {k: v for k, v in (("sampler", sampler), ("num_inference_steps", steps)) if v}
-  policy_fn = make_policy_fn(policy, params, num_episodes, jax.random.PRNGKey(seed), **kwargs)
-  t0 = time.time()
-  result = pusht_reference.evaluate_pusht(
-      policy_fn, seeds, config.obs_type, n_obs_steps=config.n_obs_steps, n_action_steps=config.n_action_steps,
-      max_steps=config.eval.max_steps, video_path=out_dir / "rollouts.mp4" if video_episodes else None,
-      video_episodes=video_episodes)
-  result.update(eval_wall_s=time.time() - t0, sampler=sampler or policy.sampler,
-                num_inference_steps=steps or policy.num_inference_steps)
-  tmp = out_dir / "results.json.tmp"
-  tmp.write_text(json.dumps(result, indent=2))
-  os.replace(tmp, out_dir / "results.json")
-  return result
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    num_episodes = num_episodes or config.eval.num_episodes
+    video_episodes = config.eval.video_episodes if video_episodes is None else video_episodes
+    seeds = list(range(config.eval.first_seed, config.eval.first_seed + num_episodes))
+    kwargs = {k: v for k, v in (("sampler", sampler), ("num_inference_steps", steps)) if v}
+    policy_fn = make_policy_fn(policy, params, num_episodes, jax.random.PRNGKey(seed), **kwargs)
+    t0 = time.time()
+    result = pusht_reference.evaluate_pusht(
+        policy_fn,
+        seeds,
+        config.obs_type,
+        n_obs_steps=config.n_obs_steps,
+        n_action_steps=config.n_action_steps,
+        max_steps=config.eval.max_steps,
+        video_path=out_dir / "rollouts.mp4" if video_episodes else None,
+        video_episodes=video_episodes,
+    )
+    result.update(
+        eval_wall_s=time.time() - t0,
+        sampler=sampler or policy.sampler,
+        num_inference_steps=steps or policy.num_inference_steps,
+    )
+    tmp = out_dir / "results.json.tmp"
+    tmp.write_text(json.dumps(result, indent=2))
+    os.replace(tmp, out_dir / "results.json")
+    return result
 
 
 def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments: {' '.join(argv[1:])}")
-  f = flags.FLAGS
-  if not f.workdir:
-    raise app.UsageError("--workdir is required")
-  policy, params, config, step = load_policy(f.workdir, f.checkpoint)
-  out = Path(f.out or Path(f.workdir) / f"eval_{step}")
-  r = evaluate_policy(policy, params, config, out, num_episodes=f.num_episodes, video_episodes=f.video_episodes,
-                      sampler=f.sampler, steps=f.steps)
-  print(f"checkpoint {step}: mean_score {r['mean_score']:.3f}, success_rate {r['success_rate']:.3f} "
-        f"over {r['n_episodes']} episodes")
-  print(f"results: {out / 'results.json'}")
-  if (out / "rollouts.mp4").exists():
-    print(f"video: {out / 'rollouts.mp4'}")
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments: {' '.join(argv[1:])}")
+    f = flags.FLAGS
+    if not f.workdir:
+        raise app.UsageError("--workdir is required")
+    policy, params, config, step = load_policy(f.workdir, f.checkpoint)
+    out = Path(f.out or Path(f.workdir) / f"eval_{step}")
+    r = evaluate_policy(
+        policy,
+        params,
+        config,
+        out,
+        num_episodes=f.num_episodes,
+        video_episodes=f.video_episodes,
+        sampler=f.sampler,
+        steps=f.steps,
+    )
+    print(
+        f"checkpoint {step}: mean_score {r['mean_score']:.3f}, success_rate {r['success_rate']:.3f} "
+        f"over {r['n_episodes']} episodes"
+    )
+    print(f"results: {out / 'results.json'}")
+    if (out / "rollouts.mp4").exists():
+        print(f"video: {out / 'rollouts.mp4'}")
 
 
 if __name__ == "__main__":
-  flags.DEFINE_string("workdir", None, "Training directory holding checkpoints/.")
-  flags.DEFINE_integer("checkpoint", None, "Checkpoint step (default: the latest).")
-  flags.DEFINE_integer("num_episodes", None, "Test episodes (default: the config's, 50 for Push-T).")
-  flags.DEFINE_enum("sampler", None, ["ddpm", "ddim"], "Sampler (default: the config's).")
-  flags.DEFINE_integer("steps", None, "Denoising steps at inference (default: the config's).")
-  flags.DEFINE_string("out", None, "Output directory (default: WORKDIR/eval_<step>).")
-  flags.DEFINE_integer("video_episodes", None, "Episodes in the video (0: no video).")
-  cli.run(main)
+    flags.DEFINE_string("workdir", None, "Training directory holding checkpoints/.")
+    flags.DEFINE_integer("checkpoint", None, "Checkpoint step (default: the latest).")
+    flags.DEFINE_integer("num_episodes", None, "Test episodes (default: the config's, 50 for Push-T).")
+    flags.DEFINE_enum("sampler", None, ["ddpm", "ddim"], "Sampler (default: the config's).")
+    flags.DEFINE_integer("steps", None, "Denoising steps at inference (default: the config's).")
+    flags.DEFINE_string("out", None, "Output directory (default: WORKDIR/eval_<step>).")
+    flags.DEFINE_integer("video_episodes", None, "Episodes in the video (0: no video).")
+    cli.run(main)

@@ -20,7 +20,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import ml_collections
-import numpy as np
 import tqdm
 from absl import app, flags
 from ml_collections import config_flags
@@ -29,126 +28,155 @@ from dp_jax import checkpoint, cli, datasets, training
 from dp_jax.policy import DiffusionPolicy
 
 
-
 def default_workdir(config: ml_collections.ConfigDict) -> str:
-  return os.path.join("runs", f"{config.task}_{config.obs_type}_{config.policy.backbone}")
+    return os.path.join("runs", f"{config.task}_{config.obs_type}_{config.policy.backbone}")
 
 
 def write_json_atomic(path: Path, obj) -> None:
-  tmp = path.with_name(path.name + ".tmp")
-  tmp.write_text(json.dumps(obj, indent=2))
-  os.replace(tmp, path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -> dict:
-  """Trains (resuming if workdir has a checkpoint), checkpoints, evaluates periodically. Returns the summary."""
-  workdir = Path(workdir)
-  t_start = time.time()
-  mesh = training.make_mesh()
-  if config.train.batch_size % mesh.size:
-    raise ValueError(f"config.train.batch_size={config.train.batch_size} is not divisible by the "
-                     f"{mesh.size} devices")
+    """Trains (resuming if workdir has a checkpoint), checkpoints, evaluates periodically. Returns the summary."""
+    workdir = Path(workdir)
+    t_start = time.time()
+    mesh = training.make_mesh()
+    if config.train.batch_size % mesh.size:
+        raise ValueError(
+            f"config.train.batch_size={config.train.batch_size} is not divisible by the {mesh.size} devices"
+        )
 
-  data = datasets.load_training_data(config)
-  policy = DiffusionPolicy.from_config(config, data.stats, data.action_dim)
-  optimizer = training.make_optimizer(config)
-  example_obs = {k: v[:1] for k, v in data.example_obs.items()}
+    data = datasets.load_training_data(config)
+    policy = DiffusionPolicy.from_config(config, data.stats, data.action_dim)
+    optimizer = training.make_optimizer(config)
+    example_obs = {k: v[:1] for k, v in data.example_obs.items()}
 
-  ckpt = checkpoint.Checkpointer(workdir, max_to_keep=config.train.max_checkpoints)
-  rng = jax.random.PRNGKey(config.seed)
-  abstract = jax.eval_shape(lambda r: training.create_train_state(policy, optimizer, r, example_obs), rng)
-  if ckpt.latest_step() is not None:
-    state = ckpt.restore(abstract)
-    print(f"resumed from {workdir / 'checkpoints' / str(ckpt.latest_step())}")
-  else:
-    state = jax.jit(lambda r: training.create_train_state(policy, optimizer, r, example_obs))(rng)
-  state = training.replicate(state, mesh)
-  n_params = sum(x.size for x in jax.tree.leaves(state.params))
-  device_data = training.replicate(data.device_data, mesh)
-  train_step = training.make_train_step(policy, optimizer, config, mesh)
-  config_json = json.loads(config.to_json_best_effort())
-  meta_json = data.meta_json()
-
-  from tensorboardX import SummaryWriter  # light; imported here so `import dp_jax.train` stays cheap
-  writer = SummaryWriter(str(workdir / "tb"))
-  lr_schedule = training.learning_rate_schedule(config)
-  t = config.train
-  step = int(state.step)
-  if step >= t.num_steps:
-    print(f"{workdir}: already trained to step {step} (config.train.num_steps={t.num_steps})")
-  print(f"{policy.net.denoiser.__class__.__name__}: {n_params / 1e6:.2f}M parameters; "
-        f"{data.n_train_windows} training windows from {data.n_train_episodes} episodes; "
-        f"devices: {mesh.size} x {jax.devices()[0].device_kind}")
-
-  bar = tqdm.tqdm(total=t.num_steps, initial=step, desc="train", unit="step", dynamic_ncols=True,
-                  disable=not sys.stderr.isatty() and os.environ.get("DP_JAX_PROGRESS") != "1")
-  steady_steps, steady_time, t_compiled, paused_s = 0, 0.0, None, 0.0
-  losses = []
-  while step < t.num_steps:
-    t0 = time.time()
-    state, metrics = train_step(state, device_data)
-    losses.append(metrics["loss"])
-    step += t.steps_per_call
-    if t_compiled is None:
-      jax.block_until_ready(state.step)
-      t_compiled = time.time()
+    ckpt = checkpoint.Checkpointer(workdir, max_to_keep=config.train.max_checkpoints)
+    rng = jax.random.PRNGKey(config.seed)
+    abstract = jax.eval_shape(lambda r: training.create_train_state(policy, optimizer, r, example_obs), rng)
+    if ckpt.latest_step() is not None:
+        state = ckpt.restore(abstract)
+        print(f"resumed from {workdir / 'checkpoints' / str(ckpt.latest_step())}")
     else:
-      steady_steps += t.steps_per_call
-    bar.update(t.steps_per_call)
-    if step % t.log_every == 0 or step >= t.num_steps:
-      loss = float(jnp.mean(jnp.concatenate(losses)))  # the only host sync: once per log interval
-      losses = []
-      elapsed = time.time() - t_compiled - paused_s if steady_steps else 0.0
-      steady_time = elapsed
-      rate = steady_steps / elapsed if elapsed else 0.0
-      bar.set_postfix(loss=f"{loss:.4f}", steps_per_s=f"{rate:.1f}")
-      writer.add_scalar("train/loss", loss, step)
-      writer.add_scalar("train/learning_rate", float(lr_schedule(step)), step)
-      writer.add_scalar("train/steps_per_s", rate, step)
-      if bar.disable:
-        print(f"step {step}: loss {loss:.4f}, {rate:.1f} steps/s", flush=True)
-    t_pause = time.time()
-    if step % t.checkpoint_every == 0 or step >= t.num_steps:
-      ckpt.save(step, state, config_json, meta_json)
-    if config.eval.every_steps and (step % config.eval.every_steps == 0 or step >= t.num_steps):
-      from dp_jax import evaluate
-      result = evaluate.evaluate_policy(policy, state.ema_params, config, workdir / f"eval_{step}",
-                                        num_episodes=config.eval.num_episodes)
-      writer.add_scalar("eval/mean_score", result["mean_score"], step)
-      writer.add_scalar("eval/success_rate", result["success_rate"], step)
-      print(f"step {step}: mean_score {result['mean_score']:.3f}, success_rate {result['success_rate']:.3f}",
-            flush=True)
-    paused_s += time.time() - t_pause
-  bar.close()
-  writer.close()
-  ckpt.close()
+        state = jax.jit(lambda r: training.create_train_state(policy, optimizer, r, example_obs))(rng)
+    state = training.replicate(state, mesh)
+    n_params = sum(x.size for x in jax.tree.leaves(state.params))
+    device_data = training.replicate(data.device_data, mesh)
+    train_step = training.make_train_step(policy, optimizer, config, mesh)
+    val_loss = None
+    if data.val_windows.shape[0]:
+        val_data = training.DeviceData(
+            arrays=device_data.arrays, windows=training.replicate(data.val_windows, mesh)
+        )
+        val_loss = training.make_val_loss(policy, config.train.batch_size)
+        val_rng = jax.random.PRNGKey(config.seed + 1)  # the same validation batch at every log step
+    config_json = json.loads(config.to_json_best_effort())
+    meta_json = data.meta_json()
 
-  summary = {
-      "train_steps": step,
-      "train_wall_s": time.time() - t_start,
-      "steady_steps_per_s": steady_steps / steady_time if steady_time else None,
-      "samples_per_s": steady_steps * t.batch_size / steady_time if steady_time else None,
-      "n_params": int(n_params),
-      "device": jax.devices()[0].device_kind,
-      "n_devices": mesh.size,
-      "jax_version": jax.__version__,
-  }
-  write_json_atomic(workdir / "train_summary.json", summary)
-  print(f"checkpoints: {workdir / 'checkpoints'}\ntensorboard: {workdir / 'tb'}\n"
-        f"summary: {workdir / 'train_summary.json'}")
-  return summary
+    from tensorboardX import SummaryWriter  # light; imported here so `import dp_jax.train` stays cheap
+
+    writer = SummaryWriter(str(workdir / "tb"))
+    lr_schedule = training.learning_rate_schedule(config)
+    t = config.train
+    step = start_step = int(state.step)
+    if step >= t.num_steps:
+        print(f"{workdir}: already trained to step {step} (config.train.num_steps={t.num_steps})")
+    print(
+        f"{policy.net.denoiser.__class__.__name__}: {n_params / 1e6:.2f}M parameters; "
+        f"{data.n_train_windows} training windows from {data.n_train_episodes} episodes; "
+        f"devices: {mesh.size} x {jax.devices()[0].device_kind}"
+    )
+
+    bar = tqdm.tqdm(
+        total=t.num_steps,
+        initial=step,
+        desc="train",
+        unit="step",
+        dynamic_ncols=True,
+        disable=not sys.stderr.isatty() and os.environ.get("DP_JAX_PROGRESS") != "1",
+    )
+    steady_steps, steady_time, t_compiled, paused_s = 0, 0.0, None, 0.0
+    losses = []
+    while step < t.num_steps:
+        state, metrics = train_step(state, device_data)
+        losses.append(metrics["loss"])
+        step += t.steps_per_call
+        if t_compiled is None:
+            jax.block_until_ready(state.step)
+            t_compiled = time.time()
+        else:
+            steady_steps += t.steps_per_call
+        bar.update(t.steps_per_call)
+        t_pause = None  # time spent below on validation, checkpoints and rollouts is not training time
+        if step % t.log_every == 0 or step >= t.num_steps:
+            loss = float(jnp.mean(jnp.concatenate(losses)))  # the only host sync: once per log interval
+            losses = []
+            elapsed = time.time() - t_compiled - paused_s if steady_steps else 0.0
+            steady_time = elapsed
+            rate = steady_steps / elapsed if elapsed else 0.0
+            bar.set_postfix(loss=f"{loss:.4f}", steps_per_s=f"{rate:.1f}")
+            writer.add_scalar("train/loss", loss, step)
+            writer.add_scalar("train/learning_rate", float(lr_schedule(step)), step)
+            writer.add_scalar("train/steps_per_s", rate, step)
+            t_pause = time.time()
+            line = f"step {step}: loss {loss:.4f}"
+            if val_loss is not None:
+                v = float(val_loss(state.ema_params, val_data, val_rng))
+                writer.add_scalar("val/loss_ema", v, step)
+                line += f", val loss (EMA) {v:.4f}"
+            if bar.disable:
+                print(f"{line}, {rate:.1f} steps/s", flush=True)
+        t_pause = t_pause or time.time()
+        if step % t.checkpoint_every == 0 or step >= t.num_steps:
+            ckpt.save(step, state, config_json, meta_json)
+        if config.eval.every_steps and (step % config.eval.every_steps == 0 or step >= t.num_steps):
+            from dp_jax import evaluate
+
+            result = evaluate.evaluate_policy(
+                policy, state.ema_params, config, workdir / f"eval_{step}", num_episodes=config.eval.num_episodes
+            )
+            writer.add_scalar("eval/mean_score", result["mean_score"], step)
+            writer.add_scalar("eval/success_rate", result["success_rate"], step)
+            print(
+                f"step {step}: mean_score {result['mean_score']:.3f}, success_rate {result['success_rate']:.3f}",
+                flush=True,
+            )
+        paused_s += time.time() - t_pause
+    bar.close()
+    writer.close()
+    ckpt.close()
+
+    summary = {
+        "train_steps": step,
+        "resumed_from_step": start_step,
+        "train_wall_s": time.time() - t_start,
+        "steady_steps_per_s": steady_steps / steady_time if steady_time else None,
+        "samples_per_s": steady_steps * t.batch_size / steady_time if steady_time else None,
+        "n_params": int(n_params),
+        "device": jax.devices()[0].device_kind,
+        "n_devices": mesh.size,
+        "jax_version": jax.__version__,
+    }
+    write_json_atomic(workdir / "train_summary.json", summary)
+    print(
+        f"checkpoints: {workdir / 'checkpoints'}\ntensorboard: {workdir / 'tb'}\n"
+        f"summary: {workdir / 'train_summary.json'}"
+    )
+    return summary
 
 
 def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments: {' '.join(argv[1:])}")
-  config = flags.FLAGS.config
-  if config is None:
-    raise app.UsageError("--config is required, e.g. --config=configs/pusht.py")
-  train_and_evaluate(config, flags.FLAGS.workdir or default_workdir(config))
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments: {' '.join(argv[1:])}")
+    config = flags.FLAGS.config
+    if config is None:
+        raise app.UsageError("--config is required, e.g. --config=configs/pusht.py")
+    train_and_evaluate(config, flags.FLAGS.workdir or default_workdir(config))
 
 
 if __name__ == "__main__":
-  config_flags.DEFINE_config_file("config", None, "Config file, e.g. configs/pusht.py:image.", lock_config=True)
-  flags.DEFINE_string("workdir", None, "Output directory (default: runs/<task>_<obs>_<backbone>).")
-  cli.run(main)
+    config_flags.DEFINE_config_file("config", None, "Config file, e.g. configs/pusht.py:image.", lock_config=True)
+    flags.DEFINE_string("workdir", None, "Output directory (default: runs/<task>_<obs>_<backbone>).")
+    cli.run(main)

@@ -186,9 +186,7 @@ def set_exact_state(env, state: np.ndarray) -> None:
 
 def get_state(env) -> np.ndarray:
     """(5,) float64 [agent_x, agent_y, block_x, block_y, block_angle] (angle not wrapped)."""
-    return np.array(
-        [*env.agent.position, *env.block.position, env.block.angle], dtype=np.float64
-    )
+    return np.array([*env.agent.position, *env.block.position, env.block.angle], dtype=np.float64)
 
 
 def get_keypoint_obs(env) -> np.ndarray:
@@ -220,8 +218,9 @@ def _atomic_write_video(frames: list[np.ndarray], path: Path, fps: int) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp.mp4", dir=path.parent)
     os.close(fd)
     try:
-        writer = imageio.get_writer(tmp, format="FFMPEG", fps=fps, codec="libx264", macro_block_size=1,
-                                    pixelformat="yuv420p")
+        writer = imageio.get_writer(
+            tmp, format="FFMPEG", fps=fps, codec="libx264", macro_block_size=1, pixelformat="yuv420p"
+        )
         try:
             for frame in frames:
                 writer.append_data(frame)
@@ -333,10 +332,13 @@ def evaluate_pusht(
                     ),
                 }
             actions = np.asarray(policy_fn(obs), dtype=np.float64)
-            if actions.ndim != 3 or actions.shape[0] != len(live) or actions.shape[1] < Ta or actions.shape[2] != 2:
-                raise ValueError(
-                    f"policy_fn returned shape {actions.shape}, expected ({len(live)}, >= {Ta}, 2)"
-                )
+            if (
+                actions.ndim != 3
+                or actions.shape[0] != len(live)
+                or actions.shape[1] < Ta
+                or actions.shape[2] != 2
+            ):
+                raise ValueError(f"policy_fn returned shape {actions.shape}, expected ({len(live)}, >= {Ta}, 2)")
             for t in range(Ta):
                 any_live = False
                 for j, i in enumerate(live):

@@ -97,7 +97,9 @@ def reference_transformer_params(input_dim, cond_dim, horizon, n_obs_steps, n_la
 )
 def test_unet_param_count_matches_reference(global_cond_dim, down_dims, dsed, millions):
     model = ConditionalUnet1D(down_dims=down_dims, kernel_size=5, n_groups=8, diffusion_step_embed_dim=dsed)
-    shapes = jax.eval_shape(model.init, KEY, jnp.zeros((1, 16, 2)), jnp.zeros((1,)), jnp.zeros((1, global_cond_dim)))
+    shapes = jax.eval_shape(
+        model.init, KEY, jnp.zeros((1, 16, 2)), jnp.zeros((1,)), jnp.zeros((1, global_cond_dim))
+    )
     count = n_params(shapes)
     print(f"ConditionalUnet1D{down_dims} dsed={dsed}: {count} params")
     assert count == reference_unet_params(2, global_cond_dim, down_dims, 5, dsed)
@@ -189,7 +191,9 @@ def test_conv_transpose1d_matches_torch():
     bias = RNG.normal(size=4).astype(np.float32)
     out = np.asarray(layer.apply({"params": {"kernel": kernel, "bias": bias}}, x))
     assert out.shape == (2, 10, 4)  # exactly 2T
-    np.testing.assert_allclose(out, numpy_conv_transpose1d(x, np.asarray(kernel), bias, 2, 1), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        out, numpy_conv_transpose1d(x, np.asarray(kernel), bias, 2, 1), rtol=1e-5, atol=1e-5
+    )
 
 
 def test_sinusoidal_embedding_matches_numpy():
@@ -297,7 +301,9 @@ def test_weight_decay_mask():
 
     # With zero gradients adamw only decays: masked-out leaves must stay put.
     opt = optax.adamw(1.0, weight_decay=0.1, mask=weight_decay_mask)
-    step = jax.jit(lambda p: optax.apply_updates(p, opt.update(jax.tree.map(jnp.zeros_like, p), opt.init(p), p)[0]))
+    step = jax.jit(
+        lambda p: optax.apply_updates(p, opt.update(jax.tree.map(jnp.zeros_like, p), opt.init(p), p)[0])
+    )
     new = step(params)
     np.testing.assert_allclose(new["pos_emb"], params["pos_emb"])
     np.testing.assert_allclose(new["ln_f"]["scale"], params["ln_f"]["scale"])

@@ -39,8 +39,9 @@ def test_cosine_schedule_matches_closed_form_and_cap_binds_only_at_last_step():
     abar = np.cumprod(1.0 - expected)
     np.testing.assert_allclose(np.asarray(sched.alphas_cumprod), abar, rtol=1e-5)
     # Before the cap, abar telescopes to alpha_bar(s) / alpha_bar(0); the cap then scales the last one by 1e-3.
-    np.testing.assert_allclose(abar[:-1], _cosine_abar_reference((i[:-1] + 1) / K) / _cosine_abar_reference(0),
-                               rtol=1e-9)
+    np.testing.assert_allclose(
+        abar[:-1], _cosine_abar_reference((i[:-1] + 1) / K) / _cosine_abar_reference(0), rtol=1e-9
+    )
     np.testing.assert_allclose(abar[-1], abar[-2] * 1e-3, rtol=1e-12)
 
 
@@ -50,11 +51,13 @@ def test_linear_schedule_and_default():
     np.testing.assert_allclose(np.diff(betas), (0.02 - 1e-4) / (K - 1), rtol=1e-9)
     sched = diffusion.make_schedule("linear", 7)
     assert sched.num_train_steps == 7
-    np.testing.assert_allclose(np.asarray(sched.alphas_cumprod),
-                               np.cumprod(1.0 - np.linspace(1e-4, 0.02, 7)), rtol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(sched.alphas_cumprod), np.cumprod(1.0 - np.linspace(1e-4, 0.02, 7)), rtol=1e-6
+    )
     default = diffusion.make_schedule()
-    np.testing.assert_array_equal(np.asarray(default.betas),
-                                  np.float32(diffusion.beta_schedule("squaredcos_cap_v2", 100)))
+    np.testing.assert_array_equal(
+        np.asarray(default.betas), np.float32(diffusion.beta_schedule("squaredcos_cap_v2", 100))
+    )
 
 
 def test_unknown_schedule_raises_with_name():
@@ -239,8 +242,11 @@ def _gaussian_sampler_moments(method, n, mu, s=STD):
 def _sampled(method, n, modes=tuple(MODES.tolist()), weights=tuple(WEIGHTS.tolist())):
     sched = diffusion.make_schedule()
     eps_fn = _mixture_eps(sched, jnp.asarray(modes), jnp.asarray(weights))
-    run = jax.jit(functools.partial(diffusion.sample, eps_fn, sched, (NUM_SAMPLES, 1, 1), method=method,
-                                    num_inference_steps=n))
+    run = jax.jit(
+        functools.partial(
+            diffusion.sample, eps_fn, sched, (NUM_SAMPLES, 1, 1), method=method, num_inference_steps=n
+        )
+    )
     return np.asarray(run(jax.random.key(0))).ravel()
 
 
@@ -320,8 +326,9 @@ def test_sample_schedule_is_a_traced_argument():
         return diffusion.sample(lambda x, t: 0.1 * x, s, shape, key, method="ddim", num_inference_steps=10)
 
     key = jax.random.key(0)
-    np.testing.assert_allclose(np.asarray(jax.jit(run)(sched, key)), np.asarray(run(sched, key)), rtol=1e-5,
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(jax.jit(run)(sched, key)), np.asarray(run(sched, key)), rtol=1e-5, atol=1e-6
+    )
 
 
 def test_sample_rejects_unknown_method():

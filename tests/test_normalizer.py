@@ -93,7 +93,11 @@ def test_image_stats():
 
 
 def test_json_round_trip():
-    stats = {"action": nz.fit_limits(_samples(1)[:, :2]), "obs": nz.fit_limits(_samples(2)), "image": nz.image_stats()}
+    stats = {
+        "action": nz.fit_limits(_samples(1)[:, :2]),
+        "obs": nz.fit_limits(_samples(2)),
+        "image": nz.image_stats(),
+    }
     text = json.dumps(nz.stats_to_json(stats))
     back = nz.stats_from_json(json.loads(text))
     assert back.keys() == stats.keys()

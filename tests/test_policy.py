@@ -13,110 +13,116 @@ TO, TA, TP = 2, 8, 16
 
 
 def _config(variant="smoke", backbone="unet"):
-  c = pusht.get_config(variant)
-  c.policy.backbone = backbone
-  c.policy.transformer.n_layer = 2
-  c.policy.transformer.n_emb = 32
-  c.train.steps_per_call = 1
-  return c
+    c = pusht.get_config(variant)
+    c.policy.backbone = backbone
+    c.policy.transformer.n_layer = 2
+    c.policy.transformer.n_emb = 32
+    c.train.steps_per_call = 1
+    return c
 
 
 def _keypoint_policy(backbone="unet"):
-  rng = np.random.default_rng(0)
-  obs = rng.uniform(0, 512, (100, 20)).astype(np.float32)
-  act = rng.uniform(20, 500, (100, 2)).astype(np.float32)
-  stats = {"obs": normalizer.fit_limits(obs), "action": normalizer.fit_limits(act)}
-  policy = DiffusionPolicy.from_config(_config(backbone=backbone), stats, action_dim=2)
-  example = {"obs": jnp.asarray(obs[:TO][None])}
-  return policy, policy.init(jax.random.PRNGKey(0), example), act
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(0, 512, (100, 20)).astype(np.float32)
+    act = rng.uniform(20, 500, (100, 2)).astype(np.float32)
+    stats = {"obs": normalizer.fit_limits(obs), "action": normalizer.fit_limits(act)}
+    policy = DiffusionPolicy.from_config(_config(backbone=backbone), stats, action_dim=2)
+    example = {"obs": jnp.asarray(obs[:TO][None])}
+    return policy, policy.init(jax.random.PRNGKey(0), example), act
 
 
 @pytest.mark.parametrize("backbone", ["unet", "transformer"])
 def test_predict_action_slice_units_and_purity(backbone):
-  policy, params, act = _keypoint_policy(backbone)
-  obs = {"obs": jax.random.uniform(jax.random.PRNGKey(1), (3, TO, 20), maxval=512.0)}
-  predict = jax.jit(policy.predict_action)
-  out = predict(params, obs, jax.random.PRNGKey(2))
-  assert out["action_pred"].shape == (3, TP, 2) and out["action"].shape == (3, TA, 2)
-  np.testing.assert_array_equal(out["action"], out["action_pred"][:, TO - 1:TO - 1 + TA])
-  # clip_sample keeps normalized samples in [-1, 1], i.e. inside the data's range in pixels.
-  lo, hi = act.min(0), act.max(0)
-  assert np.all(out["action_pred"] >= lo - 1e-3) and np.all(out["action_pred"] <= hi + 1e-3)
-  # Pure: same key, same actions; vmap over keys equals separate calls.
-  np.testing.assert_array_equal(out["action"], predict(params, obs, jax.random.PRNGKey(2))["action"])
-  keys = jax.random.split(jax.random.PRNGKey(3), 2)
-  batched = jax.vmap(lambda k: policy.predict_action(params, obs, k)["action"])(keys)
-  for i in range(2):
-    np.testing.assert_allclose(batched[i], predict(params, obs, keys[i])["action"], atol=1e-3)  # pixels
+    policy, params, act = _keypoint_policy(backbone)
+    obs = {"obs": jax.random.uniform(jax.random.PRNGKey(1), (3, TO, 20), maxval=512.0)}
+    predict = jax.jit(policy.predict_action)
+    out = predict(params, obs, jax.random.PRNGKey(2))
+    assert out["action_pred"].shape == (3, TP, 2) and out["action"].shape == (3, TA, 2)
+    np.testing.assert_array_equal(out["action"], out["action_pred"][:, TO - 1 : TO - 1 + TA])
+    # clip_sample keeps normalized samples in [-1, 1], i.e. inside the data's range in pixels.
+    lo, hi = act.min(0), act.max(0)
+    assert np.all(out["action_pred"] >= lo - 1e-3) and np.all(out["action_pred"] <= hi + 1e-3)
+    # Pure: same key, same actions; vmap over keys equals separate calls.
+    np.testing.assert_array_equal(out["action"], predict(params, obs, jax.random.PRNGKey(2))["action"])
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    batched = jax.vmap(lambda k: policy.predict_action(params, obs, k)["action"])(keys)
+    for i in range(2):
+        np.testing.assert_allclose(batched[i], predict(params, obs, keys[i])["action"], atol=1e-3)  # pixels
 
 
 def test_transformer_gets_condition_tokens_and_unet_a_flat_condition():
-  for backbone, shape in (("unet", (3, TO * 20)), ("transformer", (3, TO, 20))):
-    policy, params, _ = _keypoint_policy(backbone)
-    obs = policy.normalize_obs({"obs": jnp.ones((3, TO, 20))})
-    cond = policy.net.apply({"params": params}, obs, method=type(policy.net).encode)
-    assert cond.shape == shape
+    for backbone, shape in (("unet", (3, TO * 20)), ("transformer", (3, TO, 20))):
+        policy, params, _ = _keypoint_policy(backbone)
+        obs = policy.normalize_obs({"obs": jnp.ones((3, TO, 20))})
+        cond = policy.net.apply({"params": params}, obs, method=type(policy.net).encode)
+        assert cond.shape == shape
 
 
 def test_image_observations_are_cropped_and_scaled_to_unit_range():
-  c = _config("smoke_image")
-  c.policy.crop_shape = (32, 32)
-  stats = {"agent_pos": normalizer.fit_limits(np.array([[0.0, 0.0], [512.0, 512.0]])),
-           "action": normalizer.fit_limits(np.array([[0.0, 0.0], [512.0, 512.0]]))}
-  policy = DiffusionPolicy.from_config(c, stats, action_dim=2)
-  images = jnp.asarray(np.random.default_rng(0).integers(0, 256, (2, TO, 40, 40, 3)), jnp.uint8)
-  obs = {"image": images, "agent_pos": jnp.full((2, TO, 2), 256.0)}
-  centre = policy.normalize_obs(obs)
-  assert centre["image"].shape == (2, TO, 32, 32, 3)
-  np.testing.assert_allclose(centre["image"], images[:, :, 4:36, 4:36].astype(np.float32) / 127.5 - 1, atol=1e-6)
-  np.testing.assert_allclose(centre["agent_pos"], 0.0, atol=1e-6)
-  cropped = policy.normalize_obs(obs, crop_rng=jax.random.PRNGKey(0))["image"]
-  assert cropped.shape == (2, TO, 32, 32, 3) and float(cropped.min()) >= -1 and float(cropped.max()) <= 1
-  params = policy.init(jax.random.PRNGKey(0), obs)
-  assert policy.predict_action(params, obs, jax.random.PRNGKey(1))["action"].shape == (2, TA, 2)
+    c = _config("smoke_image")
+    c.policy.crop_shape = (32, 32)
+    stats = {
+        "agent_pos": normalizer.fit_limits(np.array([[0.0, 0.0], [512.0, 512.0]])),
+        "action": normalizer.fit_limits(np.array([[0.0, 0.0], [512.0, 512.0]])),
+    }
+    policy = DiffusionPolicy.from_config(c, stats, action_dim=2)
+    images = jnp.asarray(np.random.default_rng(0).integers(0, 256, (2, TO, 40, 40, 3)), jnp.uint8)
+    obs = {"image": images, "agent_pos": jnp.full((2, TO, 2), 256.0)}
+    centre = policy.normalize_obs(obs)
+    assert centre["image"].shape == (2, TO, 32, 32, 3)
+    np.testing.assert_allclose(centre["image"], images[:, :, 4:36, 4:36].astype(np.float32) / 127.5 - 1, atol=1e-6)
+    np.testing.assert_allclose(centre["agent_pos"], 0.0, atol=1e-6)
+    cropped = policy.normalize_obs(obs, crop_rng=jax.random.PRNGKey(0))["image"]
+    assert cropped.shape == (2, TO, 32, 32, 3) and float(cropped.min()) >= -1 and float(cropped.max()) <= 1
+    params = policy.init(jax.random.PRNGKey(0), obs)
+    assert policy.predict_action(params, obs, jax.random.PRNGKey(1))["action"].shape == (2, TA, 2)
 
 
 def test_ema_follows_the_power_schedule_through_train_steps():
-  policy, _, act = _keypoint_policy()
-  config = _config()
-  rng = np.random.default_rng(1)
-  n = 64
-  arrays = {"obs": jnp.asarray(rng.uniform(0, 512, (n, 20)), jnp.float32),
-            "action": jnp.asarray(rng.uniform(20, 500, (n, 2)), jnp.float32)}
-  windows = jnp.asarray(np.clip(np.arange(n - TP)[:, None] + np.arange(TP), 0, n - 1), jnp.int32)
-  data = training.DeviceData(arrays=arrays, windows=windows)
-  optimizer = training.make_optimizer(config)
-  mesh = training.make_mesh()
-  example = {"obs": arrays["obs"][None, :TO]}
-  state = training.create_train_state(policy, optimizer, jax.random.PRNGKey(0), example)
-  step = training.make_train_step(policy, optimizer, config, mesh)
+    policy, _, act = _keypoint_policy()
+    config = _config()
+    rng = np.random.default_rng(1)
+    n = 64
+    arrays = {
+        "obs": jnp.asarray(rng.uniform(0, 512, (n, 20)), jnp.float32),
+        "action": jnp.asarray(rng.uniform(20, 500, (n, 2)), jnp.float32),
+    }
+    windows = jnp.asarray(np.clip(np.arange(n - TP)[:, None] + np.arange(TP), 0, n - 1), jnp.int32)
+    data = training.DeviceData(arrays=arrays, windows=windows)
+    optimizer = training.make_optimizer(config)
+    mesh = training.make_mesh()
+    example = {"obs": arrays["obs"][None, :TO]}
+    state = training.create_train_state(policy, optimizer, jax.random.PRNGKey(0), example)
+    step = training.make_train_step(policy, optimizer, config, mesh)
 
-  state1, m1 = step(state, data)
-  assert int(state1.step) == 1 and m1["loss"].shape == (1,) and np.isfinite(m1["loss"]).all()
-  # decay(0) = 0: after the first update the EMA equals the parameters.
-  for e, p in zip(jax.tree.leaves(state1.ema_params), jax.tree.leaves(state1.params)):
-    np.testing.assert_array_equal(e, p)
-  ema1 = jax.tree.map(np.asarray, state1.ema_params)
-  state2, _ = step(state1, data)
-  d = 1 - 2.0 ** -0.75
-  for e2, e1, p2 in zip(jax.tree.leaves(state2.ema_params), jax.tree.leaves(ema1), jax.tree.leaves(state2.params)):
-    np.testing.assert_allclose(e2, d * e1 + (1 - d) * np.asarray(p2), rtol=1e-5, atol=1e-6)
+    state1, m1 = step(state, data)
+    assert int(state1.step) == 1 and m1["loss"].shape == (1,) and np.isfinite(m1["loss"]).all()
+    # decay(0) = 0: after the first update the EMA equals the parameters.
+    for e, p in zip(jax.tree.leaves(state1.ema_params), jax.tree.leaves(state1.params)):
+        np.testing.assert_array_equal(e, p)
+    ema1 = jax.tree.map(np.asarray, state1.ema_params)
+    state2, _ = step(state1, data)
+    d = 1 - 2.0**-0.75
+    for e2, e1, p2 in zip(
+        jax.tree.leaves(state2.ema_params), jax.tree.leaves(ema1), jax.tree.leaves(state2.params)
+    ):
+        np.testing.assert_allclose(e2, d * e1 + (1 - d) * np.asarray(p2), rtol=1e-5, atol=1e-6)
 
 
 def test_ema_decay_values():
-  steps = jnp.array([0, 1, 10, 1000, 10**9])
-  got = training.ema_decay(steps, 0.75, 0.9999)
-  want = np.clip(1 - (1 + np.array([0, 1, 10, 1000, 1e9])) ** -0.75, 0, 0.9999)
-  np.testing.assert_allclose(got, want, rtol=1e-6)
-  assert float(got[-1]) == pytest.approx(0.9999)
+    steps = jnp.array([0, 1, 10, 1000, 10**9])
+    got = training.ema_decay(steps, 0.75, 0.9999)
+    want = np.clip(1 - (1 + np.array([0, 1, 10, 1000, 1e9])) ** -0.75, 0, 0.9999)
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    assert float(got[-1]) == pytest.approx(0.9999)
 
 
 def test_learning_rate_warms_up_linearly_then_decays_to_zero():
-  c = _config()
-  c.optim.learning_rate, c.optim.warmup_steps, c.train.num_steps = 1e-4, 10, 110
-  lr = training.learning_rate_schedule(c)
-  assert float(lr(0)) == 0.0
-  assert float(lr(5)) == pytest.approx(5e-5)
-  assert float(lr(10)) == pytest.approx(1e-4)
-  assert float(lr(60)) == pytest.approx(5e-5, rel=1e-4)  # half-way through the cosine
-  assert float(lr(110)) == pytest.approx(0.0, abs=1e-12)
+    c = _config()
+    c.optim.learning_rate, c.optim.warmup_steps, c.train.num_steps = 1e-4, 10, 110
+    lr = training.learning_rate_schedule(c)
+    assert float(lr(0)) == 0.0
+    assert float(lr(5)) == pytest.approx(5e-5)
+    assert float(lr(10)) == pytest.approx(1e-4)
+    assert float(lr(60)) == pytest.approx(5e-5, rel=1e-4)  # half-way through the cosine
+    assert float(lr(110)) == pytest.approx(0.0, abs=1e-12)

@@ -55,8 +55,13 @@ def _episode(human, ep):
 # ---------------------------------------------------------------------------------------------- initial states
 def test_reference_initial_state_is_the_original_randomstate_draw():
     rs = np.random.RandomState(100000)
-    expected = [rs.randint(50, 450), rs.randint(50, 450), rs.randint(100, 400), rs.randint(100, 400),
-                rs.randn() * 2 * np.pi - np.pi]
+    expected = [
+        rs.randint(50, 450),
+        rs.randint(50, 450),
+        rs.randint(100, 400),
+        rs.randint(100, 400),
+        rs.randn() * 2 * np.pi - np.pi,
+    ]
     got = reference_initial_state(100000)
     assert got.shape == (5,) and got.dtype == np.float64
     np.testing.assert_array_equal(got, np.array(expected, dtype=np.float64))
@@ -193,8 +198,18 @@ def test_evaluate_image_obs_and_video(tmp_path):
         return rng.uniform(60, 450, size=(n, 4, 2))
 
     video = tmp_path / "sub" / "eval.mp4"
-    res = evaluate_pusht(random_policy, seeds, "image", n_obs_steps=3, n_action_steps=4, max_steps=10,
-                         video_path=video, video_episodes=4, progress=True, video_size=128)
+    res = evaluate_pusht(
+        random_policy,
+        seeds,
+        "image",
+        n_obs_steps=3,
+        n_action_steps=4,
+        max_steps=10,
+        video_path=video,
+        video_episodes=4,
+        progress=True,
+        video_size=128,
+    )
     assert res["episode_steps"] == [10, 10]
     assert all(0.0 <= r <= 1.0 for r in res["episode_max_reward"])
     # First call: the reset image repeated, equal to a fresh render of the reset state.
@@ -246,12 +261,19 @@ def test_replay_human_episode_reaches_recorded_success(human):
     def replay(obs):
         k = len(obs_err)
         obs_err.append(np.abs(obs["obs"][0, -1] - data_obs[k * Ta]).max())
-        chunk = actions[k * Ta:(k + 1) * Ta]
+        chunk = actions[k * Ta : (k + 1) * Ta]
         chunk = np.concatenate([chunk, np.repeat(actions[-1:], Ta - len(chunk), 0)])
         return chunk[None]
 
-    res = evaluate_pusht(replay, [ep], "keypoint", max_steps=end - start, progress=False,
-                         initial_states=[states[0]], exact_reset=True)
+    res = evaluate_pusht(
+        replay,
+        [ep],
+        "keypoint",
+        max_steps=end - start,
+        progress=False,
+        initial_states=[states[0]],
+        exact_reset=True,
+    )
     # The observations seen by the policy match the dataset's (measured worst 0.026 px).
     assert max(obs_err) < 0.1
     env = make_env("keypoint")

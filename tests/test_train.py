@@ -16,84 +16,98 @@ ENV = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
 
 
 def _train_cmd(workdir, *overrides):
-  return [sys.executable, "-m", "dp_jax.train", "--config=configs/pusht.py:smoke", f"--workdir={workdir}",
-          f"--config.dataset.path={SMALL}", *overrides]
+    return [
+        sys.executable,
+        "-m",
+        "dp_jax.train",
+        "--config=configs/pusht.py:smoke",
+        f"--workdir={workdir}",
+        f"--config.dataset.path={SMALL}",
+        *overrides,
+    ]
 
 
 def _run(cmd, timeout=300):
-  return subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=timeout)
 
 
 def _finished_steps(workdir: Path) -> list[int]:
-  d = workdir / "checkpoints"
-  return sorted(int(p.name) for p in d.iterdir() if p.name.isdigit()) if d.exists() else []
+    d = workdir / "checkpoints"
+    return sorted(int(p.name) for p in d.iterdir() if p.name.isdigit()) if d.exists() else []
 
 
 def test_smoke_train_is_killed_resumes_and_evaluates(tmp_path):
-  workdir = tmp_path / "run"
-  # 1. Start a long run and kill it (SIGKILL: no cleanup) as soon as its first checkpoint is complete.
-  proc = subprocess.Popen(_train_cmd(workdir, "--config.train.num_steps=2000"), cwd=ROOT, env=ENV,
-                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-  deadline = time.time() + 240
-  while not _finished_steps(workdir) and time.time() < deadline and proc.poll() is None:
-    time.sleep(0.2)
-  proc.send_signal(signal.SIGKILL)
-  proc.wait()
-  killed_at = _finished_steps(workdir)
-  assert killed_at and killed_at[-1] < 2000, "the run should have been killed mid-training after a checkpoint"
+    workdir = tmp_path / "run"
+    # 1. Start a long run and kill it (SIGKILL: no cleanup) as soon as its first checkpoint is complete.
+    proc = subprocess.Popen(
+        _train_cmd(workdir, "--config.train.num_steps=2000"),
+        cwd=ROOT,
+        env=ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.time() + 240
+    while not _finished_steps(workdir) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = _finished_steps(workdir)
+    assert killed_at and killed_at[-1] < 2000, "the run should have been killed mid-training after a checkpoint"
 
-  # 2. The same command resumes from the latest complete checkpoint and finishes.
-  r = _run(_train_cmd(workdir, "--config.train.num_steps=60"))
-  assert r.returncode == 0, r.stderr[-2000:]
-  assert f"resumed from {workdir / 'checkpoints' / str(killed_at[-1])}" in r.stdout
-  assert _finished_steps(workdir)[-1] == max(60, killed_at[-1])
-  assert not [p for p in (workdir / "checkpoints").iterdir() if "tmp" in p.name], "temporary checkpoint left"
-  summary = json.loads((workdir / "train_summary.json").read_text())
-  assert summary["train_steps"] == max(60, killed_at[-1])
-  assert (workdir / "tb").is_dir() and any((workdir / "tb").iterdir())
+    # 2. The same command resumes from the latest complete checkpoint and finishes.
+    r = _run(_train_cmd(workdir, "--config.train.num_steps=60"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"resumed from {workdir / 'checkpoints' / str(killed_at[-1])}" in r.stdout
+    assert _finished_steps(workdir)[-1] == max(60, killed_at[-1])
+    assert not [p for p in (workdir / "checkpoints").iterdir() if "tmp" in p.name], "temporary checkpoint left"
+    summary = json.loads((workdir / "train_summary.json").read_text())
+    assert summary["train_steps"] == max(60, killed_at[-1])
+    assert (workdir / "tb").is_dir() and any((workdir / "tb").iterdir())
 
-  # 3. The evaluation command loads the checkpoint without the config file and rolls out in gym-pusht.
-  r = _run([sys.executable, "-m", "dp_jax.evaluate", f"--workdir={workdir}", "--num_episodes=2"])
-  assert r.returncode == 0, r.stderr[-2000:]
-  step = _finished_steps(workdir)[-1]
-  result = json.loads((workdir / f"eval_{step}" / "results.json").read_text())
-  assert result["n_episodes"] == 2 and result["seeds"] == [100000, 100001]
-  assert 0.0 <= result["mean_score"] <= 1.0
-  assert result["mean_score"] == pytest.approx(sum(result["episode_max_reward"]) / 2)
-  assert (workdir / f"eval_{step}" / "rollouts.mp4").stat().st_size > 1000
+    # 3. The evaluation command loads the checkpoint without the config file and rolls out in gym-pusht.
+    r = _run([sys.executable, "-m", "dp_jax.evaluate", f"--workdir={workdir}", "--num_episodes=2"])
+    assert r.returncode == 0, r.stderr[-2000:]
+    step = _finished_steps(workdir)[-1]
+    result = json.loads((workdir / f"eval_{step}" / "results.json").read_text())
+    assert result["n_episodes"] == 2 and result["seeds"] == [100000, 100001]
+    assert 0.0 <= result["mean_score"] <= 1.0
+    assert result["mean_score"] == pytest.approx(sum(result["episode_max_reward"]) / 2)
+    assert (workdir / f"eval_{step}" / "rollouts.mp4").stat().st_size > 1000
 
 
 def _one_line_error(r) -> str:
-  assert r.returncode != 0
-  lines = [l for l in r.stderr.strip().splitlines() if not l.startswith(("I1", "W1"))]
-  assert len(lines) == 1, r.stderr[-2000:]
-  return lines[0]
+    assert r.returncode != 0
+    lines = [l for l in r.stderr.strip().splitlines() if not l.startswith(("I1", "W1"))]
+    assert len(lines) == 1, r.stderr[-2000:]
+    return lines[0]
 
 
 def test_missing_dataset_is_one_line_naming_path_and_source(tmp_path):
-  missing = tmp_path / "nope.zarr"
-  line = _one_line_error(_run(_train_cmd(tmp_path / "run", f"--config.dataset.path={missing}")))
-  assert str(missing) in line and "pusht.zip" in line
+    missing = tmp_path / "nope.zarr"
+    line = _one_line_error(_run(_train_cmd(tmp_path / "run", f"--config.dataset.path={missing}")))
+    assert str(missing) in line and "pusht.zip" in line
 
 
 def test_dataset_without_episode_ends_is_one_line(tmp_path):
-  import zarr
-  bad = tmp_path / "bad.zarr"
-  zarr.open_group(str(bad), mode="w", zarr_format=2).create_group("data")
-  line = _one_line_error(_run(_train_cmd(tmp_path / "run", f"--config.dataset.path={bad}")))
-  assert str(bad) in line and "meta/episode_ends" in line
+    import zarr
+
+    bad = tmp_path / "bad.zarr"
+    zarr.open_group(str(bad), mode="w", zarr_format=2).create_group("data")
+    line = _one_line_error(_run(_train_cmd(tmp_path / "run", f"--config.dataset.path={bad}")))
+    assert str(bad) in line and "meta/episode_ends" in line
 
 
 def test_unknown_config_key_is_an_error_naming_it(tmp_path):
-  r = _run(_train_cmd(tmp_path / "run", "--config.train.nmu_steps=3"))
-  assert r.returncode != 0 and "nmu_steps" in r.stderr
+    r = _run(_train_cmd(tmp_path / "run", "--config.train.nmu_steps=3"))
+    assert r.returncode != 0 and "nmu_steps" in r.stderr
 
 
 def test_checkpoint_of_another_shape_is_one_line(tmp_path):
-  workdir = tmp_path / "run"
-  r = _run(_train_cmd(workdir, "--config.train.num_steps=20"))
-  assert r.returncode == 0, r.stderr[-2000:]
-  line = _one_line_error(_run(_train_cmd(workdir, "--config.train.num_steps=40",
-                                         "--config.policy.unet.down_dims=(16,32,64)")))
-  assert "checkpoints/20" in line and "shape" in line and "params" in line
-  assert _finished_steps(workdir) == [20], "the saved checkpoint must be left as it was"
+    workdir = tmp_path / "run"
+    r = _run(_train_cmd(workdir, "--config.train.num_steps=20"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    line = _one_line_error(
+        _run(_train_cmd(workdir, "--config.train.num_steps=40", "--config.policy.unet.down_dims=(16,32,64)"))
+    )
+    assert "checkpoints/20" in line and "shape" in line and "params" in line
+    assert _finished_steps(workdir) == [20], "the saved checkpoint must be left as it was"

@@ -103,9 +103,7 @@ def test_stem_pads_like_pytorch(model, params):
     kernel = np.asarray(params["params"]["stem_conv"]["kernel"])  # (7, 7, 3, 64)
     x = np.pad(captured["conv_in"], ((0, 0), (3, 3), (3, 3), (0, 0)))
     n = _out_size(84, 7, 2, 3)
-    want = sum(
-        x[:, i : i + 2 * n : 2, j : j + 2 * n : 2, :] @ kernel[i, j] for i in range(7) for j in range(7)
-    )
+    want = sum(x[:, i : i + 2 * n : 2, j : j + 2 * n : 2, :] @ kernel[i, j] for i in range(7) for j in range(7))
     np.testing.assert_allclose(captured["conv_out"], want, atol=1e-4)
 
     stem = np.asarray(state["intermediates"]["stem"][0])

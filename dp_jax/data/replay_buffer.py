@@ -32,7 +32,9 @@ def _check_layout(episode_ends: np.ndarray, shapes: Mapping[str, tuple]) -> None
     """Raise a one-line ValueError unless episode_ends is 1-D, integer, strictly increasing from > 0, and every
     array (given by its shape) has episode_ends[-1] rows."""
     if episode_ends.ndim != 1 or not np.issubdtype(episode_ends.dtype, np.integer):
-        raise ValueError(f"episode_ends must be a 1-D integer array, got {episode_ends.dtype} {episode_ends.shape}")
+        raise ValueError(
+            f"episode_ends must be a 1-D integer array, got {episode_ends.dtype} {episode_ends.shape}"
+        )
     if len(episode_ends) and (episode_ends[0] <= 0 or np.any(np.diff(episode_ends) <= 0)):
         raise ValueError("episode_ends must be strictly increasing and positive (no empty episodes)")
     n_steps = int(episode_ends[-1]) if len(episode_ends) else 0

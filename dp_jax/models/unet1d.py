@@ -187,7 +187,9 @@ class ConditionalUnet1D(nn.Module):
         timestep = jnp.broadcast_to(jnp.asarray(timestep), (batch,))
         step = sinusoidal_embedding(timestep, dsed).astype(self.dtype)
         step = nn.Dense(4 * dsed, dtype=self.dtype, kernel_init=torch_kernel_init, name="step_dense0")(step)
-        step = nn.Dense(dsed, dtype=self.dtype, kernel_init=torch_kernel_init, name="step_dense1")(jax.nn.mish(step))
+        step = nn.Dense(dsed, dtype=self.dtype, kernel_init=torch_kernel_init, name="step_dense1")(
+            jax.nn.mish(step)
+        )
         cond = jnp.concatenate([step, global_cond.astype(self.dtype)], axis=-1)
 
         def res_block(features, name):
