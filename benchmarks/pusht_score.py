@@ -27,11 +27,28 @@ _WORKDIR = flags.DEFINE_string("workdir", None, "Training directory.", required=
 _RESULT = flags.DEFINE_string("result", None, "Result JSON to write.", required=True)
 _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
 _EVAL_EPISODES = flags.DEFINE_integer("eval_episodes", 50, "Test episodes (seeds 100000..).")
+_TRAIN_BUDGET_S = flags.DEFINE_float(
+    "train_budget_s", None, "If set, num_steps is chosen from a timed probe so that training takes about this long."
+)
+
+
+def steps_for_budget(config, budget_s: float) -> int:
+    """Optimizer steps that fit budget_s at the probed speed, rounded down to whole log intervals."""
+    from train_throughput import measure_config
+
+    probe = measure_config(config, calls=3)
+    unit = config.train.log_every
+    steps = max(unit, int(budget_s * 1e3 / probe["ms_per_step"]) // unit * unit)
+    print(f"probe: {probe['ms_per_step']:.2f} ms/step, compile {probe['compile_s']:.0f}s -> {steps} steps", flush=True)
+    return steps
 
 
 def main(argv):
     del argv
     config = _CONFIG.value
+    if _TRAIN_BUDGET_S.value:
+        config.train.num_steps = steps_for_budget(config, _TRAIN_BUDGET_S.value)
+        config.train.checkpoint_every = config.train.num_steps
     summary = train.train_and_evaluate(config, _WORKDIR.value)
     policy, params, config, step = evaluate.load_policy(_WORKDIR.value)
     r = evaluate.evaluate_policy(

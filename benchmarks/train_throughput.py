@@ -41,12 +41,8 @@ def dataset_path(variant: str) -> str:
     raise FileNotFoundError(f"{d}: no pusht_{obs}.zarr or pusht_cchi_v7_replay.zarr")
 
 
-def measure(variant: str, dtype: str) -> dict:
-    config = pusht.get_config(variant)
-    config.dataset.path = dataset_path(variant)
-    config.policy.compute_dtype = dtype
-    config.train.steps_per_call = _STEPS_PER_CALL.value
-    config.train.num_steps = 100 * _STEPS_PER_CALL.value
+def measure_config(config, calls: int) -> dict:
+    """Compile time and steady-state speed of config's train step: `calls` timed calls after the first."""
     mesh = training.make_mesh()
     data = datasets.load_training_data(config)
     policy = DiffusionPolicy.from_config(config, data.stats, data.action_dim)
@@ -61,14 +57,12 @@ def measure(variant: str, dtype: str) -> dict:
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    for _ in range(_CALLS.value):
+    for _ in range(calls):
         state, m = step(state, device_data)
     jax.block_until_ready(m)
     wall = time.perf_counter() - t0
-    n_steps = _CALLS.value * config.train.steps_per_call
+    n_steps = calls * config.train.steps_per_call
     return {
-        "variant": variant,
-        "dtype": dtype,
         "batch_size": config.train.batch_size,
         "n_params": int(sum(x.size for x in jax.tree.leaves(state.params))),
         "compile_s": compile_s,
@@ -76,6 +70,15 @@ def measure(variant: str, dtype: str) -> dict:
         "samples_per_s": n_steps * config.train.batch_size / wall,
         "final_loss": float(m["loss"][-1]),
     }
+
+
+def measure(variant: str, dtype: str) -> dict:
+    config = pusht.get_config(variant)
+    config.dataset.path = dataset_path(variant)
+    config.policy.compute_dtype = dtype
+    config.train.steps_per_call = _STEPS_PER_CALL.value
+    config.train.num_steps = 100 * _STEPS_PER_CALL.value
+    return {"variant": variant, "dtype": dtype, **measure_config(config, _CALLS.value)}
 
 
 def main(argv):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -100,6 +101,7 @@ def evaluate_policy(
         max_steps=config.eval.max_steps,
         video_path=out_dir / "rollouts.mp4" if video_episodes else None,
         video_episodes=video_episodes,
+        progress=sys.stderr.isatty() or os.environ.get("DP_JAX_PROGRESS") == "1",
     )
     result.update(
         eval_wall_s=time.time() - t0,
