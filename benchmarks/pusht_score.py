@@ -28,7 +28,9 @@ _RESULT = flags.DEFINE_string("result", None, "Result JSON to write.", required=
 _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
 _EVAL_EPISODES = flags.DEFINE_integer("eval_episodes", 50, "Test episodes (seeds 100000..).")
 _TRAIN_BUDGET_S = flags.DEFINE_float(
-    "train_budget_s", None, "If set, num_steps is chosen from a timed probe so that training takes about this long."
+    "train_budget_s",
+    None,
+    "If set, num_steps is chosen from a timed probe so that training takes about this long.",
 )
 
 
@@ -39,7 +41,10 @@ def steps_for_budget(config, budget_s: float) -> int:
     probe = measure_config(config, calls=3)
     unit = config.train.log_every
     steps = max(unit, int(budget_s * 1e3 / probe["ms_per_step"]) // unit * unit)
-    print(f"probe: {probe['ms_per_step']:.2f} ms/step, compile {probe['compile_s']:.0f}s -> {steps} steps", flush=True)
+    print(
+        f"probe: {probe['ms_per_step']:.2f} ms/step, compile {probe['compile_s']:.0f}s -> {steps} steps",
+        flush=True,
+    )
     return steps
 
 

@@ -16,8 +16,8 @@ from dp_jax.data.sequence import episode_split, window_index_table
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 PUSHT = DATA / "pusht" / "pusht_cchi_v7_replay.zarr"
 PUSHT_SMALL = DATA / "pusht" / "pusht_small.zarr"
-needs_pusht = pytest.mark.skipif(not PUSHT.exists(), reason="shared/data/pusht not available")
-needs_pusht_small = pytest.mark.skipif(not PUSHT_SMALL.exists(), reason="shared/data/pusht not available")
+needs_pusht = pytest.mark.shared_data  # reads ../shared/data beside the checkout (CI has it)
+needs_pusht_small = pytest.mark.shared_data
 
 
 def _md5_12(arr: np.ndarray) -> str:

@@ -10,7 +10,7 @@ import pytest
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
-pytest.importorskip("gym_pusht")
+import gym_pusht  # noqa: F401
 
 from envs.pusht_reference import (  # noqa: E402
     BLOCK_KEYPOINTS_LOCAL,
@@ -34,8 +34,9 @@ DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "pusht" 
 @pytest.fixture(scope="module")
 def human():
     if not DATA.exists():
-        pytest.skip(f"human Push-T data not found at {DATA}")
-    zarr = pytest.importorskip("zarr")
+        pytest.fail(f"human Push-T data not found at {DATA} (tests read ../shared/data beside the checkout)")
+    import zarr
+
     root = zarr.open(str(DATA), mode="r")
     return {
         "root": root,

@@ -1,0 +1,1 @@
+"""Push-T in JAX/MJX: physics, exact coverage and a pure-JAX renderer of gym-pusht's observation."""
