@@ -5,3 +5,16 @@ JAX alone.
 """
 
 __version__ = "0.1.0"
+
+
+def set_cpu_xla_flags() -> None:
+    """Turns off XLA's CPU fusion emitters (adds to XLA_FLAGS); must run before jax is imported.
+
+    MJX forward kinematics slows down exponentially with kinematic-chain depth on the CPU with them on, and the
+    JAX Push-T renderer runs ~2x faster without them. Only the CPU backend reads the flag.
+    """
+    import os
+
+    flag = "--xla_cpu_use_fusion_emitters=false"
+    if "--xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flag}".strip()

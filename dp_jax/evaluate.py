@@ -1,6 +1,7 @@
 r"""Evaluate a trained policy (EMA weights) in simulation with the paper's protocol.
 
   python -m dp_jax.evaluate --workdir=DIR [--checkpoint=STEP] [--num_episodes=50] [--sampler=ddim --steps=16]
+      [--env=pusht_gym|pusht_mjx] [--latency_steps=0]
 
 Push-T runs in the community simulator (gym-pusht, pymunk physics): test seeds 100000.. with the original env's
 initial states, 300 steps, To=2 / Ta=8. Reports mean_score (mean over episodes of the per-episode max reward) and
@@ -14,6 +15,10 @@ import os
 import sys
 import time
 from pathlib import Path
+
+import dp_jax
+
+dp_jax.set_cpu_xla_flags()  # before jax is imported
 
 import jax
 import jax.numpy as jnp
@@ -68,6 +73,10 @@ def make_policy_fn(policy: DiffusionPolicy, params, batch_size: int, rng: jax.Ar
     return policy_fn
 
 
+DEFAULT_ENVS = {"pusht": "pusht_gym"}
+ENVS = ("pusht_gym", "pusht_mjx")
+
+
 def evaluate_policy(
     policy: DiffusionPolicy,
     params,
@@ -78,39 +87,89 @@ def evaluate_policy(
     sampler: str | None = None,
     steps: int | None = None,
     seed: int = 0,
+    env: str | None = None,
+    latency_steps: int = 0,
 ) -> dict:
-    """Rolls the policy out in the task's reference simulator; writes results.json (and rollouts.mp4)."""
-    if config.task != "pusht":
-        raise ValueError(f"evaluation for task {config.task!r} is not available")
-    from envs import pusht_reference  # the simulator is imported only here: dp_jax itself needs none
+    """Rolls the policy out and writes results.json (and rollouts.mp4) to out_dir.
 
+    env: "pusht_gym" (the reference simulator, one gym-pusht env per episode on the host; the default for Push-T)
+    or "pusht_mjx" (all episodes in one compiled program; see dp_jax.rollout).
+    """
+    env = env or DEFAULT_ENVS.get(config.task)
+    if env not in ENVS or (env.startswith("pusht") and config.task != "pusht"):
+        raise ValueError(f"--env={env}: not an evaluation environment for task {config.task!r}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     num_episodes = num_episodes or config.eval.num_episodes
-    video_episodes = config.eval.video_episodes if video_episodes is None else video_episodes
+    video_episodes = config.eval.video_episodes if video_episodes is None else min(video_episodes, num_episodes)
     seeds = list(range(config.eval.first_seed, config.eval.first_seed + num_episodes))
     kwargs = {k: v for k, v in (("sampler", sampler), ("num_inference_steps", steps)) if v}
-    policy_fn = make_policy_fn(policy, params, num_episodes, jax.random.PRNGKey(seed), **kwargs)
+    video_path = out_dir / "rollouts.mp4" if video_episodes else None
     t0 = time.time()
-    result = pusht_reference.evaluate_pusht(
-        policy_fn,
-        seeds,
-        config.obs_type,
-        n_obs_steps=config.n_obs_steps,
-        n_action_steps=config.n_action_steps,
-        max_steps=config.eval.max_steps,
-        video_path=out_dir / "rollouts.mp4" if video_episodes else None,
-        video_episodes=video_episodes,
-        progress=sys.stderr.isatty() or os.environ.get("DP_JAX_PROGRESS") == "1",
-    )
+    if env == "pusht_gym":
+        if latency_steps:
+            raise ValueError("--latency_steps is only simulated in the JAX environments (--env=pusht_mjx)")
+        from envs import pusht_reference  # the simulator is imported only here: dp_jax itself needs none
+
+        policy_fn = make_policy_fn(policy, params, num_episodes, jax.random.PRNGKey(seed), **kwargs)
+        result = pusht_reference.evaluate_pusht(
+            policy_fn,
+            seeds,
+            config.obs_type,
+            n_obs_steps=config.n_obs_steps,
+            n_action_steps=config.n_action_steps,
+            max_steps=config.eval.max_steps,
+            video_path=video_path,
+            video_episodes=video_episodes,
+            progress=sys.stderr.isatty() or os.environ.get("DP_JAX_PROGRESS") == "1",
+        )
+    else:
+        result = _evaluate_in_jax(
+            policy, params, config, env, seeds, seed, video_episodes, video_path, latency_steps, out_dir, **kwargs
+        )
     result.update(
+        env=env,
         eval_wall_s=time.time() - t0,
         sampler=sampler or policy.sampler,
         num_inference_steps=steps or policy.num_inference_steps,
+        latency_steps=latency_steps,
     )
     tmp = out_dir / "results.json.tmp"
     tmp.write_text(json.dumps(result, indent=2))
     os.replace(tmp, out_dir / "results.json")
+    return result
+
+
+def _evaluate_in_jax(
+    policy, params, config, env, seeds, seed, video_episodes, video_path, latency_steps, out_dir, **sampler_kwargs
+) -> dict:
+    """All episodes as one compiled rollout; also writes the per-step reward curves to rewards.npz."""
+    from dp_jax import rollout
+    from envs.pusht_mjx import physics, task
+
+    batched_env = task.pusht_env(config.obs_type)
+    init_states = physics.reset_from_seeds(seeds)
+    out = rollout.rollout(
+        policy,
+        params,
+        batched_env,
+        init_states,
+        jax.random.PRNGKey(seed),
+        config.eval.max_steps,
+        latency_steps=latency_steps,
+        video_episodes=video_episodes,
+        **sampler_kwargs,
+    )
+    result = {"seeds": seeds, **rollout.summarize(out)}
+    rewards = np.asarray(out["reward"])
+    tmp = out_dir / "rewards.tmp.npz"
+    np.savez_compressed(tmp, reward=rewards, seeds=np.asarray(seeds))
+    os.replace(tmp, out_dir / "rewards.npz")
+    if video_path is not None:
+        from envs.pusht_reference import write_video
+
+        frames = np.asarray(out["frames"])  # (T+1, k, H, W, 3): tile the episodes side by side
+        write_video(list(np.concatenate(list(frames.transpose(1, 0, 2, 3, 4)), axis=2)), video_path, fps=10)
     return result
 
 
@@ -131,6 +190,8 @@ def main(argv):
         video_episodes=f.video_episodes,
         sampler=f.sampler,
         steps=f.steps,
+        env=f.env,
+        latency_steps=f.latency_steps,
     )
     print(
         f"checkpoint {step}: mean_score {r['mean_score']:.3f}, success_rate {r['success_rate']:.3f} "
@@ -149,4 +210,6 @@ if __name__ == "__main__":
     flags.DEFINE_integer("steps", None, "Denoising steps at inference (default: the config's).")
     flags.DEFINE_string("out", None, "Output directory (default: WORKDIR/eval_<step>).")
     flags.DEFINE_integer("video_episodes", None, "Episodes in the video (0: no video).")
+    flags.DEFINE_enum("env", None, list(ENVS), "Simulator (default: the task's reference simulator).")
+    flags.DEFINE_integer("latency_steps", 0, "Simulated observation latency in control steps (JAX envs only).")
     cli.run(main)

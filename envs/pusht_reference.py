@@ -53,6 +53,7 @@ __all__ = [
     "get_keypoint_obs",
     "get_image_obs",
     "evaluate_pusht",
+    "write_video",
 ]
 
 # The paper's 50 test initial conditions (the runner's test_start_seed 100000, n_test 50).
@@ -210,7 +211,8 @@ def _image_obs_from_gym(obs: dict) -> tuple[np.ndarray, np.ndarray]:
 # --------------------------------------------------------------------------------------------------------------
 # Evaluation
 # --------------------------------------------------------------------------------------------------------------
-def _atomic_write_video(frames: list[np.ndarray], path: Path, fps: int) -> None:
+def write_video(frames: list[np.ndarray], path: Path, fps: int) -> None:
+    """Writes (H, W, 3) uint8 frames as an H.264 mp4, through a temporary file renamed when complete."""
     import imageio.v2 as imageio
 
     path = Path(path)
@@ -226,6 +228,7 @@ def _atomic_write_video(frames: list[np.ndarray], path: Path, fps: int) -> None:
                 writer.append_data(frame)
         finally:
             writer.close()
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -361,7 +364,7 @@ def evaluate_pusht(
                 if n_video and (global_step <= steps[:n_video].max()):
                     record_frame()
         if n_video:
-            _atomic_write_video(frames, Path(video_path), fps=video_fps)
+            write_video(frames, Path(video_path), fps=video_fps)
     finally:
         if pbar is not None:
             pbar.close()

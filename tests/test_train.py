@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -73,6 +74,26 @@ def test_smoke_train_is_killed_resumes_and_evaluates(tmp_path):
     assert 0.0 <= result["mean_score"] <= 1.0
     assert result["mean_score"] == pytest.approx(sum(result["episode_max_reward"]) / 2)
     assert (workdir / f"eval_{step}" / "rollouts.mp4").stat().st_size > 1000
+
+    # 4. The same checkpoint in MJX Push-T: all episodes in one compiled rollout, reward curves saved.
+    out = tmp_path / "eval_mjx"
+    r = _run(
+        [
+            sys.executable,
+            "-m",
+            "dp_jax.evaluate",
+            f"--workdir={workdir}",
+            "--num_episodes=2",
+            "--env=pusht_mjx",
+            f"--out={out}",
+            "--video_episodes=0",
+        ]
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    mjx_result = json.loads((out / "results.json").read_text())
+    curves = np.load(out / "rewards.npz")["reward"]
+    assert mjx_result["env"] == "pusht_mjx" and curves.shape == (2, 16)
+    np.testing.assert_allclose(mjx_result["episode_max_reward"], curves.max(axis=1), rtol=1e-6)
 
 
 def _one_line_error(r) -> str:
