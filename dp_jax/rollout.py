@@ -39,18 +39,24 @@ class BatchedEnv:
 
 
 def rollout(
+    policy: DiffusionPolicy, params, env: BatchedEnv, init_states: State, rng: jax.Array, num_steps: int, **kwargs
+) -> dict:
+    """make_rollout(policy, env, num_steps, **kwargs)(params, init_states, rng): compiles on every call."""
+    return make_rollout(policy, env, num_steps, **kwargs)(params, init_states, rng)
+
+
+def make_rollout(
     policy: DiffusionPolicy,
-    params,
     env: BatchedEnv,
-    init_states: State,
-    rng: jax.Array,
     num_steps: int,
     latency_steps: int = 0,
     video_episodes: int = 0,
     sampler: str | None = None,
     num_inference_steps: int | None = None,
-) -> dict:
-    """Runs N episodes of num_steps env steps in lock-step. init_states: a batched state (leading axis N).
+) -> Callable:
+    """A jitted `(params, init_states, rng) -> result` running N episodes of num_steps env steps in lock-step.
+
+    init_states: a batched state (leading axis N); keep the returned function to reuse its compilation.
 
     The policy sees the last To observations (the first one repeated To times at reset, as the reference's
     multi-step wrapper does); with latency_steps = L it sees the To observations before the latest L, as a policy
@@ -101,7 +107,7 @@ def rollout(
             result["frames"] = jnp.concatenate([render(init_states)[None], flat[2]], axis=0)
         return result
 
-    return jax.jit(run)(params, init_states, rng)
+    return jax.jit(run)
 
 
 def summarize(result: dict) -> dict:
