@@ -143,7 +143,9 @@ def test_config_variants(variant):
     assert c.eval.every_steps == 0 and c.eval.video_episodes == 0
     assert c.train.num_steps % c.train.checkpoint_every == 0
     # Same layout as the Push-T config, so the training loop and evaluation read every field they expect.
-    flat = lambda d, p="": {k for key, v in d.items() for k in (flat(v, f"{p}{key}.") if hasattr(v, "items") else [f"{p}{key}"])}
+    flat = lambda d, p="": {
+        k for key, v in d.items() for k in (flat(v, f"{p}{key}.") if hasattr(v, "items") else [f"{p}{key}"])
+    }
     assert flat(load_config("pusht")) <= flat(c)
     assert flat(c) - flat(load_config("pusht")) == {"dataset.n_demos", "dataset.seed"}
 

@@ -186,19 +186,24 @@ class BasicBlock(nn.Module):
 class SpatialSoftmax(nn.Module):
     """1x1 conv to K keypoint maps, softmax over H*W (float32), expected (x, y) on a [-1, 1] mesh -> (B, K, 2)."""
 
-    def __init__(self, c_in: int, num_keypoints: int = 32):
+    def __init__(self, c_in: int, num_keypoints: int = 32, feature_hw: tuple[int, int] | None = None):
         super().__init__()
         self.keypoint_conv = nn.Conv2d(c_in, num_keypoints, 1)
-        self._mesh_cache: dict = {}
+        # With the feature-map size known up front the mesh is a buffer; otherwise it is rebuilt per call.
+        self.register_buffer("mesh", None if feature_hw is None else self._make_mesh(*feature_hw), persistent=False)
+
+    @staticmethod
+    def _make_mesh(h: int, w: int, device=None) -> torch.Tensor:
+        """(H*W, 2) positions (x, y): x = linspace(-1, 1, W) along the width, y = linspace(-1, 1, H)."""
+        pos_y, pos_x = torch.meshgrid(
+            torch.linspace(-1.0, 1.0, h, device=device), torch.linspace(-1.0, 1.0, w, device=device), indexing="ij"
+        )
+        return torch.stack([pos_x.reshape(-1), pos_y.reshape(-1)], dim=-1)
 
     def _mesh(self, h: int, w: int, device) -> torch.Tensor:
-        key = (h, w, device)
-        if key not in self._mesh_cache:
-            pos_y, pos_x = torch.meshgrid(
-                torch.linspace(-1.0, 1.0, h), torch.linspace(-1.0, 1.0, w), indexing="ij"
-            )
-            self._mesh_cache[key] = torch.stack([pos_x.reshape(-1), pos_y.reshape(-1)], dim=-1).to(device)
-        return self._mesh_cache[key]
+        if self.mesh is not None and self.mesh.shape[0] == h * w:
+            return self.mesh
+        return self._make_mesh(h, w, device)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         logits = self.keypoint_conv(x)
@@ -212,8 +217,13 @@ class SpatialSoftmax(nn.Module):
 class ResNet18Encoder(nn.Module):
     """(B, 3, H, W) images in [-1, 1] -> (B, 64) features. ~11.2M parameters."""
 
-    def __init__(self, num_keypoints: int = 32, feature_dim: int = 64):
+    def __init__(self, num_keypoints: int = 32, feature_dim: int = 64, image_hw: tuple[int, int] | None = None):
         super().__init__()
+        feature_hw = None
+        if image_hw is not None:  # stem conv, max pool and three stride-2 stages each map n -> (n - 1) // 2 + 1
+            feature_hw = tuple(image_hw)
+            for _ in range(5):
+                feature_hw = tuple((n - 1) // 2 + 1 for n in feature_hw)
         self.stem = nn.Sequential(nn.Conv2d(3, 64, 7, 2, 3, bias=False), _gn(64), nn.ReLU(), nn.MaxPool2d(3, 2, 1))
         layers = []
         c_in = 64
@@ -221,7 +231,7 @@ class ResNet18Encoder(nn.Module):
             layers += [BasicBlock(c_in, c_out, stride), BasicBlock(c_out, c_out, 1)]
             c_in = c_out
         self.layers = nn.Sequential(*layers)
-        self.spatial_softmax = SpatialSoftmax(512, num_keypoints)
+        self.spatial_softmax = SpatialSoftmax(512, num_keypoints, feature_hw)
         self.out = nn.Linear(2 * num_keypoints, feature_dim)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,86 @@
+"""Load and run an exported policy (see `dp_jax.export`) with jax and numpy alone: no Flax, no model code.
+
+  policy = ExportedPolicy("policy/")
+  actions = policy(obs, key_data)     # obs {name: (B, To, ...)}, key_data (2,) uint32 -> (B, Ta, Da) float32
+
+The artifact directory holds manifest.json (specs, horizons, sampler, hashes), policy.jaxexport (the serialized
+StableHLO of the whole inference: normalization, encoders, the sampler loop, unnormalization) and weights.npz.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+
+MANIFEST = "manifest.json"
+
+
+class ArtifactError(ValueError):
+    """An exported policy directory that is incomplete, altered or fed the wrong observations."""
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+class ExportedPolicy:
+    """An exported policy; checks the manifest's hashes on load and every observation's shape and dtype on call."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        manifest_path = self.path / MANIFEST
+        if not manifest_path.exists():
+            raise ArtifactError(f"{self.path}: no {MANIFEST}; not an exported dp_jax policy")
+        self.manifest = json.loads(manifest_path.read_text())
+        for name, digest in self.manifest["sha256"].items():
+            file = self.path / name
+            if not file.exists():
+                raise ArtifactError(f"{file}: missing (listed in {MANIFEST})")
+            if sha256(file) != digest:
+                raise ArtifactError(f"{file}: SHA-256 differs from {MANIFEST}; the artifact was altered")
+        self._fn = jax.export.deserialize(bytearray((self.path / self.manifest["function"]).read_bytes()))
+        with np.load(self.path / self.manifest["weights"]) as w:
+            self._weights = [jax.device_put(w[f"w{i}"]) for i in range(len(w.files))]
+        self.obs_spec = self.manifest["observations"]
+        self.n_obs_steps = self.manifest["n_obs_steps"]
+
+    def check(self, obs: dict) -> None:
+        """Raises ArtifactError naming the first observation that does not fit the manifest."""
+        missing = [k for k in self.obs_spec if k not in obs]
+        if missing:
+            raise ArtifactError(
+                f"observation {missing[0]!r} missing (the policy reads {', '.join(self.obs_spec)})"
+            )
+        batch = None
+        for name, spec in self.obs_spec.items():
+            x = obs[name]
+            want = (self.n_obs_steps, *spec["shape"])
+            if tuple(x.shape[1:]) != want or x.ndim != len(want) + 1:
+                raise ArtifactError(
+                    f"observation {name!r}: shape {tuple(x.shape)}, expected (B, {', '.join(map(str, want))})"
+                )
+            if str(x.dtype) != spec["dtype"]:
+                raise ArtifactError(f"observation {name!r}: dtype {x.dtype}, expected {spec['dtype']}")
+            if batch is not None and x.shape[0] != batch:
+                raise ArtifactError(f"observation {name!r}: batch {x.shape[0]} differs from the others ({batch})")
+            batch = x.shape[0]
+
+    def __call__(self, obs: dict, key_data) -> np.ndarray:
+        """obs {name: (B, To, ...)} in the manifest's dtypes; key_data (2,) uint32 raw PRNG key data.
+
+        Returns the executed action chunk (B, Ta, Da) float32 in the dataset's units.
+        """
+        self.check(obs)
+        key_data = np.asarray(key_data)
+        if key_data.shape != (2,) or key_data.dtype != np.uint32:
+            raise ArtifactError(f"key_data: shape {key_data.shape} dtype {key_data.dtype}, expected (2,) uint32")
+        args = [obs[k] for k in self.obs_spec]
+        return np.asarray(self._fn.call(self._weights, *args, key_data))

@@ -1,0 +1,101 @@
+"""Exported policies: same actions as the in-process policy in a fresh process without model code; bad input."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from configs import pusht
+from dp_jax import checkpoint, normalizer, training
+from dp_jax.export import export_policy
+from dp_jax.policy import DiffusionPolicy
+from dp_jax.runtime import ArtifactError, ExportedPolicy
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    """A checkpoint of an untrained smoke policy (training is not what this tests)."""
+    config = pusht.get_config("smoke")
+    rng = np.random.default_rng(0)
+    stats = {
+        "obs": normalizer.fit_limits(rng.uniform(0, 512, (50, 20))),
+        "action": normalizer.fit_limits(rng.uniform(0, 512, (50, 2))),
+    }
+    policy = DiffusionPolicy.from_config(config, stats, action_dim=2)
+    optimizer = training.make_optimizer(config)
+    state = training.create_train_state(policy, optimizer, jax.random.PRNGKey(0), {"obs": np.zeros((1, 2, 20))})
+    path = tmp_path_factory.mktemp("run")
+    meta = {
+        "stats": normalizer.stats_to_json(stats),
+        "obs_shapes": {"obs": [20]},
+        "obs_dtypes": {"obs": "float32"},
+        "action_dim": 2,
+    }
+    ckpt = checkpoint.Checkpointer(path)
+    ckpt.save(7, state, json.loads(config.to_json_best_effort()), meta)
+    ckpt.close()
+    return path
+
+
+def test_exported_policy_matches_in_process_bitwise_without_model_code(workdir, tmp_path):
+    out = export_policy(workdir, tmp_path / "policy", platforms=("cpu", "cuda"))
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["observations"] == {"obs": {"shape": [20], "dtype": "float32"}}
+    assert manifest["n_action_steps"] == 8 and manifest["platforms"] == ["cpu", "cuda"]
+
+    obs = {"obs": np.random.default_rng(1).uniform(0, 512, (3, 2, 20)).astype(np.float32)}
+    key_data = np.array([0, 42], np.uint32)
+    np.savez(tmp_path / "obs.npz", **obs)
+    script = f"""
+import sys, numpy as np
+from dp_jax.runtime import ExportedPolicy
+p = ExportedPolicy({str(out)!r})
+obs = dict(np.load({str(tmp_path / "obs.npz")!r}))
+np.save({str(tmp_path / "actions.npy")!r}, p(obs, np.array([0, 42], np.uint32)))
+assert not any(m.split('.')[0] in ('flax', 'optax', 'orbax') or m in ('dp_jax.policy', 'dp_jax.models')
+               for m in sys.modules), 'model code was imported'
+"""
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    r = subprocess.run(
+        [sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    exported_actions = np.load(tmp_path / "actions.npy")
+
+    from dp_jax.evaluate import load_policy
+
+    policy, params, _, _ = load_policy(workdir)
+    want = jax.jit(policy.predict_action)(params, obs, jax.random.wrap_key_data(key_data))["action"]
+    assert exported_actions.shape == (3, 8, 2)
+    np.testing.assert_array_equal(exported_actions, np.asarray(want))
+
+
+def test_runtime_refuses_bad_observations_and_altered_files(workdir, tmp_path):
+    out = export_policy(workdir, tmp_path / "policy", platforms=("cpu",), batch_size=2)
+    p = ExportedPolicy(out)
+    good = np.zeros((2, 2, 20), np.float32)
+    with pytest.raises(ArtifactError, match="dtype float64, expected float32"):
+        p({"obs": good.astype(np.float64)}, np.zeros(2, np.uint32))
+    with pytest.raises(ArtifactError, match=r"shape \(2, 3, 20\), expected \(B, 2, 20\)"):
+        p({"obs": np.zeros((2, 3, 20), np.float32)}, np.zeros(2, np.uint32))
+    with pytest.raises(ArtifactError, match="observation 'obs' missing"):
+        p({"image": good}, np.zeros(2, np.uint32))
+    with pytest.raises(ArtifactError, match="key_data"):
+        p({"obs": good}, np.zeros(2, np.int32))
+    assert p({"obs": good}, np.zeros(2, np.uint32)).shape == (2, 8, 2)
+
+    weights = out / "weights.npz"
+    data = bytearray(weights.read_bytes())
+    data[-100] ^= 0xFF
+    weights.write_bytes(bytes(data))
+    with pytest.raises(ArtifactError, match="SHA-256 differs"):
+        ExportedPolicy(out)
+    with pytest.raises(FileExistsError, match="exists"):
+        export_policy(workdir, out, platforms=("cpu",))
