@@ -100,18 +100,20 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
     c.eval.video_episodes = 0
 
     if variant == "cpu":
+        # UNVERIFIED sizing (see the helper report): on the shared 2-core CPU a (32, 64, 128) U-Net step at batch 64
+        # measured 2.3 s under load ~6; idle it should be several times faster. Demo generation (100 demos) ~67 s.
         c.dataset.n_demos = 100
         c.dataset.val_ratio = 0.0
-        c.policy.unet.down_dims = (64, 128, 256)
-        c.policy.unet.diffusion_step_embed_dim = 64
+        c.policy.unet.down_dims = (32, 64, 128)
+        c.policy.unet.diffusion_step_embed_dim = 32
         c.diffusion.sampler = "ddim"
         c.diffusion.num_inference_steps = 10
         c.train.batch_size = 64
-        c.train.num_steps = 3_000
+        c.train.num_steps = 1_000
         c.train.steps_per_call = 50
-        c.train.log_every = 500
-        c.train.checkpoint_every = 3_000
-        c.optim.warmup_steps = 200
+        c.train.log_every = 250
+        c.train.checkpoint_every = 1_000
+        c.optim.warmup_steps = 100
         c.eval.num_episodes = 64
         c.eval.max_steps = 80
     elif variant == "smoke":

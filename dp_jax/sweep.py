@@ -95,16 +95,18 @@ def _unique(values) -> tuple:
     return tuple(dict.fromkeys(values))
 
 
-def _ints(flag: str, values, lo: int | None = None, hi: int | None = None, what: str = "") -> tuple[int, ...]:
+def _ints(
+    flag: str, values, lo: int, hi: int | None = None, name: str = "values", why: str = ""
+) -> tuple[int, ...]:
     values = tuple(values)
     if not values:
         raise ValueError(f"--{flag}: give at least one value")
     for v in values:
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
             raise ValueError(f"--{flag}={v!r}: expected integers")  # noqa: TRY004 (bad input: one-line error)
-        if (lo is not None and v < lo) or (hi is not None and v > hi):
-            bounds = f"[{lo}, {hi}]" if hi is not None else f">= {lo}"
-            raise ValueError(f"--{flag}={v}: {what or 'must be'} {bounds}".replace("  ", " "))
+        if v < lo or (hi is not None and v > hi):
+            bounds = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
+            raise ValueError(f"--{flag}={v}: {name} must be {bounds}{why}")
     return _unique(int(v) for v in values)
 
 
@@ -122,13 +124,13 @@ def validate_grid(
     None takes the policy's own value (its Ta, sampler and denoising steps).
     """
     to, tp = policy.n_obs_steps, policy.horizon
-    max_ta = tp - to + 1
     ta = _ints(
         "action_steps",
         (policy.n_action_steps,) if action_steps is None else action_steps,
         1,
-        max_ta,
-        f"Ta must be in (horizon {tp} - n_obs_steps {to} + 1 = {max_ta}):",
+        tp - to + 1,
+        "Ta",
+        f" (horizon {tp} - n_obs_steps {to} + 1)",
     )
     samplers = _unique((policy.sampler,) if samplers is None else samplers)
     if not samplers:
@@ -138,17 +140,18 @@ def validate_grid(
             raise ValueError(f"--sampler={s}: unknown sampler (use {' or '.join(SAMPLERS)})")
     k = policy.schedule.num_train_steps
     return Grid(
-        steps=_ints("checkpoints", steps, 0),
-        seeds=_ints("seeds", seeds, 0, 2**32 - 1, "rollout seeds must be in"),
+        steps=_ints("checkpoints", steps, 0, None, "training steps"),
+        seeds=_ints("seeds", seeds, 0, 2**32 - 1, "rollout seeds"),
         action_steps=ta,
-        latency_steps=_ints("latency_steps", latency_steps, 0, None, "latency must be"),
+        latency_steps=_ints("latency_steps", latency_steps, 0, None, "latency steps"),
         samplers=samplers,
         sampler_steps=_ints(
             "sampler_steps",
             (policy.num_inference_steps,) if sampler_steps is None else sampler_steps,
             1,
             k,
-            f"denoising steps must be in (the policy was trained with {k} diffusion steps):",
+            "denoising steps",
+            f" (the policy was trained with {k} diffusion steps)",
         ),
     )
 
@@ -158,7 +161,10 @@ def validate_grid(
 
 def _shape_key(tree) -> tuple:
     leaves, treedef = jax.tree.flatten(tree)
-    return (treedef, tuple((np.shape(x), str(getattr(x, "dtype", None) or np.asarray(x).dtype)) for x in leaves))
+    return (
+        treedef,
+        tuple((np.shape(x), str(x.dtype) if hasattr(x, "dtype") else type(x).__name__) for x in leaves),
+    )
 
 
 class RolloutCache:
@@ -179,24 +185,22 @@ class RolloutCache:
         key = (ta, latency, sampler, sampler_steps, video_episodes, _shape_key(params), _shape_key(init_states))
         if key in self._compiled:
             return self._compiled[key], 0.0
+        if video_episodes and self.env.render is None:
+            raise ValueError("--video_episodes: this env has no render function (use --video_episodes=0)")
         policy = dataclasses.replace(self.policy, n_action_steps=ta)
 
-        def run(params, init_states, rng):
-            return rollout_lib.rollout(
-                policy,
-                params,
-                self.env,
-                init_states,
-                rng,
-                self.num_steps,
-                latency_steps=latency,
-                video_episodes=video_episodes,
-                sampler=sampler,
-                num_inference_steps=sampler_steps,
-            )
+        run = rollout_lib.make_rollout(
+            policy,
+            self.env,
+            self.num_steps,
+            latency_steps=latency,
+            video_episodes=video_episodes,
+            sampler=sampler,
+            num_inference_steps=sampler_steps,
+        )
 
         t0 = time.perf_counter()
-        compiled = jax.jit(run).lower(params, init_states, rng).compile()
+        compiled = run.lower(params, init_states, rng).compile()
         self.compiles += 1
         self._compiled[key] = compiled
         return compiled, time.perf_counter() - t0
@@ -233,8 +237,8 @@ def evaluate_grid(
     """
     grid = validate_grid(policy, list(params_by_step), seeds, action_steps, latency_steps, samplers, sampler_steps)
     cache = cache or RolloutCache(policy, env, num_steps)
-    if cache.num_steps != num_steps:
-        raise ValueError(f"the rollout cache was built for {cache.num_steps} steps, not {num_steps}")
+    if cache.policy is not policy or cache.env is not env or cache.num_steps != num_steps:
+        raise ValueError("evaluate_grid: the rollout cache was built for another policy, env or episode length")
     from tqdm import tqdm
 
     rows = []
@@ -418,6 +422,13 @@ PALETTE = [
     (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
 ]  # fmt: skip
 MAX_SERIES = len(PALETTE)
+AXIS_TITLES = {
+    "step": "training step",
+    "action_steps": "Ta",
+    "latency_steps": "latency",
+    "sampler_steps": "denoising steps",
+}
+BANNER_H = 40  # video caption height (even: H.264 wants even frame sizes)
 
 
 def _font(size: int):
@@ -434,67 +445,87 @@ def _font(size: int):
         return ImageFont.load_default()
 
 
-def plot_series(series: Sequence[dict], title: str, xlabel: str, ylabel: str, numeric_x: bool, size=(960, 560)):
+def _y_range(values: Sequence[float]) -> tuple[float, float, float]:
+    """(low, high, tick step) of a score axis inside [0, 1] that holds the values with 4-10 ticks."""
+    lo, hi = min(values), max(values)
+    span = max(hi - lo, 0.02)
+    for tick in (0.005, 0.01, 0.02, 0.05, 0.1, 0.2):
+        if span / tick <= 8:
+            break
+    low = max(0.0, math.floor((lo - 0.15 * span) / tick) * tick)
+    high = min(1.0, math.ceil((hi + 0.15 * span) / tick) * tick)
+    if high - low < 4 * tick:  # room around flat lines
+        low, high = max(0.0, low - 2 * tick), min(1.0, high + 2 * tick)
+    return low, high, tick
+
+
+def plot_series(
+    series: Sequence[dict], title: str, xlabel: str, ylabel: str, numeric_x: bool, size=(960, 560), scale: int = 3
+):
     """A line plot as a PIL image. series: [{"label", "x": [...], "y": [...], "lo": [...], "hi": [...]}].
 
-    y is drawn in [0, 1]; lo/hi (min/max over seeds) as vertical bars. numeric_x spaces x by value, otherwise
-    the distinct x values are equally spaced.
+    lo/hi (min/max over seeds) are drawn as vertical bars; the y axis spans the data inside [0, 1]. numeric_x
+    spaces x by value, otherwise the distinct x values are equally spaced. Drawn at `scale` times the size and
+    downsampled, for smooth lines.
     """
     from PIL import Image, ImageDraw
 
-    w, h = size
-    font, small = _font(15), _font(13)
+    S = scale
+    w, h = size[0] * S, size[1] * S
+    font, small = _font(15 * S), _font(13 * S)
     img = Image.new("RGB", (w, h), "white")
     d = ImageDraw.Draw(img)
-    legend_w = 250
-    left, right, top, bottom = 70, w - legend_w, 48, h - 62
+    left, right, top, bottom = 78 * S, w - 260 * S, 48 * S, h - 62 * S
     xs = sorted({x for s in series for x in s["x"]})
     if numeric_x and len(xs) > 1:
         lo_x, hi_x = xs[0], xs[-1]
-        pos = {x: left + 20 + (right - left - 40) * (x - lo_x) / (hi_x - lo_x) for x in xs}
+        pos = {x: left + 24 * S + (right - left - 48 * S) * (x - lo_x) / (hi_x - lo_x) for x in xs}
     else:
         pos = {x: left + (right - left) * (i + 0.5) / len(xs) for i, x in enumerate(xs)}
+    y_lo, y_hi, tick = _y_range([v for s in series for v in (*s["lo"], *s["hi"], *s["y"])])
 
     def ypos(y):
-        return bottom - (bottom - top) * min(max(y, 0.0), 1.0)
+        return bottom - (bottom - top) * (y - y_lo) / (y_hi - y_lo)
 
-    d.text(((left + right) / 2, 12), title, fill="black", font=font, anchor="mt")
-    for i in range(6):  # y grid and ticks
-        y = i / 5
-        d.line([(left, ypos(y)), (right, ypos(y))], fill=(225, 225, 225))
-        d.line([(left - 5, ypos(y)), (left, ypos(y))], fill="black")
-        d.text((left - 8, ypos(y)), f"{y:.1f}", fill="black", font=small, anchor="rm")
-    # x ticks: at most ~10 labels
-    every = max(1, math.ceil(len(xs) / 10))
-    for i, x in enumerate(xs):
-        d.line([(pos[x], bottom), (pos[x], bottom + 5)], fill="black")
-        if i % every == 0 or i == len(xs) - 1:
-            d.text((pos[x], bottom + 8), str(x), fill="black", font=small, anchor="mt")
-    d.rectangle([left, top, right, bottom], outline="black")
-    d.text(((left + right) / 2, h - 22), xlabel, fill="black", font=font, anchor="mm")
-    label_img = Image.new("RGB", (bottom - top, 22), "white")
-    ImageDraw.Draw(label_img).text(((bottom - top) / 2, 11), ylabel, fill="black", font=font, anchor="mm")
-    img.paste(label_img.rotate(90, expand=True), (6, top))
+    d.text(((left + right) / 2, 14 * S), title, fill="black", font=font, anchor="mt")
+    decimals = 3 if tick < 0.01 else 2 if tick < 0.1 else 1
+    for i in range(round((y_hi - y_lo) / tick) + 1):  # y grid and ticks
+        y = y_lo + i * tick
+        d.line([(left, ypos(y)), (right, ypos(y))], fill=(225, 225, 225), width=S)
+        d.line([(left - 5 * S, ypos(y)), (left, ypos(y))], fill="black", width=S)
+        d.text((left - 8 * S, ypos(y)), f"{y:.{decimals}f}", fill="black", font=small, anchor="rm")
+    last_end = -math.inf  # x labels that would overlap the previous one are left out (the tick stays)
+    for x in xs:
+        d.line([(pos[x], bottom), (pos[x], bottom + 5 * S)], fill="black", width=S)
+        half = d.textlength(str(x), font=small) / 2
+        if pos[x] - half > last_end + 6 * S:
+            d.text((pos[x], bottom + 8 * S), str(x), fill="black", font=small, anchor="mt")
+            last_end = pos[x] + half
+    d.rectangle([left, top, right, bottom], outline="black", width=S)
+    d.text(((left + right) / 2, h - 22 * S), xlabel, fill="black", font=font, anchor="mm")
+    label_img = Image.new("RGB", (bottom - top, 24 * S), "white")
+    ImageDraw.Draw(label_img).text(((bottom - top) / 2, 12 * S), ylabel, fill="black", font=font, anchor="mm")
+    img.paste(label_img.rotate(90, expand=True), (8 * S, top))
 
-    n = len(series)
+    n, r = len(series), 4 * S
     for j, s in enumerate(series):
         color = PALETTE[j % len(PALETTE)]
-        dodge = (j - (n - 1) / 2) * 4 if n > 1 else 0.0
+        dodge = (j - (n - 1) / 2) * 5 * S if n > 1 else 0.0  # side by side where bars overlap
         pts = [(pos[x] + dodge, ypos(y)) for x, y in zip(s["x"], s["y"])]
         for (px, _), lo, hi in zip(pts, s["lo"], s["hi"]):
             if hi > lo:
-                d.line([(px, ypos(lo)), (px, ypos(hi))], fill=color, width=2)
-                d.line([(px - 4, ypos(lo)), (px + 4, ypos(lo))], fill=color, width=2)
-                d.line([(px - 4, ypos(hi)), (px + 4, ypos(hi))], fill=color, width=2)
+                d.line([(px, ypos(lo)), (px, ypos(hi))], fill=color, width=2 * S)
+                for yb in (lo, hi):
+                    d.line([(px - r, ypos(yb)), (px + r, ypos(yb))], fill=color, width=2 * S)
         if len(pts) > 1:
-            d.line(pts, fill=color, width=2)
+            d.line(pts, fill=color, width=2 * S, joint="curve")
         for px, py in pts:
-            d.ellipse([px - 4, py - 4, px + 4, py + 4], fill=color, outline="black")
-        ly = top + 4 + 22 * j
-        d.line([(right + 14, ly + 8), (right + 40, ly + 8)], fill=color, width=3)
-        d.ellipse([right + 23, ly + 4, right + 31, ly + 12], fill=color, outline="black")
-        d.text((right + 48, ly + 8), s["label"], fill="black", font=small, anchor="lm")
-    return img
+            d.ellipse([px - r, py - r, px + r, py + r], fill=color, outline="black", width=S)
+        ly = top + (4 + 22 * j) * S
+        d.line([(right + 14 * S, ly + 8 * S), (right + 40 * S, ly + 8 * S)], fill=color, width=3 * S)
+        d.ellipse([right + 23 * S, ly + 4 * S, right + 31 * S, ly + 12 * S], fill=color, outline="black", width=S)
+        d.text((right + 48 * S, ly + 8 * S), s["label"], fill="black", font=small, anchor="lm")
+    return img.resize(size, Image.LANCZOS)
 
 
 def plot_specs(rows: Sequence[dict], n_episodes: int) -> list[dict]:
@@ -532,8 +563,7 @@ def plot_specs(rows: Sequence[dict], n_episodes: int) -> list[dict]:
         specs.append(
             {
                 "file": f"score_vs_{axis}.png",
-                "title": f"Push-T (MJX) mean score vs {SHORT[axis] if axis != 'sampler_steps' else 'K'}: "
-                f"{n_episodes} episodes, {bars}{note}",
+                "title": f"Push-T (MJX) mean score vs {AXIS_TITLES[axis]}: {n_episodes} episodes, {bars}{note}",
                 "xlabel": xlabel,
                 "numeric_x": numeric,
                 "series": series,
@@ -555,11 +585,17 @@ def write_plots(rows: Sequence[dict], out_dir: Path, n_episodes: int) -> list[Pa
 # Video ---------------------------------------------------------------------------------------------------------------
 
 
-def _banner(text: str, width: int, height: int = 26) -> np.ndarray:
+def _banner(lines: Sequence[str], width: int, height: int = BANNER_H) -> np.ndarray:
+    """White text on dark grey, two lines, the font shrunk until the longer line fits the width."""
     from PIL import Image, ImageDraw
 
     img = Image.new("RGB", (width, height), (30, 30, 30))
-    ImageDraw.Draw(img).text((8, height / 2), text, fill="white", font=_font(15), anchor="lm")
+    d = ImageDraw.Draw(img)
+    size = 15
+    while size > 8 and max(d.textlength(t, font=_font(size)) for t in lines) > width - 12:
+        size -= 1
+    for i, t in enumerate(lines):
+        d.text((6, height * (2 * i + 1) / (2 * len(lines))), t, fill="white", font=_font(size), anchor="lm")
     return np.asarray(img)
 
 
@@ -601,10 +637,10 @@ def write_grid_video(
         score = float(np.asarray(out["reward"])[:episodes].max(axis=1).mean())
         strip = np.concatenate(list(frames.transpose(1, 0, 2, 3, 4)), axis=2)  # (T+1, H, k*W, 3)
         caption = (
-            f"{name}: {setting_label(s)} seed={seed}  (setting score {s['mean_score']:.3f}; "
-            f"these {episodes}: {score:.3f})"
+            f"{name}: {setting_label(s)} seed={seed}",
+            f"score {s['mean_score']:.3f} (over seeds), these {episodes}: {score:.3f}",
         )
-        banner = np.broadcast_to(_banner(caption, strip.shape[2]), (strip.shape[0], 26, strip.shape[2], 3))
+        banner = np.broadcast_to(_banner(caption, strip.shape[2]), (strip.shape[0], BANNER_H, strip.shape[2], 3))
         strips.append(np.concatenate([banner, strip], axis=1))
         shown.append({**{k: s[k] for k in SETTING_KEYS}, "which": name, "seed": seed, "video_score": score})
     video = np.concatenate(strips, axis=1)
@@ -771,6 +807,11 @@ def run_sweep(
     doc["complete"] = True
     save()
     write_text(out_dir / "sweep.md", markdown_report(doc))
+    # Plots and a video an earlier sweep left in this directory would no longer match sweep.json.
+    stale = [p for p in out_dir.glob("score_vs_*.png") if p.name not in doc["plots"]]
+    stale += [out_dir / "grid.mp4"] if not video_episodes and (out_dir / "grid.mp4").exists() else []
+    for p in stale:
+        p.unlink()
     return doc
 
 

@@ -3,3 +3,44 @@
 import dp_jax
 
 dp_jax.set_cpu_xla_flags()  # MJX on the CPU needs it before any test module imports jax
+
+
+import json  # noqa: E402
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def write_untrained_checkpoint():
+    """Factory: (workdir, config, steps) -> workdir holding checkpoints of a freshly initialised keypoint policy.
+
+    For tests of what reads checkpoints (export, sweeps), where training is not what is tested.
+    """
+    from dp_jax import checkpoint, normalizer, training
+    from dp_jax.policy import DiffusionPolicy
+
+    def write(workdir, config, steps=(1,)):
+        rng = np.random.default_rng(0)
+        stats = {
+            "obs": normalizer.fit_limits(rng.uniform(0, 512, (50, 20))),
+            "action": normalizer.fit_limits(rng.uniform(0, 512, (50, 2))),
+        }
+        policy = DiffusionPolicy.from_config(config, stats, action_dim=2)
+        optimizer = training.make_optimizer(config)
+        example = {"obs": np.zeros((1, config.n_obs_steps, 20), np.float32)}
+        state = training.create_train_state(policy, optimizer, jax.random.PRNGKey(0), example)
+        meta = {
+            "stats": normalizer.stats_to_json(stats),
+            "obs_shapes": {"obs": [20]},
+            "obs_dtypes": {"obs": "float32"},
+            "action_dim": 2,
+        }
+        ckpt = checkpoint.Checkpointer(workdir)
+        for step in steps:
+            ckpt.save(step, state, json.loads(config.to_json_best_effort()), meta)
+        ckpt.close()
+        return workdir
+
+    return write

@@ -11,37 +11,16 @@ import numpy as np
 import pytest
 
 from configs import pusht
-from dp_jax import checkpoint, normalizer, training
 from dp_jax.export import export_policy
-from dp_jax.policy import DiffusionPolicy
 from dp_jax.runtime import ArtifactError, ExportedPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def workdir(tmp_path_factory):
+def workdir(tmp_path_factory, write_untrained_checkpoint):
     """A checkpoint of an untrained smoke policy (training is not what this tests)."""
-    config = pusht.get_config("smoke")
-    rng = np.random.default_rng(0)
-    stats = {
-        "obs": normalizer.fit_limits(rng.uniform(0, 512, (50, 20))),
-        "action": normalizer.fit_limits(rng.uniform(0, 512, (50, 2))),
-    }
-    policy = DiffusionPolicy.from_config(config, stats, action_dim=2)
-    optimizer = training.make_optimizer(config)
-    state = training.create_train_state(policy, optimizer, jax.random.PRNGKey(0), {"obs": np.zeros((1, 2, 20))})
-    path = tmp_path_factory.mktemp("run")
-    meta = {
-        "stats": normalizer.stats_to_json(stats),
-        "obs_shapes": {"obs": [20]},
-        "obs_dtypes": {"obs": "float32"},
-        "action_dim": 2,
-    }
-    ckpt = checkpoint.Checkpointer(path)
-    ckpt.save(7, state, json.loads(config.to_json_best_effort()), meta)
-    ckpt.close()
-    return path
+    return write_untrained_checkpoint(tmp_path_factory.mktemp("run"), pusht.get_config("smoke"), steps=(7,))
 
 
 def test_exported_policy_matches_in_process_bitwise_without_model_code(workdir, tmp_path):

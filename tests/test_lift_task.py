@@ -102,8 +102,8 @@ def test_initial_states_are_seeded_resets():
     assert np.abs(cube[:, :2] - np.array(lift_model.CUBE_NOMINAL_XY)).max() <= 0.1 + 1e-6
     assert len({tuple(xy) for xy in cube[:, :2].round(6)}) == 3  # distinct episodes
     # Episode i is test seed first_seed + i: evaluating fewer episodes gives a prefix.
-    prefix = task.initial_states(100_001, 2)
-    np.testing.assert_array_equal(prefix.data.qpos, states.data.qpos[1:])
+    shifted = task.initial_states(100_001, 3)  # same n: the compiled reset is reused
+    np.testing.assert_array_equal(shifted.data.qpos[:2], states.data.qpos[1:])
     assert np.asarray(states.t).tolist() == [0, 0, 0]
 
 

@@ -161,7 +161,13 @@ def initial_states(seed: int, n: int, env: LiftEnv | None = None) -> LiftState:
     """
     env = default_env() if env is None else env
     seeds = jnp.asarray(seed, jnp.uint32) + jnp.arange(n, dtype=jnp.uint32)
-    return jax.jit(jax.vmap(lambda s: env.reset(jax.random.PRNGKey(s))))(seeds)
+    return _seeded_resets(env)(seeds)
+
+
+@functools.cache
+def _seeded_resets(env: LiftEnv):
+    """jit(vmap(reset from a seed)) per env, so repeated calls with the same n reuse one compilation."""
+    return jax.jit(jax.vmap(lambda s: env.reset(jax.random.PRNGKey(s))))
 
 
 __all__ = ["default_env", "ensure_demos", "initial_states", "lift_env_for_rollout", "load_lift", "summary_path"]
