@@ -6,7 +6,8 @@ Needs no data: on first use the training loop generates ``dataset.n_demos`` expe
 Variants (``--config=configs/lift.py:<variant>``):
   state  low-dim state (20-dim obs), the paper's CNN (U-Net 256/512/1024), DDPM 100 steps; sized for a GPU
          (30k steps: ~3.5 min of training on an H200 at the Push-T keypoint rate, 6.9 ms/step)  (default)
-  cpu    a small U-Net trained for a few minutes on a 2-core CPU, demo generation and evaluation included
+  cpu    a small U-Net (32/64/128) for a 2-core CPU: ~10 min with demo generation and evaluation (not yet shown
+         to lift the cube at this step count)
   smoke  tiny, for tests: a handful of steps on a few demos
 
 Observation ``obs`` = eef_pos 3, eef_rot6d 6, gripper_width 1, cube_pos 3, cube_quat 4, eef_to_cube 3 (raw units);
@@ -94,14 +95,16 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
 
     c.eval = ml_collections.ConfigDict()
     c.eval.every_steps = 0  # periodic rollouts during training; 0 disables
+    c.eval.at_end = True  # roll out the final policy when training ends
     c.eval.num_episodes = 500
     c.eval.first_seed = 100_000
     c.eval.max_steps = 100  # 10 s at 10 Hz (LiftConfig.max_steps); the expert lifts within ~50
     c.eval.video_episodes = 0
 
     if variant == "cpu":
-        # UNVERIFIED sizing (see the helper report): on the shared 2-core CPU a (32, 64, 128) U-Net step at batch 64
-        # measured 2.3 s under load ~6; idle it should be several times faster. Demo generation (100 demos) ~67 s.
+        # Sized from measurements on the shared 2-core CPU (load 4-6): demos 67 s, training 1.3 steps/s after a
+        # ~40 s compile, evaluation (64 episodes x 80 steps, compile included) 138 s. Whether 500 steps lift the
+        # cube has NOT been verified (100 steps: 0/64).
         c.dataset.n_demos = 100
         c.dataset.val_ratio = 0.0
         c.policy.unet.down_dims = (32, 64, 128)
@@ -109,12 +112,12 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         c.diffusion.sampler = "ddim"
         c.diffusion.num_inference_steps = 10
         c.train.batch_size = 64
-        c.train.num_steps = 1_000
+        c.train.num_steps = 500
         c.train.steps_per_call = 50
-        c.train.log_every = 250
-        c.train.checkpoint_every = 1_000
+        c.train.log_every = 100
+        c.train.checkpoint_every = 500
         c.optim.warmup_steps = 100
-        c.eval.num_episodes = 64
+        c.eval.num_episodes = 32
         c.eval.max_steps = 80
     elif variant == "smoke":
         c.dataset.n_demos = 4

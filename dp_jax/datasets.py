@@ -67,6 +67,11 @@ def load_replay_buffer(config: ml_collections.ConfigDict) -> ReplayBuffer:
         if not path.exists():
             raise DatasetError(f"dataset not found: {path}; {PUSHT_DATA_HINT}")
         return load_pusht(path, config.obs_type)
+    if config.task == "lift_mjx":
+        from envs.lift_mjx import task as lift_task  # makes its own demonstrations on first use
+
+        d = config.dataset
+        return lift_task.load_lift(lift_task.ensure_demos(path, d.n_demos, d.seed), d.n_demos)
     raise ValueError(f"config.task: unknown task {config.task!r}")
 
 

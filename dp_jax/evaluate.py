@@ -73,8 +73,8 @@ def make_policy_fn(policy: DiffusionPolicy, params, batch_size: int, rng: jax.Ar
     return policy_fn
 
 
-DEFAULT_ENVS = {"pusht": "pusht_gym"}
-ENVS = ("pusht_gym", "pusht_mjx")
+DEFAULT_ENVS = {"pusht": "pusht_gym", "lift_mjx": "lift_mjx"}
+ENVS = ("pusht_gym", "pusht_mjx", "lift_mjx")
 
 
 def evaluate_policy(
@@ -93,15 +93,17 @@ def evaluate_policy(
     """Rolls the policy out and writes results.json (and rollouts.mp4) to out_dir.
 
     env: "pusht_gym" (the reference simulator, one gym-pusht env per episode on the host; the default for Push-T)
-    or "pusht_mjx" (all episodes in one compiled program; see dp_jax.rollout).
+    or "pusht_mjx" / "lift_mjx" (all episodes in one compiled program; see dp_jax.rollout).
     """
     env = env or DEFAULT_ENVS.get(config.task)
-    if env not in ENVS or (env.startswith("pusht") and config.task != "pusht"):
+    if env not in ENVS or (env.startswith("pusht") != (config.task == "pusht")):
         raise ValueError(f"--env={env}: not an evaluation environment for task {config.task!r}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     num_episodes = num_episodes or config.eval.num_episodes
     video_episodes = config.eval.video_episodes if video_episodes is None else min(video_episodes, num_episodes)
+    if env == "lift_mjx":
+        video_episodes = 0  # no renderer for Lift yet
     seeds = list(range(config.eval.first_seed, config.eval.first_seed + num_episodes))
     kwargs = {k: v for k, v in (("sampler", sampler), ("num_inference_steps", steps)) if v}
     video_path = out_dir / "rollouts.mp4" if video_episodes else None
@@ -145,10 +147,17 @@ def _evaluate_in_jax(
 ) -> dict:
     """All episodes as one compiled rollout; also writes the per-step reward curves to rewards.npz."""
     from dp_jax import rollout
-    from envs.pusht_mjx import physics, task
 
-    batched_env = task.pusht_env(config.obs_type)
-    init_states = physics.reset_from_seeds(seeds)
+    if env == "lift_mjx":
+        from envs.lift_mjx import task as lift_task
+
+        batched_env = lift_task.lift_env_for_rollout()
+        init_states = lift_task.initial_states(seeds[0], len(seeds))  # episode i starts from seed seeds[i]
+    else:
+        from envs.pusht_mjx import physics, task
+
+        batched_env = task.pusht_env(config.obs_type)
+        init_states = physics.reset_from_seeds(seeds)
     out = rollout.rollout(
         policy,
         params,

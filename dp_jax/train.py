@@ -135,7 +135,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
         t_pause = t_pause or time.time()
         if step % t.checkpoint_every == 0 or step >= t.num_steps:
             ckpt.save(step, state, config_json, meta_json)
-        if config.eval.every_steps and (step % config.eval.every_steps == 0 or step >= t.num_steps):
+        periodic = config.eval.every_steps and step % config.eval.every_steps == 0
+        if periodic or (step >= t.num_steps and (config.eval.every_steps or config.eval.at_end)):
             from dp_jax import evaluate
 
             result = evaluate.evaluate_policy(
@@ -144,7 +145,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
             writer.add_scalar("eval/mean_score", result["mean_score"], step)
             writer.add_scalar("eval/success_rate", result["success_rate"], step)
             print(
-                f"step {step}: mean_score {result['mean_score']:.3f}, success_rate {result['success_rate']:.3f}",
+                f"step {step}: mean_score {result['mean_score']:.3f}, success_rate {result['success_rate']:.3f} "
+                f"over {result['n_episodes']} episodes ({result['env']}); results in {workdir / f'eval_{step}'}",
                 flush=True,
             )
         paused_s += time.time() - t_pause

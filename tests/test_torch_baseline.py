@@ -8,7 +8,10 @@ import math
 
 import numpy as np
 import pytest
-import torch
+
+# Deselecting the marker does not stop collection, which imports this module: skip it cleanly where torch is absent
+# (the project venv) instead of failing collection.
+torch = pytest.importorskip("torch")
 
 from benchmarks.torch_baseline import bench
 from benchmarks.torch_baseline.models import (
@@ -264,3 +267,37 @@ def test_bench_cpu_smoke(tmp_path):
     assert "error" not in train and train["n_params"] == UNET_KEYPOINT and math.isfinite(train["final_loss"])
     assert [r["kind"] for r in result["infer_rows"]] == ["latency", "throughput"]
     assert all("error" not in r for r in result["infer_rows"])
+
+
+def test_bench_cpu_smoke_image_path(tmp_path):
+    """Image pipeline (crop, ResNet-18, bf16 autocast, DDPM) through the CLI on a small U-Net."""
+    import json
+
+    out = tmp_path / "bench.json"
+    bench.main(
+        [
+            "--device=cpu",
+            "--configs=smoke_image_cnn",
+            "--modes=eager_fp32,bf16_autocast",
+            "--steps=2",
+            "--warmup=1",
+            "--infer_configs=smoke_image_cnn",
+            "--infer_modes=eager_fp32",
+            "--samplers=ddim10,ddpm100",
+            "--latency_calls=2",
+            "--throughput_calls=1",
+            "--eval_batch=4",
+            f"--out={out}",
+        ]
+    )
+    result = json.loads(out.read_text())
+    assert [r["mode"] for r in result["train_rows"]] == ["eager_fp32", "bf16_autocast"]
+    for row in result["train_rows"]:
+        assert "error" not in row, row.get("traceback")
+        assert row["adamw"] == "fused" and math.isfinite(row["final_loss"]) and row["ms_per_step"] > 0
+    assert [(r["kind"], r["sampler"]) for r in result["infer_rows"]] == [
+        ("latency", "ddim10"),
+        ("latency", "ddpm100"),
+        ("throughput", "ddim16"),
+    ]
+    assert all("error" not in r for r in result["infer_rows"]), [r.get("error") for r in result["infer_rows"]]

@@ -110,6 +110,11 @@ CONFIGS = {
         "pusht_keypoint_transformer", 2, {"obs": 20}, backbone="transformer",
         betas=(0.9, 0.95), weight_decay=1e-1, warmup_steps=1000,
     ),
+    # Not a paper config: a small image CNN (full ResNet-18, small U-Net) that runs in seconds on a CPU (tests).
+    "smoke_image_cnn": BenchConfig(
+        "smoke_image_cnn", 2, {"agent_pos": 2}, {"image": (32, 32)}, (28, 28),
+        down_dims=(32, 64, 128), dsed=32, batch_size=4, n_steps=600, n_episodes=10,
+    ),
 }
 
 TRAIN_MODES = {  # name: (compiled, precision)
@@ -400,7 +405,7 @@ def bench_train(cfg: BenchConfig, mode: str, data: DeviceData, device, args) -> 
     row["timed_steps"] = args.steps
     row["ms_per_step"] = 1e3 * wall / args.steps
     row["samples_per_s"] = args.steps * b / wall
-    row["final_loss"] = float(loss)
+    row["final_loss"] = loss.detach().item()
     if device.type == "cuda":
         row["max_memory_gib"] = torch.cuda.max_memory_allocated(device) / 2**30
     del policy, opt, sched, ema, params, loss_fn
