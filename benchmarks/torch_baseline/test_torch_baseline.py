@@ -1,7 +1,6 @@
 """The PyTorch baseline (benchmarks/torch_baseline) builds dp_jax's networks and sampler arithmetic exactly.
 
-Needs torch (marker `torch`, deselected by default). The dp_jax comparisons additionally need jax in the same
-environment and are skipped without it; the numpy checks of the same formulas always run.
+Needs torch and the project in one environment; it lives outside the default test paths (see README.md here).
 """
 
 import math
@@ -9,9 +8,7 @@ import math
 import numpy as np
 import pytest
 
-# Deselecting the marker does not stop collection, which imports this module: skip it cleanly where torch is absent
-# (the project venv) instead of failing collection.
-torch = pytest.importorskip("torch")
+import torch
 
 from benchmarks.torch_baseline import bench
 from benchmarks.torch_baseline.models import (
@@ -184,7 +181,6 @@ def test_sinusoidal_embedding_layout():
 
 @pytest.mark.parametrize("t, prev_t", _step_pairs())
 def test_ddim_step_matches_dp_jax(t, prev_t):
-    pytest.importorskip("jax")
     from dp_jax import diffusion
 
     schedule = diffusion.make_schedule("squaredcos_cap_v2", 100)
@@ -200,7 +196,7 @@ def test_ddim_step_matches_dp_jax(t, prev_t):
 
 @pytest.mark.parametrize("t, prev_t", [(99, 98), (50, 49), (90, 84), (0, -1)])
 def test_ddpm_step_matches_dp_jax(t, prev_t):
-    jax = pytest.importorskip("jax")
+    import jax
     from dp_jax import diffusion
 
     schedule = diffusion.make_schedule("squaredcos_cap_v2", 100)
