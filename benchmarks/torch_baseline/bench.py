@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import copy
 import datetime
 import gc
 import json
@@ -95,25 +94,53 @@ CONFIGS = {
     "pusht_keypoint_cnn": BenchConfig("pusht_keypoint_cnn", 2, {"obs": 20}),
     # Push-T image: 96x96 RGB cropped to 84x84, agent position 2 dims; ResNet-18 + U-Net 251.5M.
     "pusht_image_cnn": BenchConfig(
-        "pusht_image_cnn", 2, {"agent_pos": 2}, {"image": (96, 96)}, (84, 84),
-        down_dims=(512, 1024, 2048), dsed=128, batch_size=64, total_steps=60_000,
+        "pusht_image_cnn",
+        2,
+        {"agent_pos": 2},
+        {"image": (96, 96)},
+        (84, 84),
+        down_dims=(512, 1024, 2048),
+        dsed=128,
+        batch_size=64,
+        total_steps=60_000,
     ),
     # Robomimic-style: two 84x84 views cropped to 76x76, 9 low-dim dims (eef pos 3 + quat 4 + gripper 2),
     # 10-dim abs actions (pos 3 + rot6d + gripper); buffer the size of Lift ph (200 demos, 9666 steps).
     "robomimic_two_view_image_cnn": BenchConfig(
-        "robomimic_two_view_image_cnn", 10, {"low_dim": 9},
-        {"agentview_image": (84, 84), "robot0_eye_in_hand_image": (84, 84)}, (76, 76),
-        down_dims=(512, 1024, 2048), dsed=128, batch_size=64, n_steps=9666, n_episodes=200, total_steps=60_000,
+        "robomimic_two_view_image_cnn",
+        10,
+        {"low_dim": 9},
+        {"agentview_image": (84, 84), "robot0_eye_in_hand_image": (84, 84)},
+        (76, 76),
+        down_dims=(512, 1024, 2048),
+        dsed=128,
+        batch_size=64,
+        n_steps=9666,
+        n_episodes=200,
+        total_steps=60_000,
     ),
     # Push-T keypoints with the transformer denoiser (8 layers, 4 heads, 256 wide): 9.0M.
     "pusht_keypoint_transformer": BenchConfig(
-        "pusht_keypoint_transformer", 2, {"obs": 20}, backbone="transformer",
-        betas=(0.9, 0.95), weight_decay=1e-1, warmup_steps=1000,
+        "pusht_keypoint_transformer",
+        2,
+        {"obs": 20},
+        backbone="transformer",
+        betas=(0.9, 0.95),
+        weight_decay=1e-1,
+        warmup_steps=1000,
     ),
     # Not a paper config: a small image CNN (full ResNet-18, small U-Net) that runs in seconds on a CPU (tests).
     "smoke_image_cnn": BenchConfig(
-        "smoke_image_cnn", 2, {"agent_pos": 2}, {"image": (32, 32)}, (28, 28),
-        down_dims=(32, 64, 128), dsed=32, batch_size=4, n_steps=600, n_episodes=10,
+        "smoke_image_cnn",
+        2,
+        {"agent_pos": 2},
+        {"image": (32, 32)},
+        (28, 28),
+        down_dims=(32, 64, 128),
+        dsed=32,
+        batch_size=4,
+        n_steps=600,
+        n_episodes=10,
     ),
 }
 
@@ -212,7 +239,9 @@ class Policy(nn.Module):
         self.encoders = nn.ModuleDict({k: ResNet18Encoder(image_hw=cfg.crop) for k in self.image_keys})
         feat = 64 * len(self.image_keys) + sum(cfg.lowdim.values())
         if cfg.backbone == "unet":
-            self.denoiser = ConditionalUnet1D(cfg.action_dim, TO * feat, cfg.down_dims, cfg.kernel_size, 8, cfg.dsed)
+            self.denoiser = ConditionalUnet1D(
+                cfg.action_dim, TO * feat, cfg.down_dims, cfg.kernel_size, 8, cfg.dsed
+            )
         else:
             self.denoiser = TransformerDenoiser(cfg.action_dim, feat, TP, TO, p_drop_attn=cfg.p_drop_attn)
         for k, (scale, offset) in stats.items():
@@ -419,7 +448,11 @@ def bench_train(cfg: BenchConfig, mode: str, data: DeviceData, device, args) -> 
 
 def example_obs(policy: Policy, data: DeviceData, batch: int) -> dict:
     torch.manual_seed(1)
-    return {k: v.clone() for k, v in data.sample(policy.image_keys + policy.lowdim_keys, batch).items() if k != "action"}
+    return {
+        k: v.clone()
+        for k, v in data.sample(policy.image_keys + policy.lowdim_keys, batch).items()
+        if k != "action"
+    }
 
 
 def make_predict(policy: Policy, obs: dict, method: str, n_steps: int, graph: bool, prec: str, device):
@@ -472,8 +505,15 @@ def bench_infer(cfg: BenchConfig, data: DeviceData, device, args) -> list[dict]:
             jobs = [(s, 1, obs1) for s in args.samplers] + [("ddim16", args.eval_batch, obs_b)]
             for sampler, batch, obs in jobs:
                 kind = "latency" if batch == 1 else "throughput"
-                row = {"config": cfg.name, "mode": mode, "kind": kind, "sampler": sampler, "batch_size": batch,
-                       "n_params": n_params, **flags}
+                row = {
+                    "config": cfg.name,
+                    "mode": mode,
+                    "kind": kind,
+                    "sampler": sampler,
+                    "batch_size": batch,
+                    "n_params": n_params,
+                    **flags,
+                }
                 try:
                     if graph and device.type != "cuda":
                         raise RuntimeError("CUDA graphs need a CUDA device")
@@ -485,8 +525,13 @@ def bench_infer(cfg: BenchConfig, data: DeviceData, device, args) -> list[dict]:
                     n = args.latency_calls if batch == 1 else args.throughput_calls
                     fn()
                     ms = time_calls(fn, n, device)
-                    row.update(calls=n, p50_ms=float(np.percentile(ms, 50)), p99_ms=float(np.percentile(ms, 99)),
-                               mean_ms=float(ms.mean()), min_ms=float(ms.min()))
+                    row.update(
+                        calls=n,
+                        p50_ms=float(np.percentile(ms, 50)),
+                        p99_ms=float(np.percentile(ms, 99)),
+                        mean_ms=float(ms.mean()),
+                        min_ms=float(ms.min()),
+                    )
                     if kind == "throughput":
                         row["sequences_per_s"] = batch * 1e3 / row["mean_ms"]
                         row["actions_per_s"] = row["sequences_per_s"] * TA  # executed actions (Ta per sequence)
@@ -511,9 +556,15 @@ def bench_infer(cfg: BenchConfig, data: DeviceData, device, args) -> list[dict]:
 def _fmt_train(r):
     if "error" in r:
         return f"{r['config']:30s} {r['mode']:14s} FAILED: {r['error'][:300]}"
-    return (f"{r['config']:30s} {r['mode']:14s} batch {r['batch_size']:4d}  {r['ms_per_step']:9.2f} ms/step  "
-            f"{r['samples_per_s']:9.0f} samples/s  first step {r['first_step_s']:.1f}s  loss {r['final_loss']:.3f}"
-            + (f"  mem {r['max_memory_gib']:.1f} GiB  syncs {r.get('host_syncs_per_step')}" if "max_memory_gib" in r else ""))
+    return (
+        f"{r['config']:30s} {r['mode']:14s} batch {r['batch_size']:4d}  {r['ms_per_step']:9.2f} ms/step  "
+        f"{r['samples_per_s']:9.0f} samples/s  first step {r['first_step_s']:.1f}s  loss {r['final_loss']:.3f}"
+        + (
+            f"  mem {r['max_memory_gib']:.1f} GiB  syncs {r.get('host_syncs_per_step')}"
+            if "max_memory_gib" in r
+            else ""
+        )
+    )
 
 
 def _fmt_infer(r):
@@ -530,11 +581,16 @@ def _csv(s):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--configs", type=_csv, default=["pusht_keypoint_cnn", "pusht_image_cnn",
-                                                    "robomimic_two_view_image_cnn"])
+    p.add_argument(
+        "--configs", type=_csv, default=["pusht_keypoint_cnn", "pusht_image_cnn", "robomimic_two_view_image_cnn"]
+    )
     p.add_argument("--modes", type=_csv, default=["eager_fp32", "bf16_autocast", "compile"])
-    p.add_argument("--infer_configs", type=_csv, default=["pusht_keypoint_cnn", "robomimic_two_view_image_cnn"],
-                   help="configs for the inference rows ('' for none)")
+    p.add_argument(
+        "--infer_configs",
+        type=_csv,
+        default=["pusht_keypoint_cnn", "robomimic_two_view_image_cnn"],
+        help="configs for the inference rows ('' for none)",
+    )
     p.add_argument("--infer_modes", type=_csv, default=["eager_fp32", "cudagraph_fp32", "cudagraph_bf16"])
     p.add_argument("--samplers", type=_csv, default=["ddim16", "ddim10", "ddpm100"])
     p.add_argument("--device", default="cuda")
@@ -588,8 +644,12 @@ def main(argv=None):
                 try:
                     row = bench_train(cfg, mode, data, device, args)
                 except Exception as e:  # noqa: BLE001
-                    row = {"config": name, "mode": mode, "error": f"{type(e).__name__}: {e}"[:2000],
-                           "traceback": traceback.format_exc()[-3000:]}
+                    row = {
+                        "config": name,
+                        "mode": mode,
+                        "error": f"{type(e).__name__}: {e}"[:2000],
+                        "traceback": traceback.format_exc()[-3000:],
+                    }
                 result["train_rows"].append(row)
                 print(_fmt_train(row), flush=True)
                 gc.collect()

@@ -190,7 +190,9 @@ class SpatialSoftmax(nn.Module):
         super().__init__()
         self.keypoint_conv = nn.Conv2d(c_in, num_keypoints, 1)
         # With the feature-map size known up front the mesh is a buffer; otherwise it is rebuilt per call.
-        self.register_buffer("mesh", None if feature_hw is None else self._make_mesh(*feature_hw), persistent=False)
+        self.register_buffer(
+            "mesh", None if feature_hw is None else self._make_mesh(*feature_hw), persistent=False
+        )
 
     @staticmethod
     def _make_mesh(h: int, w: int, device=None) -> torch.Tensor:
