@@ -19,8 +19,11 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")  # see docs/sim_notes.md
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+
+import dp_jax  # noqa: E402
+
+dp_jax.set_cpu_xla_flags()  # before jax is imported (see docs/sim_notes.md)
 
 DATA_KEYS = (
     "obs",

@@ -19,12 +19,8 @@ episode), both atomically.
 
 from __future__ import annotations
 
-import os
-
-if "--xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
-
 import argparse
+import os
 import datetime
 import json
 import sys
@@ -37,6 +33,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+import dp_jax  # noqa: E402
+
+dp_jax.set_cpu_xla_flags()  # before jax is imported
 
 import jax
 import jax.numpy as jnp

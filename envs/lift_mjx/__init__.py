@@ -11,9 +11,9 @@ kinematics of a 7-link chain is exponentially slow on the CPU without it); it on
 yet run a computation.
 """
 
-import os
+import dp_jax  # noqa: E402
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+dp_jax.set_cpu_xla_flags()  # before jax is imported (see docs/sim_notes.md)
 
 from envs.lift_mjx.env import (
     ACTION_DIM,

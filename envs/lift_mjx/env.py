@@ -26,9 +26,10 @@ cube_pos - eef_pos) and ``obs`` = concatenation of :data:`OBS_KEYS` (20 dims).
 from __future__ import annotations
 
 import dataclasses
-import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")  # see docs/sim_notes.md
+import dp_jax  # noqa: E402
+
+dp_jax.set_cpu_xla_flags()  # before jax is imported (see docs/sim_notes.md)
 
 import jax
 import jax.numpy as jnp

@@ -18,7 +18,9 @@ import json
 import os
 from pathlib import Path
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")  # see envs/lift_mjx/__init__.py
+import dp_jax  # noqa: E402
+
+dp_jax.set_cpu_xla_flags()  # before jax is imported (see docs/sim_notes.md)
 
 import jax
 import jax.numpy as jnp

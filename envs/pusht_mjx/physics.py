@@ -57,10 +57,10 @@ module does so if it is imported first).
 
 from __future__ import annotations
 
-import os
 
-if "--xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+import dp_jax  # noqa: E402
+
+dp_jax.set_cpu_xla_flags()  # before jax is imported
 
 import functools
 

@@ -45,13 +45,13 @@ own render of data/state (the recorded images differ slightly from a re-render).
 from __future__ import annotations
 
 import functools
-import os
 
 # XLA:CPU's fusion emitters (jax >= 0.7) make this renderer ~2x slower on the CPU (4.5k vs 8.5-10k images/s at
 # batch 512; an earlier unvectorised version was 80x slower). The flag only takes effect if set before jax
 # initialises its backend (docs/sim_notes.md; physics.py does the same).
-if "--xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+import dp_jax  # noqa: E402
+
+dp_jax.set_cpu_xla_flags()  # before jax is imported
 
 import jax
 import jax.numpy as jnp
