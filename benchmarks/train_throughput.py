@@ -47,7 +47,7 @@ def measure_config(config, calls: int) -> dict:
     data = datasets.load_training_data(config)
     policy = DiffusionPolicy.from_config(config, data.stats, data.action_dim)
     optimizer = training.make_optimizer(config)
-    example = {k: v[:1] for k, v in data.example_obs.items()}
+    example = data.example_obs  # (1, To, ...)
     state = jax.jit(lambda r: training.create_train_state(policy, optimizer, r, example))(jax.random.PRNGKey(0))
     state = training.replicate(state, mesh)
     device_data = training.replicate(data.device_data, mesh)

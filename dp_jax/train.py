@@ -55,7 +55,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
     data = datasets.load_training_data(config)
     policy = DiffusionPolicy.from_config(config, data.stats, data.action_dim)
     optimizer = training.make_optimizer(config)
-    example_obs = {k: v[:1] for k, v in data.example_obs.items()}
+    example_obs = data.example_obs  # (1, To, ...)
 
     ckpt = checkpoint.Checkpointer(workdir, max_to_keep=config.train.max_checkpoints)
     rng = jax.random.PRNGKey(config.seed)
