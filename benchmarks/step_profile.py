@@ -1,0 +1,177 @@
+r"""Where a training step's time goes: the whole step against its parts, and how the step is launched.
+
+  XLA_FLAGS=... python benchmarks/step_profile.py --dataset_dir=.carry --variants=keypoint --dtypes=bfloat16 \
+      [--parts=scan,single,grad,update] [--steps_per_call=50] [--conv=xla|matmul] [--out=profile.json]
+
+For each variant it times (ms per optimizer step, steady state, median of --repeats):
+  scan        the training step as `dp_jax.train` runs it: config.train.steps_per_call steps in one lax.scan
+  single      one step per compiled call, dispatched back to back from Python
+  grad        loss and gradients only (one step per call)
+  update      AdamW + EMA only, on fixed gradients (one step per call)
+and counts the kernels XLA emits for one step (fusions, library calls) from the compiled HLO. Run it once per
+XLA_FLAGS setting to compare launch modes (for example command buffers over while loops).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import flax.linen
+import jax
+import jax.numpy as jnp
+import optax
+from absl import app, flags
+from train_throughput import _DTYPES, _OUT, _STEPS_PER_CALL, _VARIANTS, dataset_path
+
+from configs import pusht
+from dp_jax import datasets, training
+from dp_jax.models import unet1d
+from dp_jax.policy import DiffusionPolicy
+
+_PARTS = flags.DEFINE_list("parts", ["scan", "single", "grad", "update"], "What to time.")
+_REPEATS = flags.DEFINE_integer("repeats", 5, "Timed repeats (median is reported).")
+_CONV = flags.DEFINE_enum("conv", "xla", ["xla", "matmul"], "U-Net Conv1d as XLA convolution or im2col matmul.")
+
+
+class MatmulConv1d(unet1d.Conv1d):
+    """Conv1d as one matrix product over the k shifted copies of the padded input (im2col)."""
+
+    @flax.linen.compact
+    def __call__(self, x):
+        pad, k, s = self.kernel_size // 2, self.kernel_size, self.stride
+        kernel = self.param("kernel", unet1d.torch_kernel_init, (k, x.shape[-1], self.features))
+        bias = self.param("bias", flax.linen.initializers.zeros, (self.features,))
+        x, kernel, bias = flax.linen.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        t_out = (x.shape[1] + 2 * pad - k) // s + 1
+        xp = jnp.pad(x, ((0, 0), (pad, pad), (0, 0)))
+        cols = jnp.concatenate([xp[:, j : j + s * (t_out - 1) + 1 : s] for j in range(k)], axis=-1)
+        return cols @ kernel.reshape(-1, self.features) + bias
+
+
+def kernel_count(compiled) -> dict:
+    """Counts launches in compiled HLO text: fusions and custom calls (cuBLAS, cuDNN) per module."""
+    text = compiled.as_text()
+    return {
+        "fusion": len(re.findall(r"= \S+ fusion\(", text)),
+        "custom_call": len(re.findall(r"custom-call\(", text)),
+        "while": len(re.findall(r" while\(", text)),
+    }
+
+
+def median_ms(fn, repeats: int, steps: int) -> float:
+    """fn() runs `steps` optimizer steps and returns something to block on. Median ms per step over repeats."""
+    jax.block_until_ready(fn())  # warm up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append((time.perf_counter() - t0) * 1e3 / steps)
+    return statistics.median(times)
+
+
+def profile(variant: str, dtype: str) -> dict:
+    config = pusht.get_config(variant)
+    config.dataset.path = dataset_path(variant)
+    config.policy.compute_dtype = dtype
+    steps = _STEPS_PER_CALL.value
+    config.train.num_steps = 100 * steps
+    mesh = training.make_mesh()
+    data = datasets.load_training_data(config)
+    policy = DiffusionPolicy.from_config(config, data.stats, data.action_dim)
+    optimizer = training.make_optimizer(config)
+    example = data.example_obs
+    init = jax.jit(lambda r: training.create_train_state(policy, optimizer, r, example))
+    device_data = training.replicate(data.device_data, mesh)
+    row = {"variant": variant, "dtype": dtype, "conv": _CONV.value, "batch_size": config.train.batch_size}
+
+    def fresh_state():
+        return training.replicate(init(jax.random.PRNGKey(0)), mesh)
+
+    def build(part):
+        """Returns (compiled program, run) for one part; run() does `steps` optimizer steps."""
+        if part in ("scan", "single"):
+            config.train.steps_per_call = steps if part == "scan" else 1
+            step_fn = training.make_train_step(policy, optimizer, config, mesh)
+            box = [fresh_state()]
+            compiled = step_fn.lower(box[0], device_data).compile()
+            calls = 1 if part == "scan" else steps
+
+            def run():
+                for _ in range(calls):
+                    box[0], m = step_fn(box[0], device_data)
+                return m
+
+        elif part == "grad":
+            state = fresh_state()
+            grad_fn = jax.jit(
+                lambda p, d, r: jax.grad(policy.loss)(
+                    p, training.sample_batch(policy, d, r, config.train.batch_size), r
+                )
+            )
+            compiled = grad_fn.lower(state.params, device_data, jax.random.PRNGKey(1)).compile()
+
+            def run():
+                return [grad_fn(state.params, device_data, jax.random.PRNGKey(i)) for i in range(steps)][-1]
+
+        elif part == "update":
+            state = fresh_state()
+            grads = jax.tree.map(lambda p: jnp.full_like(p, 1e-3), state.params)
+
+            def update(s, g):
+                u, opt_state = optimizer.update(g, s.opt_state, s.params)
+                params = optax.apply_updates(s.params, u)
+                decay = training.ema_decay(s.step, config.ema.power, config.ema.max_decay)
+                ema = jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, s.ema_params, params)
+                return s.replace(step=s.step + 1, params=params, ema_params=ema, opt_state=opt_state)
+
+            update_fn = jax.jit(update, donate_argnums=0)
+            compiled = update_fn.lower(state, grads).compile()
+            box = [state]
+
+            def run():
+                for _ in range(steps):
+                    box[0] = update_fn(box[0], grads)
+                return box[0].step
+
+        else:
+            raise ValueError(f"--parts: unknown part {part!r}")
+        return compiled, run
+
+    for part in _PARTS.value:
+        t0 = time.perf_counter()
+        compiled, run = build(part)
+        compile_s = time.perf_counter() - t0
+        ms = median_ms(run, _REPEATS.value, steps)
+        row[part] = {"ms_per_step": ms, "compile_s": compile_s, "kernels": kernel_count(compiled)}
+        print(
+            f"{variant:22s} {dtype:9s} {_CONV.value:6s} {part:7s} {ms:8.3f} ms/step  {row[part]['kernels']}",
+            flush=True,
+        )
+    return row
+
+
+def main(argv):
+    del argv
+    if _CONV.value == "matmul":
+        unet1d.Conv1d = MatmulConv1d
+    rows = [profile(v, d) for v in _VARIANTS.value for d in _DTYPES.value]
+    result = {
+        "device": jax.devices()[0].device_kind,
+        "jax_version": jax.__version__,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "rows": rows,
+    }
+    if _OUT.value:
+        Path(_OUT.value).write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    app.run(main)
