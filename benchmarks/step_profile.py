@@ -38,22 +38,22 @@ from dp_jax.policy import DiffusionPolicy
 
 _PARTS = flags.DEFINE_list("parts", ["scan", "single", "grad", "update"], "What to time.")
 _REPEATS = flags.DEFINE_integer("repeats", 5, "Timed repeats (median is reported).")
-_CONV = flags.DEFINE_enum("conv", "xla", ["xla", "matmul"], "U-Net Conv1d as XLA convolution or im2col matmul.")
+_CONV = flags.DEFINE_enum("conv", "matmul", ["xla", "matmul"], "U-Net Conv1d as im2col matmul or XLA convolution.")
 
 
-class MatmulConv1d(unet1d.Conv1d):
-    """Conv1d as one matrix product over the k shifted copies of the padded input (im2col)."""
+class XlaConv1d(unet1d.Conv1d):
+    """The U-Net's Conv1d through XLA's convolution (lax.conv_general_dilated) instead of im2col matmul."""
 
     @flax.linen.compact
     def __call__(self, x):
-        pad, k, s = self.kernel_size // 2, self.kernel_size, self.stride
-        kernel = self.param("kernel", unet1d.torch_kernel_init, (k, x.shape[-1], self.features))
+        kernel = self.param("kernel", unet1d.torch_kernel_init, (self.kernel_size, x.shape[-1], self.features))
         bias = self.param("bias", flax.linen.initializers.zeros, (self.features,))
         x, kernel, bias = flax.linen.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
-        t_out = (x.shape[1] + 2 * pad - k) // s + 1
-        xp = jnp.pad(x, ((0, 0), (pad, pad), (0, 0)))
-        cols = jnp.concatenate([xp[:, j : j + s * (t_out - 1) + 1 : s] for j in range(k)], axis=-1)
-        return cols @ kernel.reshape(-1, self.features) + bias
+        pad = self.kernel_size // 2
+        y = jax.lax.conv_general_dilated(
+            x, kernel, (self.stride,), ((pad, pad),), dimension_numbers=("NWC", "WIO", "NWC")
+        )
+        return y + bias
 
 
 def kernel_count(compiled) -> dict:
@@ -160,8 +160,8 @@ def profile(variant: str, dtype: str) -> dict:
 
 def main(argv):
     del argv
-    if _CONV.value == "matmul":
-        unet1d.Conv1d = MatmulConv1d
+    if _CONV.value == "xla":
+        unet1d.Conv1d = XlaConv1d
     rows = [profile(v, d) for v in _VARIANTS.value for d in _DTYPES.value]
     result = {
         "device": jax.devices()[0].device_kind,

@@ -159,9 +159,9 @@ def test_conv1d_matches_torch_padding(kernel_size, stride, length):
     x = RNG.normal(size=(2, length, 3)).astype(np.float32)
     layer = Conv1d(4, kernel_size, stride=stride)
     params = layer.init(KEY, x)
-    p = params["params"]["Conv_0"]
+    p = params["params"]
     bias = RNG.normal(size=4).astype(np.float32)  # init bias is zero; make it matter
-    params = {"params": {"Conv_0": {"kernel": p["kernel"], "bias": bias}}}
+    params = {"params": {"kernel": p["kernel"], "bias": bias}}
     out = np.asarray(layer.apply(params, x))
     expected = numpy_conv1d(x, np.asarray(p["kernel"]), bias, stride)
     assert out.shape == expected.shape == (2, (length + 2 * (kernel_size // 2) - kernel_size) // stride + 1, 4)

@@ -9,7 +9,8 @@ Parameters are always float32 (Flax's default ``param_dtype``); ``dtype`` only
 sets the compute dtype, so the same checkpoint can be run in bfloat16.
 """
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -39,10 +40,24 @@ def sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
     return jnp.concatenate([jnp.sin(args), jnp.cos(args)], axis=-1)
 
 
+def correlate1d(x: jax.Array, kernel: jax.Array, stride: int = 1) -> jax.Array:
+    """Unpadded 1-D cross-correlation as one matrix product over k shifted views of x (im2col).
+
+    x: (B, T, C_in), kernel: (k, C_in, C_out) -> (B, (T - k) // stride + 1, C_out); y[t] = sum_j x[t*s + j] @ w[j].
+    One GEMM of depth k*C_in instead of a convolution call: on short sequences (T <= 16 here) XLA's convolution
+    path is much slower (3.9x on a 2-core CPU for the smoke U-Net step; see benchmarks/NOTES.md).
+    """
+    k = kernel.shape[0]
+    t_out = (x.shape[1] - k) // stride + 1
+    cols = jnp.concatenate([x[:, j : j + stride * (t_out - 1) + 1 : stride] for j in range(k)], axis=-1)
+    return cols @ kernel.reshape(-1, kernel.shape[-1])
+
+
 class Conv1d(nn.Module):
     """``torch.nn.Conv1d(C_in, features, k, stride, padding=k//2)``, channels-last.
 
-    (B, T, C_in) -> (B, floor((T + 2*(k//2) - k) / stride) + 1, features).
+    (B, T, C_in) -> (B, floor((T + 2*(k//2) - k) / stride) + 1, features). Kernel (k, C_in, features), bias
+    (features,): PyTorch's parameter count.
     """
 
     features: int
@@ -52,15 +67,12 @@ class Conv1d(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", torch_kernel_init, (self.kernel_size, x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
         pad = self.kernel_size // 2
-        return nn.Conv(
-            self.features,
-            kernel_size=(self.kernel_size,),
-            strides=(self.stride,),
-            padding=((pad, pad),),
-            dtype=self.dtype,
-            kernel_init=torch_kernel_init,
-        )(x)
+        x = jnp.pad(x, ((0, 0), (pad, pad), (0, 0)))
+        return correlate1d(x, kernel, self.stride) + bias
 
 
 class ConvTranspose1d(nn.Module):
@@ -89,16 +101,13 @@ class ConvTranspose1d(nn.Module):
         kernel = self.param("kernel", init, (self.kernel_size, x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
-        edge = self.kernel_size - 1 - self.padding
-        y = jax.lax.conv_general_dilated(
-            x,
-            jnp.flip(kernel, axis=0),
-            window_strides=(1,),
-            padding=((edge, edge),),
-            lhs_dilation=(self.stride,),
-            dimension_numbers=("NWC", "WIO", "NWC"),
+        batch, length, channels = x.shape
+        dilated = (
+            jnp.zeros((batch, (length - 1) * self.stride + 1, channels), x.dtype).at[:, :: self.stride].set(x)
         )
-        return y + bias
+        edge = self.kernel_size - 1 - self.padding
+        dilated = jnp.pad(dilated, ((0, 0), (edge, edge), (0, 0)))
+        return correlate1d(dilated, jnp.flip(kernel, axis=0)) + bias
 
 
 class Conv1dBlock(nn.Module):
