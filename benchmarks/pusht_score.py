@@ -3,7 +3,10 @@ r"""Train a Push-T policy, evaluate it on the paper's 50 test seeds, write the r
   python benchmarks/pusht_score.py --config=configs/pusht.py:keypoint --config.dataset.path=... \
       --workdir=/tmp/run --result=benchmarks/results/pusht_keypoint_cnn.json [--commit=SHA]
 
-The result carries the keys the project's result files share (score, steps, wall-clock, device, versions).
+The result carries the keys the project's result files share (score, steps, wall-clock, device, versions). With
+periodic evaluation (--config.eval.every_steps or --eval_every_fraction) every evaluated policy is listed under
+`checkpoint_scores`, and `mean_score` / `success_rate` are those of the best one: the paper's "max over
+checkpoints" protocol, on the same 50 test seeds (so optimistic by selection); `final_mean_score` is the last one.
 """
 
 from __future__ import annotations
@@ -32,6 +35,11 @@ _TRAIN_BUDGET_S = flags.DEFINE_float(
     None,
     "If set, num_steps is chosen from a timed probe so that training takes about this long.",
 )
+_EVAL_EVERY_FRACTION = flags.DEFINE_float(
+    "eval_every_fraction",
+    None,
+    "With --train_budget_s: evaluate the EMA policy every this fraction of the run (0.2: five evaluations).",
+)
 
 
 def steps_for_budget(config, budget_s: float) -> int:
@@ -48,37 +56,60 @@ def steps_for_budget(config, budget_s: float) -> int:
     return steps
 
 
+def checkpoint_results(workdir: Path) -> list[dict]:
+    """The results.json of every eval_<step>/ directory the training run wrote, in step order."""
+    found = [
+        (int(d.name.split("_")[1]), d / "results.json") for d in workdir.glob("eval_*") if d.name[5:].isdigit()
+    ]
+    return [dict(json.loads(p.read_text()), step=step) for step, p in sorted(found) if p.exists()]
+
+
 def main(argv):
     del argv
     config = _CONFIG.value
+    workdir = Path(_WORKDIR.value)
     if _TRAIN_BUDGET_S.value:
         config.train.num_steps = steps_for_budget(config, _TRAIN_BUDGET_S.value)
         config.train.checkpoint_every = config.train.num_steps
-    summary = train.train_and_evaluate(config, _WORKDIR.value)
-    policy, params, config, step = evaluate.load_policy(_WORKDIR.value)
-    r = evaluate.evaluate_policy(
-        policy,
-        params,
-        config,
-        Path(_WORKDIR.value) / f"eval_{step}",
-        num_episodes=_EVAL_EPISODES.value,
-        video_episodes=0,
-    )
+        if _EVAL_EVERY_FRACTION.value:
+            unit = config.train.log_every
+            config.eval.every_steps = max(
+                unit, int(config.train.num_steps * _EVAL_EVERY_FRACTION.value) // unit * unit
+            )
+    config.eval.num_episodes = _EVAL_EPISODES.value
+    config.eval.video_episodes = 0
+    summary = train.train_and_evaluate(config, workdir)
+    evals = checkpoint_results(workdir)
+    if not evals or evals[-1]["step"] != summary["train_steps"]:  # no periodic evaluation of the final policy
+        policy, params, config, step = evaluate.load_policy(workdir)
+        evaluate.evaluate_policy(
+            policy, params, config, workdir / f"eval_{step}", num_episodes=_EVAL_EPISODES.value, video_episodes=0
+        )
+        evals = checkpoint_results(workdir)
+    best = max(evals, key=lambda r: r["mean_score"])
+    final = evals[-1]
     result = {
         "config": f"pusht {config.obs_type} {config.policy.backbone}",
-        "mean_score": r["mean_score"],
-        "success_rate": r["success_rate"],
-        "n_episodes": r["n_episodes"],
-        "seeds": r["seeds"],
-        "episode_max_reward": r["episode_max_reward"],
-        "sampler": r["sampler"],
-        "num_inference_steps": r["num_inference_steps"],
+        "mean_score": best["mean_score"],
+        "success_rate": best["success_rate"],
+        "n_episodes": best["n_episodes"],
+        "seeds": best["seeds"],
+        "episode_max_reward": best["episode_max_reward"],
+        "best_step": best["step"],
+        "final_mean_score": final["mean_score"],
+        "final_success_rate": final["success_rate"],
+        "checkpoint_scores": [
+            {"step": r["step"], "mean_score": r["mean_score"], "success_rate": r["success_rate"]} for r in evals
+        ],
+        "sampler": best["sampler"],
+        "num_inference_steps": best["num_inference_steps"],
         "train_steps": summary["train_steps"],
         "train_wall_s": summary["train_wall_s"],
         "samples_per_s": summary["samples_per_s"],
         "batch_size": config.train.batch_size,
         "compute_dtype": config.policy.compute_dtype,
-        "eval_wall_s": r["eval_wall_s"],
+        "steps_per_call": config.train.steps_per_call,
+        "eval_wall_s": sum(r["eval_wall_s"] for r in evals),
         "device": jax.devices()[0].device_kind,
         "jax_version": jax.__version__,
         "commit": _COMMIT.value,
