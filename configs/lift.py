@@ -6,8 +6,8 @@ Needs no data: on first use the training loop generates ``dataset.n_demos`` expe
 Variants (``--config=configs/lift.py:<variant>``):
   state  low-dim state (20-dim obs), the paper's CNN (U-Net 256/512/1024), DDPM 100 steps; sized for a GPU
          (30k steps: ~3.5 min of training on an H200 at the Push-T keypoint rate, 6.9 ms/step)  (default)
-  cpu    a small U-Net (32/64/128) for a 2-core CPU: ~10 min with demo generation and evaluation (not yet shown
-         to lift the cube at this step count)
+  cpu    a small U-Net (32/64/128) for a 2-core CPU: about 10 min with demo generation and evaluation
+         (the README's first command)
   smoke  tiny, for tests: a handful of steps on a few demos
 
 Observation ``obs`` = eef_pos 3, eef_rot6d 6, gripper_width 1, cube_pos 3, cube_quat 4, eef_to_cube 3 (raw units);
@@ -102,22 +102,23 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
     c.eval.video_episodes = 0
 
     if variant == "cpu":
-        # Sized from measurements on the shared 2-core CPU (load 4-6): demos 67 s, training 1.3 steps/s after a
-        # ~40 s compile, evaluation (64 episodes x 80 steps, compile included) 138 s. Whether 500 steps lift the
-        # cube has NOT been verified (100 steps: 0/64).
+        # Sized for a 2-core CPU. Measured there (2026-12-13): demos 56 s, training ~17 steps/s after a ~40 s
+        # compile; 4,000 steps lifted the cube in 18/32 episodes (56%). The small network takes a 10x larger
+        # learning rate than the paper's (1e-4 left the loss at 0.36 after 2,000 steps; 1e-3 reaches 0.03).
         c.dataset.n_demos = 100
         c.dataset.val_ratio = 0.0
         c.policy.unet.down_dims = (32, 64, 128)
         c.policy.unet.diffusion_step_embed_dim = 32
         c.diffusion.sampler = "ddim"
         c.diffusion.num_inference_steps = 10
+        c.optim.learning_rate = 1e-3
+        c.optim.warmup_steps = 200
         c.train.batch_size = 64
-        c.train.num_steps = 500
+        c.train.num_steps = 6000
         c.train.steps_per_call = 50
-        c.train.log_every = 100
-        c.train.checkpoint_every = 500
-        c.optim.warmup_steps = 100
-        c.eval.num_episodes = 32
+        c.train.log_every = 500
+        c.train.checkpoint_every = 2000
+        c.eval.num_episodes = 64
         c.eval.max_steps = 80
     elif variant == "smoke":
         c.dataset.n_demos = 4
