@@ -6,19 +6,22 @@ r"""Where a training step's time goes: the whole step against its parts, and how
 For each variant it times (ms per optimizer step, steady state, median of --repeats):
   scan        the training step as `dp_jax.train` runs it: config.train.steps_per_call steps in one lax.scan
   single      one step per compiled call, dispatched back to back from Python
-  grad        loss and gradients only (one step per call)
-  update      AdamW + EMA only, on fixed gradients (one step per call)
-and counts the kernels XLA emits for one step (fusions, library calls) from the compiled HLO. Run it once per
+  grad        loss and gradients only, `steps` of them in one lax.scan
+  update      AdamW + EMA only (training.apply_gradients), on fixed gradients, in one lax.scan
+and counts the kernels XLA emits for one step (fusions, library calls) from the compiled HLO. With --trace it also
+profiles each part (jax.profiler) and lists the kernels that take the most device time. Run it once per
 XLA_FLAGS setting to compare launch modes (for example command buffers over while loops).
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import os
 import re
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -27,7 +30,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import flax.linen
 import jax
 import jax.numpy as jnp
-import optax
 from absl import app, flags
 from train_throughput import _DTYPES, _OUT, _STEPS_PER_CALL, _VARIANTS, dataset_path
 
@@ -38,6 +40,7 @@ from dp_jax.policy import DiffusionPolicy
 
 _PARTS = flags.DEFINE_list("parts", ["scan", "single", "grad", "update"], "What to time.")
 _REPEATS = flags.DEFINE_integer("repeats", 5, "Timed repeats (median is reported).")
+_TRACE = flags.DEFINE_bool("trace", False, "Profile two calls of each part and summarize GPU kernel time by name.")
 _CONV = flags.DEFINE_enum("conv", "matmul", ["xla", "matmul"], "U-Net Conv1d as im2col matmul or XLA convolution.")
 
 
@@ -63,6 +66,36 @@ def kernel_count(compiled) -> dict:
         "fusion": len(re.findall(r"= \S+ fusion\(", text)),
         "custom_call": len(re.findall(r"custom-call\(", text)),
         "while": len(re.findall(r" while\(", text)),
+    }
+
+
+def trace_summary(run, calls: int = 2, top: int = 25) -> dict:
+    """Runs run() `calls` times under jax.profiler and sums device-event time per line and per kernel name.
+
+    Returns {"lines": {line: ms}, "top": [{"line", "name", "ms", "count"}]}, times per call (divided by calls).
+    """
+    trace_dir = tempfile.mkdtemp(prefix="dp_jax_trace_")
+    with jax.profiler.trace(trace_dir):
+        for _ in range(calls):
+            jax.block_until_ready(run())
+    (path,) = Path(trace_dir).rglob("*.xplane.pb")
+    lines, kernels = collections.Counter(), collections.Counter()
+    counts = collections.Counter()
+    for plane in jax.profiler.ProfileData.from_file(str(path)).planes:
+        if not plane.name.startswith("/device:"):
+            continue
+        for line in plane.lines:
+            for event in line.events:
+                ms = event.duration_ns / 1e6 / calls
+                lines[line.name] += ms
+                kernels[(line.name, event.name)] += ms
+                counts[(line.name, event.name)] += 1
+    return {
+        "lines": dict(lines.most_common()),
+        "top": [
+            {"line": ln, "name": name, "ms": ms, "count": counts[(ln, name)] // calls}
+            for (ln, name), ms in kernels.most_common(top)
+        ],
     }
 
 
@@ -109,36 +142,41 @@ def profile(variant: str, dtype: str) -> dict:
                     box[0], m = step_fn(box[0], device_data)
                 return m
 
-        elif part == "grad":
+        elif part == "grad":  # loss and gradients in a scan; params move by 1e-12 * grad so nothing is hoisted
             state = fresh_state()
-            grad_fn = jax.jit(
-                lambda p, d, r: jax.grad(policy.loss)(
-                    p, training.sample_batch(policy, d, r, config.train.batch_size), r
-                )
-            )
-            compiled = grad_fn.lower(state.params, device_data, jax.random.PRNGKey(1)).compile()
+
+            def grad_steps(params, d, rng):
+                def body(p, r):
+                    batch = training.sample_batch(policy, d, r, config.train.batch_size)
+                    g = jax.grad(policy.loss)(p, batch, r)
+                    return jax.tree.map(lambda x, y: x - 1e-12 * y, p, g), None
+
+                return jax.lax.scan(body, params, jax.random.split(rng, steps))[0]
+
+            grad_fn = jax.jit(grad_steps, donate_argnums=0)
+            box = [state.params]
+            compiled = grad_fn.lower(box[0], device_data, jax.random.PRNGKey(1)).compile()
 
             def run():
-                return [grad_fn(state.params, device_data, jax.random.PRNGKey(i)) for i in range(steps)][-1]
+                box[0] = grad_fn(box[0], device_data, jax.random.PRNGKey(1))
+                return box[0]
 
-        elif part == "update":
+        elif part == "update":  # AdamW + EMA (training.apply_gradients) in a scan, on fixed gradients
             state = fresh_state()
             grads = jax.tree.map(lambda p: jnp.full_like(p, 1e-3), state.params)
 
-            def update(s, g):
-                u, opt_state = optimizer.update(g, s.opt_state, s.params)
-                params = optax.apply_updates(s.params, u)
-                decay = training.ema_decay(s.step, config.ema.power, config.ema.max_decay)
-                ema = jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, s.ema_params, params)
-                return s.replace(step=s.step + 1, params=params, ema_params=ema, opt_state=opt_state)
+            def update_steps(s, g):
+                def body(c, _):
+                    return training.apply_gradients(c, g, optimizer, config.ema.power, config.ema.max_decay), None
 
-            update_fn = jax.jit(update, donate_argnums=0)
-            compiled = update_fn.lower(state, grads).compile()
+                return jax.lax.scan(body, s, None, length=steps)[0]
+
+            update_fn = jax.jit(update_steps, donate_argnums=0)
             box = [state]
+            compiled = update_fn.lower(box[0], grads).compile()
 
             def run():
-                for _ in range(steps):
-                    box[0] = update_fn(box[0], grads)
+                box[0] = update_fn(box[0], grads)
                 return box[0].step
 
         else:
@@ -151,6 +189,10 @@ def profile(variant: str, dtype: str) -> dict:
         compile_s = time.perf_counter() - t0
         ms = median_ms(run, _REPEATS.value, steps)
         row[part] = {"ms_per_step": ms, "compile_s": compile_s, "kernels": kernel_count(compiled)}
+        if _TRACE.value:
+            row[part]["trace"] = trace_summary(run)
+            for k in row[part]["trace"]["top"][:12]:
+                print(f"    {k['ms']:8.3f} ms x{k['count']:<5d} {k['line'][:24]:24s} {k['name'][:90]}")
         print(
             f"{variant:22s} {dtype:9s} {_CONV.value:6s} {part:7s} {ms:8.3f} ms/step  {row[part]['kernels']}",
             flush=True,

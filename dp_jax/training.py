@@ -90,6 +90,17 @@ def sample_batch(policy: DiffusionPolicy, data: DeviceData, rng: jax.Array, batc
     return batch
 
 
+def apply_gradients(
+    state: TrainState, grads, optimizer: optax.GradientTransformation, ema_power: float, ema_max_decay: float
+) -> TrainState:
+    """One AdamW update of state.params from grads, then the EMA update of state.ema_params; step + 1."""
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    decay = ema_decay(state.step, ema_power, ema_max_decay)
+    ema_params = jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, state.ema_params, params)
+    return state.replace(step=state.step + 1, params=params, ema_params=ema_params, opt_state=opt_state)
+
+
 def make_train_step(
     policy: DiffusionPolicy, optimizer: optax.GradientTransformation, config: ml_collections.ConfigDict, mesh: Mesh
 ) -> Callable:
@@ -108,18 +119,8 @@ def make_train_step(
         batch = sample_batch(policy, data, batch_rng, batch_size)
         batch = jax.lax.with_sharding_constraint(batch, batch_sharding)
         loss, grads = jax.value_and_grad(policy.loss)(state.params, batch, loss_rng)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
-        decay = ema_decay(state.step, power, max_decay)
-        ema_params = jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, state.ema_params, params)
-        new_state = TrainState(
-            step=state.step + 1,
-            params=params,
-            ema_params=ema_params,
-            opt_state=opt_state,
-            rng=jax.random.key_data(rng),
-        )
-        return new_state, loss
+        new_state = apply_gradients(state, grads, optimizer, power, max_decay)
+        return new_state.replace(rng=jax.random.key_data(rng)), loss
 
     def train_step(state: TrainState, data: DeviceData):
         state, losses = jax.lax.scan(
