@@ -35,6 +35,11 @@ _TRAIN_BUDGET_S = flags.DEFINE_float(
     None,
     "If set, num_steps is chosen from a timed probe so that training takes about this long.",
 )
+_MJX_VS_REFERENCE = flags.DEFINE_string(
+    "mjx_vs_reference",
+    None,
+    "If set, every evaluation also runs in MJX Push-T (config.eval.envs) and this JSON compares the two simulators.",
+)
 _EVAL_EVERY_FRACTION = flags.DEFINE_float(
     "eval_every_fraction",
     None,
@@ -56,12 +61,41 @@ def steps_for_budget(config, budget_s: float) -> int:
     return steps
 
 
-def checkpoint_results(workdir: Path) -> list[dict]:
-    """The results.json of every eval_<step>/ directory the training run wrote, in step order."""
-    found = [
-        (int(d.name.split("_")[1]), d / "results.json") for d in workdir.glob("eval_*") if d.name[5:].isdigit()
+def checkpoint_results(workdir: Path, suffix: str = "") -> list[dict]:
+    """The results.json of every eval_<step><suffix>/ directory the training run wrote, in step order."""
+    found = []
+    for d in workdir.glob(f"eval_*{suffix}"):
+        step = d.name[len("eval_") : len(d.name) - len(suffix)]
+        if step.isdigit() and (d / "results.json").exists():
+            found.append((int(step), d / "results.json"))
+    return [dict(json.loads(p.read_text()), step=step) for step, p in sorted(found)]
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+def mjx_vs_reference(gym_evals: list[dict], mjx_evals: list[dict]) -> dict:
+    """Per-checkpoint scores of the same policies in gym-pusht and MJX Push-T, and the largest gap."""
+    mjx = {r["step"]: r for r in mjx_evals}
+    rows = [
+        {
+            "step": g["step"],
+            "reference_mean_score": g["mean_score"],
+            "mjx_mean_score": mjx[g["step"]]["mean_score"],
+            "reference_success_rate": g["success_rate"],
+            "mjx_success_rate": mjx[g["step"]]["success_rate"],
+        }
+        for g in gym_evals
+        if g["step"] in mjx
     ]
-    return [dict(json.loads(p.read_text()), step=step) for step, p in sorted(found) if p.exists()]
+    return {
+        "checkpoints": rows,
+        "max_abs_score_gap": max(abs(r["reference_mean_score"] - r["mjx_mean_score"]) for r in rows),
+    }
 
 
 def main(argv):
@@ -76,6 +110,8 @@ def main(argv):
             config.eval.every_steps = max(
                 unit, int(config.train.num_steps * _EVAL_EVERY_FRACTION.value) // unit * unit
             )
+    if _MJX_VS_REFERENCE.value:
+        config.eval.envs = ("pusht_gym", "pusht_mjx")
     config.eval.num_episodes = _EVAL_EPISODES.value
     config.eval.video_episodes = 0
     summary = train.train_and_evaluate(config, workdir)
@@ -115,11 +151,14 @@ def main(argv):
         "commit": _COMMIT.value,
         "date": datetime.date.today().isoformat(),
     }
-    out = Path(_RESULT.value)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, out)
+    write_json_atomic(Path(_RESULT.value), result)
+    if _MJX_VS_REFERENCE.value:
+        shared = {
+            k: result[k] for k in ("config", "n_episodes", "seeds", "device", "jax_version", "commit", "date")
+        }
+        comparison = dict(shared, **mjx_vs_reference(evals, checkpoint_results(workdir, "_pusht_mjx")))
+        write_json_atomic(Path(_MJX_VS_REFERENCE.value), comparison)
+        print(f"MJX vs gym-pusht: max |score gap| {comparison['max_abs_score_gap']:.3f} over the checkpoints")
     print(json.dumps({k: v for k, v in result.items() if k not in ("seeds", "episode_max_reward")}, indent=2))
 
 

@@ -92,6 +92,7 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
 
     c.eval = ml_collections.ConfigDict()
     c.eval.every_steps = 0  # periodic rollouts during training; 0 disables
+    c.eval.envs = ()  # simulators for those rollouts; () = the task's default (see dp_jax.evaluate.ENVS)
     c.eval.at_end = False  # roll out the final policy when training ends
     c.eval.num_episodes = 50
     c.eval.first_seed = 100_000

@@ -77,6 +77,16 @@ DEFAULT_ENVS = {"pusht": "pusht_gym", "lift_mjx": "lift_mjx"}
 ENVS = ("pusht_gym", "pusht_mjx", "lift_mjx")
 
 
+def resolve_env(config: ml_collections.ConfigDict, env: str | None) -> str:
+    """env, or the task's default simulator when None; ValueError if it cannot evaluate config.task."""
+    env = env or DEFAULT_ENVS.get(config.task)
+    if env not in ENVS or (env.startswith("pusht") != (config.task == "pusht")):
+        raise ValueError(
+            f"env {env!r} is not an evaluation environment for task {config.task!r} (choose from {', '.join(ENVS)})"
+        )
+    return env
+
+
 def evaluate_policy(
     policy: DiffusionPolicy,
     params,
@@ -95,9 +105,7 @@ def evaluate_policy(
     env: "pusht_gym" (the reference simulator, one gym-pusht env per episode on the host; the default for Push-T)
     or "pusht_mjx" / "lift_mjx" (all episodes in one compiled program; see dp_jax.rollout).
     """
-    env = env or DEFAULT_ENVS.get(config.task)
-    if env not in ENVS or (env.startswith("pusht") != (config.task == "pusht")):
-        raise ValueError(f"--env={env}: not an evaluation environment for task {config.task!r}")
+    env = resolve_env(config, env)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     num_episodes = num_episodes or config.eval.num_episodes

@@ -6,7 +6,8 @@ Resumes from the latest checkpoint when DIR already has one. Writes to DIR:
   checkpoints/<step>/   orbax checkpoints (params, EMA params, optimizer state, step, RNG) + config and stats JSON
   tb/                   TensorBoard scalars (loss, learning rate, validation loss, rollout scores)
   train_summary.json    steps, wall-clock and throughput of the run
-  eval_<step>/          rollout results and a video, when periodic evaluation is on
+  eval_<step>/          rollout results and a video, when periodic evaluation is on (eval_<step>_<env>/ for the
+                        second and later simulators of config.eval.envs)
 """
 
 from __future__ import annotations
@@ -53,6 +54,14 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
         )
 
     data = datasets.load_training_data(config)
+    if config.eval.every_steps or config.eval.at_end:
+        from dp_jax import evaluate  # checked before training, not after it
+
+        for env in config.eval.get("envs") or ():
+            try:
+                evaluate.resolve_env(config, env)
+            except ValueError as e:
+                raise ValueError(f"config.eval.envs: {e}") from None
     policy = DiffusionPolicy.from_config(config, data.stats, data.action_dim)
     optimizer = training.make_optimizer(config)
     example_obs = data.example_obs  # (1, To, ...)
@@ -139,16 +148,20 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
         if periodic or (step >= t.num_steps and (config.eval.every_steps or config.eval.at_end)):
             from dp_jax import evaluate
 
-            result = evaluate.evaluate_policy(
-                policy, state.ema_params, config, workdir / f"eval_{step}", num_episodes=config.eval.num_episodes
-            )
-            writer.add_scalar("eval/mean_score", result["mean_score"], step)
-            writer.add_scalar("eval/success_rate", result["success_rate"], step)
-            print(
-                f"step {step}: mean_score {result['mean_score']:.3f}, success_rate {result['success_rate']:.3f} "
-                f"over {result['n_episodes']} episodes ({result['env']}); results in {workdir / f'eval_{step}'}",
-                flush=True,
-            )
+            for i, env in enumerate(config.eval.get("envs") or (None,)):  # None: the task's default simulator
+                out_dir = workdir / (f"eval_{step}" if i == 0 else f"eval_{step}_{env}")
+                result = evaluate.evaluate_policy(
+                    policy, state.ema_params, config, out_dir, num_episodes=config.eval.num_episodes, env=env
+                )
+                tag = "eval" if i == 0 else f"eval_{env}"
+                writer.add_scalar(f"{tag}/mean_score", result["mean_score"], step)
+                writer.add_scalar(f"{tag}/success_rate", result["success_rate"], step)
+                print(
+                    f"step {step}: mean_score {result['mean_score']:.3f}, success_rate "
+                    f"{result['success_rate']:.3f} over {result['n_episodes']} episodes ({result['env']}); "
+                    f"results in {out_dir}",
+                    flush=True,
+                )
         paused_s += time.time() - t_pause
     bar.close()
     writer.close()

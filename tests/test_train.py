@@ -55,9 +55,16 @@ def test_smoke_train_is_killed_resumes_and_evaluates(tmp_path):
     killed_at = _finished_steps(workdir)
     assert killed_at and killed_at[-1] < 2000, "the run should have been killed mid-training after a checkpoint"
 
-    # 2. The same command resumes from the latest complete checkpoint and finishes.
-    r = _run(_train_cmd(workdir, "--config.train.num_steps=60"))
+    # 2. The same command resumes from the latest complete checkpoint, finishes, and rolls the final policy out in
+    #    both Push-T simulators (config.eval.envs).
+    envs = "--config.eval.envs=('pusht_gym','pusht_mjx')"
+    r = _run(_train_cmd(workdir, "--config.train.num_steps=60", "--config.eval.at_end=true", envs))
     assert r.returncode == 0, r.stderr[-2000:]
+    final = _finished_steps(workdir)[-1]
+    for name, env in ((f"eval_{final}", "pusht_gym"), (f"eval_{final}_pusht_mjx", "pusht_mjx")):
+        res = json.loads((workdir / name / "results.json").read_text())
+        assert res["env"] == env and res["n_episodes"] == 2, name
+        assert f"({env}); results in {workdir / name}" in r.stdout
     assert f"resumed from {workdir / 'checkpoints' / str(killed_at[-1])}" in r.stdout
     assert _finished_steps(workdir)[-1] == max(60, killed_at[-1])
     assert not [p for p in (workdir / "checkpoints").iterdir() if "tmp" in p.name], "temporary checkpoint left"
@@ -116,6 +123,14 @@ def test_dataset_without_episode_ends_is_one_line(tmp_path):
     zarr.open_group(str(bad), mode="w", zarr_format=2).create_group("data")
     line = _one_line_error(_run(_train_cmd(tmp_path / "run", f"--config.dataset.path={bad}")))
     assert str(bad) in line and "meta/episode_ends" in line
+
+
+def test_unknown_eval_env_is_one_line_before_training(tmp_path):
+    line = _one_line_error(
+        _run(_train_cmd(tmp_path / "run", "--config.eval.at_end=true", "--config.eval.envs=('lift_mjx',)"))
+    )
+    assert "config.eval.envs" in line and "'lift_mjx'" in line and "'pusht'" in line
+    assert not (tmp_path / "run" / "checkpoints").exists(), "nothing may be trained or saved"
 
 
 def test_unknown_config_key_is_an_error_naming_it(tmp_path):
