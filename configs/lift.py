@@ -100,7 +100,7 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
     c.eval.num_episodes = 500
     c.eval.first_seed = 100_000
     c.eval.max_steps = 100  # 10 s at 10 Hz (LiftConfig.max_steps); the expert lifts within ~50
-    c.eval.video_episodes = 0
+    c.eval.video_episodes = 4  # rollouts.mp4 from envs/lift_mjx/render.py (no OpenGL needed)
 
     if variant == "cpu":
         # Sized for a 2-core CPU. Measured there (2026-12-13): demos 56 s, training ~17 steps/s after a ~40 s
@@ -136,4 +136,5 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         c.optim.warmup_steps = 2
         c.eval.num_episodes = 2
         c.eval.max_steps = 16
+        c.eval.video_episodes = 1
     return c

@@ -110,8 +110,6 @@ def evaluate_policy(
     out_dir.mkdir(parents=True, exist_ok=True)
     num_episodes = num_episodes or config.eval.num_episodes
     video_episodes = config.eval.video_episodes if video_episodes is None else min(video_episodes, num_episodes)
-    if env == "lift_mjx":
-        video_episodes = 0  # no renderer for Lift yet
     seeds = list(range(config.eval.first_seed, config.eval.first_seed + num_episodes))
     kwargs = {k: v for k, v in (("sampler", sampler), ("num_inference_steps", steps)) if v}
     video_path = out_dir / "rollouts.mp4" if video_episodes else None

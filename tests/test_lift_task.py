@@ -6,6 +6,7 @@ import contextlib
 import importlib.util
 import io
 import json
+import os
 import shutil
 import time
 from pathlib import Path
@@ -140,7 +141,7 @@ def test_config_variants(variant):
     assert c.n_obs_steps + c.n_action_steps - 1 <= c.horizon and c.horizon % 4 == 0  # 2 U-Net downsamplings
     assert tuple(c.policy.lowdim_keys) == ("obs",) and tuple(c.policy.image_keys) == ()
     assert c.dataset.path == f"data/lift_mjx/lift_{c.dataset.n_demos}.zarr"
-    assert c.eval.every_steps == 0 and c.eval.video_episodes == 0
+    assert c.eval.every_steps == 0 and 0 < c.eval.video_episodes <= c.eval.num_episodes
     assert c.train.num_steps % c.train.checkpoint_every == 0
     # Same layout as the Push-T config, so the training loop and evaluation read every field they expect.
     flat = lambda d, p="": {
@@ -163,3 +164,33 @@ def test_config_defaults_and_overrides():
     assert state.dataset.path == "/data/mine.zarr"
     with pytest.raises(ValueError, match="unknown variant"):
         load_config("lift", "image")
+
+
+def test_embedded_default_trains_evaluates_and_writes_a_video(tmp_path):
+    """The README's first command, at smoke size: demos made on first use, training, MJX evaluation, video."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    demos, workdir = tmp_path / "lift_4.zarr", tmp_path / "run"
+    cmd = [
+        sys.executable,
+        "-m",
+        "dp_jax.train",
+        "--config=configs/lift.py:smoke",
+        f"--config.dataset.path={demos}",
+        f"--workdir={workdir}",
+    ]
+    r = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600, env=dict(os.environ))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "expert success rate" in r.stdout + r.stderr and (demos / "meta" / "episode_ends").exists()
+    result = json.loads((workdir / "eval_10" / "results.json").read_text())
+    assert result["env"] == "lift_mjx" and result["n_episodes"] == 2
+    assert f"success_rate {result['success_rate']:.3f} over 2 episodes (lift_mjx)" in r.stdout
+    video = workdir / "eval_10" / "rollouts.mp4"
+    assert video.stat().st_size > 1000
+    import imageio.v3 as iio
+
+    frames = iio.imread(video)
+    assert frames.shape[1:] == (120, 160, 3) and len(frames) == 17  # the reset frame + 16 control steps
+    assert str(workdir / "checkpoints") in r.stdout

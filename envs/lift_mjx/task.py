@@ -28,6 +28,7 @@ import numpy as np
 
 from dp_jax.data.replay_buffer import DatasetError, ReplayBuffer, load_zarr_replay_buffer
 from envs.lift_mjx.env import ACTION_DIM, OBS_DIM, LiftEnv, LiftState
+from envs.lift_mjx.render import make_renderer
 
 _MAKE_DEMOS = Path(__file__).resolve().parents[2] / "tools" / "make_demos.py"
 
@@ -138,7 +139,8 @@ def lift_env_for_rollout(env: LiftEnv | None = None):
     """``env`` (default: :func:`default_env`) as a :class:`dp_jax.rollout.BatchedEnv` of single-env functions.
 
     observe -> ``{"obs": (OBS_DIM,)}`` raw; reward -> (success as float32 (), success bool ()), so the per-episode
-    max reward is 1 for an episode that lifted the cube at some step and the mean score equals the success rate.
+    max reward is 1 for an episode that lifted the cube at some step and the mean score equals the success rate;
+    render -> (120, 160, 3) uint8 frame (:mod:`envs.lift_mjx.render`, no OpenGL needed).
     """
     from dp_jax.rollout import BatchedEnv
 
@@ -151,7 +153,12 @@ def lift_env_for_rollout(env: LiftEnv | None = None):
         success = env.success(state)
         return success.astype(jnp.float32), success
 
-    return BatchedEnv(step=env.step, observe=observe, reward=reward)
+    draw = make_renderer(env.mj_model)
+
+    def render(state: LiftState) -> jax.Array:
+        return draw(state.data)
+
+    return BatchedEnv(step=env.step, observe=observe, reward=reward, render=render)
 
 
 def initial_states(seed: int, n: int, env: LiftEnv | None = None) -> LiftState:
