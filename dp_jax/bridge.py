@@ -18,7 +18,8 @@ are dropped, the rest are limited to --max_step per action from the command befo
 time_from_start = i * dt). A new chunk replaces the previous chunk's not-yet-executed tail (the robot side keeps
 the older actions due before its first one).
 
-Watchdog: when any input topic has had no valid message for --stale_ms, the bridge publishes one empty
+Watchdog (armed once every input topic has delivered a valid message): when any input topic has had no valid
+message for --stale_ms, the bridge publishes one empty
 JointTrajectory (ROS 2 controllers read it as "stop and hold the current position") and nothing else until
 every stream is fresh again.
 
@@ -215,13 +216,13 @@ class Bridge:
                 anchor = anchor_buf.stamps[-1] if anchor_buf.stamps else None
             if self._stop.is_set():
                 break
+            if any(a is None for a in arrivals.values()):
+                continue  # the watchdog arms once every stream has delivered: until then nothing is published
             stale = scheduling.stale_streams(arrivals, time.monotonic_ns(), stale_ns)
-            if stale and any(a is not None for a in arrivals.values()):
+            if stale:
                 if not self.holding:
                     self._hold(stale)
                 continue
-            if stale:
-                continue  # nothing received yet: not started, nothing to hold
             if self.holding:
                 self.holding = False
                 print("bridge: all streams fresh again, resuming", file=sys.stderr, flush=True)

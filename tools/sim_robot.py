@@ -13,7 +13,7 @@ tail from its first point on; an empty one means hold the current position), and
 The episode starts at the first trajectory and lasts --max_steps
 env steps (or until the block covers the goal); before a first target arrives, and after a hold, the pusher
 holds its position. Writes --out: max reward, steps, every executed action's due and execution time, every
-received trajectory's arrival time and point times.
+received trajectory's arrival time, stamp and point times.
 
 Fault injection for tests: --stop_camera_after=N stops the camera after N published frames;
 --nan_state_at=N publishes a NaN pusher position as the N-th joint-state message.
@@ -69,7 +69,7 @@ class Schedule:
         arrival = time.time_ns()
         times = msg.times_ns
         with self.lock:
-            self.received.append({"arrival_ns": arrival, "times_ns": times.tolist()})
+            self.received.append({"arrival_ns": arrival, "stamp_ns": msg.stamp_ns, "times_ns": times.tolist()})
             if len(times) == 0:
                 self.times, self.actions, self.hold = self.times[:0], self.actions[:0], True
             elif msg.positions.shape == (len(times), self.actions.shape[1]) and np.isfinite(msg.positions).all():
