@@ -192,7 +192,7 @@ def test_dds_samples_are_rosbags_cdr_and_round_trip(msg_type):
         np.testing.assert_array_equal(back.positions, msg.positions)
 
 
-def test_ros_names_and_lazy_imports():
+def test_ros_names_and_robot_host_imports():
     import subprocess
     import sys
 
@@ -204,7 +204,11 @@ def test_ros_names_and_lazy_imports():
     with pytest.raises(ValueError, match="expected an absolute ROS 2 name"):
         dds.dds_topic_name("camera")
     code = (
-        "import sys, dp_jax, dp_jax.bridge, dp_jax.transport; assert 'cyclonedds' not in sys.modules; import rclpy"
+        "import sys, dp_jax, dp_jax.bridge, dp_jax.transport; assert 'cyclonedds' not in sys.modules\n"
+        "import dp_jax.runtime, dp_jax.transport.dds\n"
+        "heavy = {'flax', 'optax', 'orbax', 'gym_pusht', 'pymunk', 'mujoco'} & {k.split('.')[0] for k in sys.modules}\n"
+        "assert not heavy, heavy\n"
+        "import rclpy"
     )
     r = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=60)
     assert "No module named 'rclpy'" in r.stderr  # the import guard's premise: rclpy is absent here
