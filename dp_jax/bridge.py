@@ -208,12 +208,14 @@ class Bridge:
         stale_ns = int(self.cfg.stale_ms * 1e6)
         wait_s = min(self.dt_ns, stale_ns) / 4e9
         min_gap = (self.cfg.replan_every - 0.5) * self.dt_ns
+        seen = None  # the newest anchor frame looked at
         while not self._stop.is_set():
             with self._lock:
-                self._new_frame.wait(timeout=wait_s)
-                arrivals = {t: b.arrival_ns for t, b in self.buffers.items()}
                 anchor_buf = self.buffers[self.cfg.camera_topics[0]]
-                anchor = anchor_buf.stamps[-1] if anchor_buf.stamps else None
+                if not anchor_buf.stamps or anchor_buf.stamps[-1] == seen:
+                    self._new_frame.wait(timeout=wait_s)  # no frame since the last look: wait for one
+                arrivals = {t: b.arrival_ns for t, b in self.buffers.items()}
+                anchor = seen = anchor_buf.stamps[-1] if anchor_buf.stamps else None
             if self._stop.is_set():
                 break
             if any(a is None for a in arrivals.values()):
