@@ -86,6 +86,8 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
     c.train.batch_size = 64 if obs_type == "image" else 256
     c.train.num_steps = 60_000 if obs_type == "image" else 40_000
     c.train.steps_per_call = 50  # optimizer steps per compiled call
+    c.train.num_devices = 0  # devices of the data-parallel mesh; 0: all (every process's, under jax.distributed)
+    c.train.shard_params = False  # True: parameters, EMA and optimizer moments split over devices (FSDP-style)
     c.train.log_every = 500
     c.train.checkpoint_every = 5_000
     c.train.max_checkpoints = 2

@@ -47,7 +47,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
     """Trains (resuming if workdir has a checkpoint), checkpoints, evaluates periodically. Returns the summary."""
     workdir = Path(workdir)
     t_start = time.time()
-    mesh = training.make_mesh()
+    mesh = training.make_mesh(config.train.get("num_devices", 0))
     if config.train.batch_size % mesh.size:
         raise ValueError(
             f"config.train.batch_size={config.train.batch_size} is not divisible by the {mesh.size} devices"
@@ -69,15 +69,18 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
     ckpt = checkpoint.Checkpointer(workdir, max_to_keep=config.train.max_checkpoints)
     rng = jax.random.PRNGKey(config.seed)
     abstract = jax.eval_shape(lambda r: training.create_train_state(policy, optimizer, r, example_obs), rng)
-    if ckpt.latest_step() is not None:
-        state = ckpt.restore(abstract)
+    shardings = training.state_shardings(abstract, mesh, config.train.get("shard_params", False))
+    if ckpt.latest_step() is not None:  # restored straight into this run's shardings, whatever wrote it
+        state = ckpt.restore(
+            jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings)
+        )
         print(f"resumed from {workdir / 'checkpoints' / str(ckpt.latest_step())}")
     else:
-        state = jax.jit(lambda r: training.create_train_state(policy, optimizer, r, example_obs))(rng)
-    state = training.replicate(state, mesh)
+        init = lambda r: training.create_train_state(policy, optimizer, r, example_obs)  # noqa: E731
+        state = jax.jit(init, out_shardings=shardings)(rng)
     n_params = sum(x.size for x in jax.tree.leaves(state.params))
     device_data = training.replicate(data.device_data, mesh)
-    train_step = training.make_train_step(policy, optimizer, config, mesh)
+    train_step = training.make_train_step(policy, optimizer, config, mesh, shardings)
     val_loss = None
     if data.val_windows.shape[0]:
         val_data = training.DeviceData(
@@ -192,6 +195,9 @@ def main(argv):
     config = flags.FLAGS.config
     if config is None:
         raise app.UsageError("--config is required, e.g. --config=configs/pusht.py")
+    from dp_jax import distributed
+
+    distributed.initialize_from_env()  # a no-op for a single process
     train_and_evaluate(config, flags.FLAGS.workdir or default_workdir(config))
 
 

@@ -15,7 +15,8 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from dp_jax.models.transformer import weight_decay_mask
 from dp_jax.policy import DiffusionPolicy
@@ -102,12 +103,19 @@ def apply_gradients(
 
 
 def make_train_step(
-    policy: DiffusionPolicy, optimizer: optax.GradientTransformation, config: ml_collections.ConfigDict, mesh: Mesh
+    policy: DiffusionPolicy,
+    optimizer: optax.GradientTransformation,
+    config: ml_collections.ConfigDict,
+    mesh: Mesh,
+    shardings: TrainState | None = None,
 ) -> Callable:
     """Returns a jitted `(state, data) -> (state, metrics)` running config.train.steps_per_call updates.
 
-    The batch is sharded over the mesh's "data" axis and parameters are replicated, so the same program runs on
-    one device or many. The state's buffers are donated. metrics["loss"] is (steps_per_call,).
+    The batch is sharded over the mesh's "data" axis; the state keeps `shardings` (`state_shardings`; None: as
+    given), so the same program runs on one device or many, replicated or FSDP-style. Every device draws the same
+    window indices from the replicated RNG and gathers only its own slice of the batch: the global batch and its
+    samples do not depend on the device count. The state's buffers are donated. metrics["loss"] is
+    (steps_per_call,).
     """
     batch_size = config.train.batch_size
     power, max_decay = config.ema.power, config.ema.max_decay
@@ -128,7 +136,9 @@ def make_train_step(
         )
         return state, {"loss": losses}
 
-    return jax.jit(train_step, donate_argnums=0)
+    if shardings is None:
+        return jax.jit(train_step, donate_argnums=0)
+    return jax.jit(train_step, donate_argnums=0, out_shardings=(shardings, NamedSharding(mesh, P())))
 
 
 def make_val_loss(policy: DiffusionPolicy, batch_size: int) -> Callable:
@@ -142,10 +152,37 @@ def make_val_loss(policy: DiffusionPolicy, batch_size: int) -> Callable:
     return jax.jit(val_loss)
 
 
-def make_mesh() -> Mesh:
-    """A 1-D mesh over all local devices with the axis "data"."""
-    return Mesh(np.array(jax.local_devices()), ("data",))
+def make_mesh(num_devices: int = 0) -> Mesh:
+    """A 1-D mesh with the axis "data" over the first num_devices devices (0: every device of every process)."""
+    devices = jax.devices()
+    if num_devices:
+        if num_devices > len(devices):
+            raise ValueError(f"config.train.num_devices={num_devices}, but only {len(devices)} devices exist")
+        devices = devices[:num_devices]
+    return Mesh(np.array(devices), ("data",))
 
 
 def replicate(tree, mesh: Mesh):
     return jax.device_put(tree, NamedSharding(mesh, P()))
+
+
+# Leaves smaller than this stay replicated under shard_params: splitting them saves little memory and costs a
+# collective each.
+MIN_SHARDED_SIZE = 2**14
+
+
+def leaf_sharding(shape: tuple[int, ...], mesh: Mesh, shard: bool) -> NamedSharding:
+    """Replicated, or (shard) split over "data" along the largest axis divisible by the mesh size (FSDP-style)."""
+    if shard and mesh.size > 1 and int(np.prod(shape)) >= MIN_SHARDED_SIZE:
+        axes = [i for i in np.argsort(shape)[::-1] if shape[i] % mesh.size == 0]
+        if axes:
+            spec = [None] * len(shape)
+            spec[axes[0]] = "data"
+            return NamedSharding(mesh, P(*spec))
+    return NamedSharding(mesh, P())
+
+
+def state_shardings(abstract_state: TrainState, mesh: Mesh, shard_params: bool) -> TrainState:
+    """Shardings for every leaf of a train state: parameters, EMA and optimizer moments replicated (data
+    parallel) or split over devices (shard_params); step and RNG replicated."""
+    return jax.tree.map(lambda leaf: leaf_sharding(tuple(leaf.shape), mesh, shard_params), abstract_state)
