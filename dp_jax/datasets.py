@@ -61,18 +61,38 @@ class TrainingData:
 
 def load_replay_buffer(config: ml_collections.ConfigDict) -> ReplayBuffer:
     path = Path(config.dataset.path)
+    fmt = config.dataset.get("format", "zarr")
     if config.task == "pusht":
-        from dp_jax.data.pusht import load_pusht
+        from dp_jax.data import pusht
 
         if not path.exists():
             raise DatasetError(f"dataset not found: {path}; {PUSHT_DATA_HINT}")
-        return load_pusht(path, config.obs_type)
+        if fmt == "zarr":
+            return pusht.load_pusht(path, config.obs_type)
+        return pusht.pusht_from_raw(_load_raw(config, pusht.RAW_KEYS[config.obs_type]), config.obs_type)
+    if fmt != "zarr":
+        raise ValueError(f"config.dataset.format={fmt!r}: task {config.task!r} reads only its own zarr demos")
     if config.task == "lift_mjx":
         from envs.lift_mjx import task as lift_task  # makes its own demonstrations on first use
 
         d = config.dataset
         return lift_task.load_lift(lift_task.ensure_demos(path, d.n_demos, d.seed), d.n_demos)
     raise ValueError(f"config.task: unknown task {config.task!r}")
+
+
+def _load_raw(config: ml_collections.ConfigDict, raw_keys: list[str]) -> ReplayBuffer:
+    """The task's raw arrays from a dataset of config.dataset.format (lerobot | rlds | robomimic), renamed by
+    config.dataset.keys (raw key -> the dataset's feature name)."""
+    from dp_jax.data import formats
+
+    d = config.dataset
+    mapping = dict(d.get("keys", {}))
+    missing = [k for k in raw_keys if k not in mapping]
+    if missing:
+        raise ValueError(f"config.dataset.keys: no feature name for {', '.join(missing)} (format {d.format})")
+    return formats.load_dataset(
+        d.format, d.path, {k: mapping[k] for k in raw_keys}, cache_dir=d.get("cache_dir") or None
+    )
 
 
 def check_config(config: ml_collections.ConfigDict) -> None:
