@@ -34,10 +34,10 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
     c.dataset.val_ratio = 0.02
     c.dataset.max_train_episodes = 90  # 0: all episodes
     c.dataset.split_seed = 42
-    # "zarr" (the file above) | "lerobot" | "rlds" | "robomimic"; the latter read the arrays named in keys
+    # "zarr" (the file above) | "lerobot" | "rlds" | "robomimic"; the latter read the arrays named in key_map
     # (raw key -> the dataset's feature name; the names tools/convert_dataset.py gives Push-T by default).
     c.dataset.format = "zarr"
-    c.dataset.keys = ml_collections.ConfigDict(
+    c.dataset.key_map = ml_collections.ConfigDict(
         {
             "img": "observation.img",
             "state": "observation.state",

@@ -82,14 +82,14 @@ def load_replay_buffer(config: ml_collections.ConfigDict) -> ReplayBuffer:
 
 def _load_raw(config: ml_collections.ConfigDict, raw_keys: list[str]) -> ReplayBuffer:
     """The task's raw arrays from a dataset of config.dataset.format (lerobot | rlds | robomimic), renamed by
-    config.dataset.keys (raw key -> the dataset's feature name)."""
+    config.dataset.key_map (raw key -> the dataset's feature name)."""
     from dp_jax.data import formats
 
     d = config.dataset
-    mapping = dict(d.get("keys", {}))
+    mapping = dict(d.get("key_map", {}))
     missing = [k for k in raw_keys if k not in mapping]
     if missing:
-        raise ValueError(f"config.dataset.keys: no feature name for {', '.join(missing)} (format {d.format})")
+        raise ValueError(f"config.dataset.key_map: no feature name for {', '.join(missing)} (format {d.format})")
     return formats.load_dataset(
         d.format, d.path, {k: mapping[k] for k in raw_keys}, cache_dir=d.get("cache_dir") or None
     )
