@@ -22,10 +22,11 @@ from dp_jax.data.replay_buffer import DatasetError, ReplayBuffer
 BOOKKEEPING = ("is_first", "is_last", "is_terminal", "reward", "discount")
 
 
-def _flatten(tree: Mapping, prefix: str = "") -> dict:
+def _flatten(tree, prefix: str = "") -> dict:
+    """Nested dicts (or tfds FeaturesDicts) -> {"a.b": leaf}."""
     out = {}
     for name, value in tree.items():
-        if isinstance(value, Mapping):
+        if hasattr(value, "items"):
             out |= _flatten(value, f"{prefix}{name}.")
         else:
             out[f"{prefix}{name}"] = value
@@ -81,13 +82,12 @@ def load_rlds(
     parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     lengths = []
     for i, episode in enumerate(episodes):
-        steps = episode["steps"]
-        batch = _flatten(tfds.as_numpy(next(iter(steps.batch(1 << 30)), None)) or {})
-        if not batch:
+        steps = [_flatten(step) for step in tfds.as_numpy(episode["steps"])]
+        if not steps:
             raise DatasetError(f"{root}: episode {i} of split {split!r} has no steps")
-        length = len(next(iter(batch.values())))
+        length = len(steps)
         for key, name in keys.items():
-            arr = np.asarray(batch[name])
+            arr = np.stack([step[name] for step in steps])
             check_episode_rows(f"{root} episode {i}", name, len(arr), length)
             parts[key].append(arr)
         lengths.append(length)
