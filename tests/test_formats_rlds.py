@@ -7,9 +7,6 @@ Run with ``python -m pytest -m rlds tests/test_formats_rlds.py``.
 import numpy as np
 import pytest
 
-tfds = pytest.importorskip("tensorflow_datasets")
-tf = pytest.importorskip("tensorflow")
-
 from dp_jax.data import formats
 from dp_jax.data.replay_buffer import DatasetError, load_zarr_replay_buffer
 from dp_jax.data.rlds import load_rlds
@@ -34,53 +31,59 @@ def _episodes():
     return out
 
 
-class TinyRlds(tfds.core.GeneratorBasedBuilder):
-    """Three episodes in the RLDS step layout: observation {image (PNG), state}, action, reward, is_* flags."""
+def _builder_class():
+    """The test dataset's TFDS builder, defined only when the rlds tests run (importing TensorFlow is slow)."""
+    tfds = pytest.importorskip("tensorflow_datasets")
 
-    VERSION = tfds.core.Version("1.0.0")
+    class TinyRlds(tfds.core.GeneratorBasedBuilder):
+        """Three episodes in the RLDS step layout: observation {image (PNG), state}, action, reward, is_* flags."""
 
-    def _info(self):
-        step = {
-            "observation": {
-                "image": tfds.features.Image(shape=(16, 16, 3)),
-                "state": tfds.features.Tensor(shape=(3,), dtype=np.float32),
-            },
-            "action": tfds.features.Tensor(shape=(2,), dtype=np.float32),
-            "reward": tfds.features.Scalar(dtype=np.float32),
-            "is_first": tfds.features.Scalar(dtype=np.bool_),
-            "is_last": tfds.features.Scalar(dtype=np.bool_),
-            "is_terminal": tfds.features.Scalar(dtype=np.bool_),
-            "language_instruction": tfds.features.Text(),
-        }
-        return tfds.core.DatasetInfo(
-            builder=self, features=tfds.features.FeaturesDict({"steps": tfds.features.Dataset(step)})
-        )
+        VERSION = tfds.core.Version("1.0.0")
 
-    def _split_generators(self, dl_manager):
-        return {"train": self._generate_examples()}
+        def _info(self):
+            step = {
+                "observation": {
+                    "image": tfds.features.Image(shape=(16, 16, 3)),
+                    "state": tfds.features.Tensor(shape=(3,), dtype=np.float32),
+                },
+                "action": tfds.features.Tensor(shape=(2,), dtype=np.float32),
+                "reward": tfds.features.Scalar(dtype=np.float32),
+                "is_first": tfds.features.Scalar(dtype=np.bool_),
+                "is_last": tfds.features.Scalar(dtype=np.bool_),
+                "is_terminal": tfds.features.Scalar(dtype=np.bool_),
+                "language_instruction": tfds.features.Text(),
+            }
+            return tfds.core.DatasetInfo(
+                builder=self, features=tfds.features.FeaturesDict({"steps": tfds.features.Dataset(step)})
+            )
 
-    def _generate_examples(self):
-        for i, ep in enumerate(_episodes()):
-            n = len(ep["action"])
-            steps = [
-                {
-                    "observation": {"image": ep["image"][t], "state": ep["state"][t]},
-                    "action": ep["action"][t],
-                    "reward": ep["reward"][t],
-                    "is_first": t == 0,
-                    "is_last": t == n - 1,
-                    "is_terminal": t == n - 1,
-                    "language_instruction": "push the block",
-                }
-                for t in range(n)
-            ]
-            yield f"episode_{i}", {"steps": steps}
+        def _split_generators(self, dl_manager):
+            return {"train": self._generate_examples()}
+
+        def _generate_examples(self):
+            for i, ep in enumerate(_episodes()):
+                n = len(ep["action"])
+                steps = [
+                    {
+                        "observation": {"image": ep["image"][t], "state": ep["state"][t]},
+                        "action": ep["action"][t],
+                        "reward": ep["reward"][t],
+                        "is_first": t == 0,
+                        "is_last": t == n - 1,
+                        "is_terminal": t == n - 1,
+                        "language_instruction": "push the block",
+                    }
+                    for t in range(n)
+                ]
+                yield f"episode_{i}", {"steps": steps}
+
+    return TinyRlds
 
 
 @pytest.fixture(scope="module")
 def rlds_dir(tmp_path_factory):
     data_dir = tmp_path_factory.mktemp("tfds")
-    builder = TinyRlds(data_dir=str(data_dir))
+    builder = _builder_class()(data_dir=str(data_dir))
     builder.download_and_prepare()
     return data_dir / "tiny_rlds" / "1.0.0"
 

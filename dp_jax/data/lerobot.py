@@ -109,6 +109,13 @@ def _episodes_v3(root: Path) -> list[dict]:
     return sorted(episodes, key=lambda e: e["episode_index"])
 
 
+def _is_numeric(dtype: str) -> bool:
+    try:
+        return np.dtype(dtype).kind in "biuf"
+    except TypeError:
+        return False
+
+
 def _column_to_array(column, feature: dict, where: str, name: str) -> np.ndarray:
     """A parquet column (scalars, or nested lists of total size prod(shape) per row) -> (n_rows, ...) array of the
     feature's dtype; scalar columns give (n_rows,), list columns (n_rows, *shape)."""
@@ -222,8 +229,9 @@ def load_lerobot(
     info = read_info(root)
     info_path = root / "meta" / "info.json"
     features = info["features"]
+    readable = [n for n, f in features.items() if f["dtype"] in ("video", "image") or _is_numeric(f["dtype"])]
     keys = select_keys(
-        keys, [n for n in features if n not in BOOKKEEPING] if keys is None else features, info_path
+        keys, [n for n in readable if n not in BOOKKEEPING] if keys is None else features, info_path
     )
     visual = {k: n for k, n in keys.items() if features[n]["dtype"] == "video"}
     cache = None
@@ -310,18 +318,18 @@ class _Tables:
 
 
 class _Videos:
-    """Per-episode frames of one camera; the last decoded file is kept, since v3 episodes share files in order."""
+    """Per-episode frames; each camera's last decoded file is kept, since v3 episodes share files in order."""
 
     def __init__(self, root: Path, info: dict):
         self.root, self.info = root, info
         self.last_path: Path | None = None
-        self._frames = None
+        self._decoded: dict[str, tuple[Path, np.ndarray]] = {}  # camera -> its last decoded file and frames
 
-    def _decode(self, path: Path, n_channels: int) -> np.ndarray:
-        if path != self.last_path:
-            self._frames = decode_video(path, n_channels)
-            self.last_path = path
-        return self._frames
+    def _decode(self, name: str, path: Path, n_channels: int) -> np.ndarray:
+        if name not in self._decoded or self._decoded[name][0] != path:
+            self._decoded[name] = (path, decode_video(path, n_channels))
+        self.last_path = path
+        return self._decoded[name][1]
 
     def episode(self, ep: dict, name: str, feature: dict, v3: bool, where: Path) -> np.ndarray:
         template = self.info.get("video_path")
@@ -332,14 +340,14 @@ class _Videos:
         if not v3:
             chunk = index // self.info.get("chunks_size", CHUNKS_SIZE)
             path = self.root / template.format(episode_chunk=chunk, video_key=name, episode_index=index)
-            return self._decode(path, n_channels)
+            return self._decode(name, path, n_channels)
         try:
             chunk, file = int(ep[f"videos/{name}/chunk_index"]), int(ep[f"videos/{name}/file_index"])
             start = round(float(ep[f"videos/{name}/from_timestamp"]) * float(self.info["fps"]))
         except KeyError as err:
             raise DatasetError(f"{self.root / 'meta' / 'episodes'}: no column {err.args[0]!r}") from None
         path = self.root / template.format(video_key=name, chunk_index=chunk, file_index=file)
-        frames = self._decode(path, n_channels)
+        frames = self._decode(name, path, n_channels)
         return frames[start : start + int(ep["length"])]
 
 
