@@ -39,6 +39,7 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
     c.dataset.path = (
         ml_collections.FieldReference("data/lift_mjx/lift_") + c.dataset.get_ref("n_demos").to_str() + ".zarr"
     )
+    c.dataset.format = "zarr"  # the generated demos; other formats are for datasets of recorded demonstrations
     c.dataset.val_ratio = 0.02
     c.dataset.max_train_episodes = 0  # 0: all episodes
     c.dataset.split_seed = 42

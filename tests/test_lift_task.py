@@ -147,7 +147,11 @@ def test_config_variants(variant):
     flat = lambda d, p="": {
         k for key, v in d.items() for k in (flat(v, f"{p}{key}.") if hasattr(v, "items") else [f"{p}{key}"])
     }
-    assert flat(load_config("pusht")) <= flat(c)
+    # (key_map / cache_dir only describe recorded datasets in other formats; Lift makes its own zarr.)
+    recorded_only = {
+        k for k in flat(load_config("pusht")) if k.startswith(("dataset.key_map", "dataset.cache_dir"))
+    }
+    assert flat(load_config("pusht")) - recorded_only <= flat(c)
     assert flat(c) - flat(load_config("pusht")) == {"dataset.n_demos", "dataset.seed"}
 
 
