@@ -9,6 +9,8 @@ Variants (``--config=configs/lift.py:<variant>``):
   cpu    a small U-Net (32/64/128) for a 2-core CPU: about 10 min with demo generation and evaluation
          (the README's first command)
   smoke  tiny, for tests: a handful of steps on a few demos
+  robomimic_<v>  robomimic Lift in robosuite instead of MJX, with <v> one of dp_jax/robomimic_config.py's variants
+         (robomimic_image, robomimic_lowdim, robomimic_lowdim_transformer_mh, ...)
 
 Observation ``obs`` = eef_pos 3, eef_rot6d 6, gripper_width 1, cube_pos 3, cube_quat 4, eef_to_cube 3 (raw units);
 action = absolute TCP position 3 (m) + rot6d 6 + gripper 1, as robomimic's abs-action Lift. Both are min-max
@@ -19,11 +21,15 @@ any step (mean score = success rate).
 
 import ml_collections
 
-VARIANTS = ("state", "cpu", "smoke")
+from dp_jax import robomimic_config
+
+VARIANTS = ("state", "cpu", "smoke") + robomimic_config.variants("robomimic_")
 
 
 def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
     variant = variant or "state"
+    if variant.startswith("robomimic_") and variant in VARIANTS:
+        return robomimic_config.make_config("lift", variant.removeprefix("robomimic_"))
     if variant not in VARIANTS:
         raise ValueError(f"configs/lift.py: unknown variant {variant!r} (choose from {', '.join(VARIANTS)})")
 

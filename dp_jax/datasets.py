@@ -13,6 +13,7 @@ from dp_jax.data import sequence
 from dp_jax.data.replay_buffer import DatasetError, ReplayBuffer
 from dp_jax.training import DeviceData
 
+ROBOMIMIC_TASKS = ("lift", "can", "square")
 PUSHT_DATA_HINT = (
     "get the Push-T demonstrations from the Diffusion Policy site "
     "(https://diffusion-policy.cs.columbia.edu/data/training/pusht.zip), unzip them and pass "
@@ -70,6 +71,8 @@ def load_replay_buffer(config: ml_collections.ConfigDict) -> ReplayBuffer:
         if fmt == "zarr":
             return pusht.load_pusht(path, config.obs_type)
         return pusht.pusht_from_raw(_load_raw(config, pusht.RAW_KEYS[config.obs_type]), config.obs_type)
+    if config.task in ROBOMIMIC_TASKS:
+        return _load_robomimic_task(config)
     if fmt != "zarr":
         raise ValueError(f"config.dataset.format={fmt!r}: task {config.task!r} reads only its own zarr demos")
     if config.task == "lift_mjx":
@@ -78,6 +81,29 @@ def load_replay_buffer(config: ml_collections.ConfigDict) -> ReplayBuffer:
         d = config.dataset
         return lift_task.load_lift(lift_task.ensure_demos(path, d.n_demos, d.seed), d.n_demos)
     raise ValueError(f"config.task: unknown task {config.task!r}")
+
+
+def _load_robomimic_task(config: ml_collections.ConfigDict) -> ReplayBuffer:
+    """The policy's observation keys (``obs/<key>`` of each demo) and ``config.dataset.action_key`` as
+    ``action``; absolute actions converted to pos + rot6d + gripper; low-dim observations as float32."""
+    from dp_jax import robomimic_config
+    from dp_jax.data import robomimic
+
+    d = config.dataset
+    path = Path(d.path)
+    if not path.is_file():
+        hint = robomimic_config.DATA_HINT.format(task=config.task, path=path)
+        raise DatasetError(f"dataset not found: {d.path or '(config.dataset.path is empty)'}; {hint}")
+    obs_keys = tuple(config.policy.image_keys) + tuple(config.policy.lowdim_keys)
+    keys = {k: f"obs.{k}" for k in obs_keys} | {"action": d.action_key}
+    raw = robomimic.load_robomimic(path, keys, filter_key=d.filter_key or None)
+    data = {k: v if v.dtype == np.uint8 else v.astype(np.float32) for k, v in raw.data.items()}
+    if d.abs_action:
+        try:
+            data["action"] = robomimic.abs_actions_to_rot6d(data["action"])
+        except ValueError as e:
+            raise DatasetError(f"{path}: {d.action_key}: {e}") from None
+    return ReplayBuffer(data=data, episode_ends=raw.episode_ends)
 
 
 def _load_raw(config: ml_collections.ConfigDict, raw_keys: list[str]) -> ReplayBuffer:
@@ -128,9 +154,12 @@ def load_training_data(config: ml_collections.ConfigDict) -> TrainingData:
     if train_windows.shape[0] == 0:
         raise DatasetError(f"{d.path}: no training windows of horizon {config.horizon}")
     lowdim_keys = tuple(config.policy.lowdim_keys)
-    # Statistics over the whole buffer, as the reference does for Push-T.
+    # Statistics over the whole buffer, as the reference does; config.dataset.identity_dims (key -> dims) lists
+    # dims left as they are (robomimic's absolute rotations and gripper).
+    identity = d.get("identity_dims") or {}
     stats = {
-        k: normalizer.fit_limits(buffer.data[k].reshape(buffer.n_steps, -1)) for k in lowdim_keys + ("action",)
+        k: normalizer.fit_limits(buffer.data[k].reshape(buffer.n_steps, -1), identity_dims=identity.get(k))
+        for k in lowdim_keys + ("action",)
     }
     return TrainingData(
         buffer=buffer,

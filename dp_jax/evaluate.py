@@ -1,11 +1,12 @@
 r"""Evaluate a trained policy (EMA weights) in simulation with the paper's protocol.
 
   python -m dp_jax.evaluate --workdir=DIR [--checkpoint=STEP] [--num_episodes=50] [--sampler=ddim --steps=16]
-      [--env=pusht_gym|pusht_mjx] [--latency_steps=0]
+      [--env=pusht_gym|pusht_mjx|lift_mjx|robosuite] [--latency_steps=0]
 
 Push-T runs in the community simulator (gym-pusht, pymunk physics): test seeds 100000.. with the original env's
 initial states, 300 steps, To=2 / Ta=8. Reports mean_score (mean over episodes of the per-episode max reward) and
-success_rate (max coverage > 0.95). Writes DIR/eval_<step>/results.json and rollouts.mp4.
+success_rate (max coverage > 0.95). The robomimic tasks (configs/square.py, can.py, lift.py:robomimic_*) run in
+robosuite worker processes (envs/robosuite_eval.py): 50 inits from seed 100000, 400 steps (ph) / 500 (mh). Writes DIR/eval_<step>/results.json and rollouts.mp4.
 """
 
 from __future__ import annotations
@@ -73,14 +74,21 @@ def make_policy_fn(policy: DiffusionPolicy, params, batch_size: int, rng: jax.Ar
     return policy_fn
 
 
-DEFAULT_ENVS = {"pusht": "pusht_gym", "lift_mjx": "lift_mjx"}
-ENVS = ("pusht_gym", "pusht_mjx", "lift_mjx")
+ROBOMIMIC_TASKS = ("lift", "can", "square")
+DEFAULT_ENVS = {"pusht": "pusht_gym", "lift_mjx": "lift_mjx"} | {t: "robosuite" for t in ROBOMIMIC_TASKS}
+ENV_TASKS = {
+    "pusht_gym": ("pusht",),
+    "pusht_mjx": ("pusht",),
+    "lift_mjx": ("lift_mjx",),
+    "robosuite": ROBOMIMIC_TASKS,
+}
+ENVS = tuple(ENV_TASKS)
 
 
 def resolve_env(config: ml_collections.ConfigDict, env: str | None) -> str:
     """env, or the task's default simulator when None; ValueError if it cannot evaluate config.task."""
     env = env or DEFAULT_ENVS.get(config.task)
-    if env not in ENVS or (env.startswith("pusht") != (config.task == "pusht")):
+    if config.task not in ENV_TASKS.get(env, ()):
         raise ValueError(
             f"env {env!r} is not an evaluation environment for task {config.task!r} (choose from {', '.join(ENVS)})"
         )
@@ -103,7 +111,8 @@ def evaluate_policy(
     """Rolls the policy out and writes results.json (and rollouts.mp4) to out_dir.
 
     env: "pusht_gym" (the reference simulator, one gym-pusht env per episode on the host; the default for Push-T)
-    or "pusht_mjx" / "lift_mjx" (all episodes in one compiled program; see dp_jax.rollout).
+    or "pusht_mjx" / "lift_mjx" (all episodes in one compiled program; see dp_jax.rollout), or "robosuite" (the
+    robomimic tasks, config.eval.robosuite.n_workers env processes; see envs/robosuite_eval.py).
     """
     env = resolve_env(config, env)
     out_dir = Path(out_dir)
@@ -131,6 +140,10 @@ def evaluate_policy(
             video_episodes=video_episodes,
             progress=sys.stderr.isatty() or os.environ.get("DP_JAX_PROGRESS") == "1",
         )
+    elif env == "robosuite":
+        if latency_steps:
+            raise ValueError("--latency_steps is only simulated in the JAX environments")
+        result = _evaluate_in_robosuite(policy, params, config, seeds, seed, video_episodes, video_path, **kwargs)
     else:
         result = _evaluate_in_jax(
             policy, params, config, env, seeds, seed, video_episodes, video_path, latency_steps, out_dir, **kwargs
@@ -146,6 +159,42 @@ def evaluate_policy(
     tmp.write_text(json.dumps(result, indent=2))
     os.replace(tmp, out_dir / "results.json")
     return result
+
+
+def _evaluate_in_robosuite(policy, params, config, seeds, seed, video_episodes, video_path, **sampler_kwargs):
+    """robomimic protocol in robosuite worker processes (absolute OSC pose control, the data's cameras and size)."""
+    from dp_jax.data import robomimic
+    from envs import robosuite_eval
+
+    r = config.eval.robosuite
+    obs_keys = tuple(config.policy.image_keys) + tuple(config.policy.lowdim_keys)
+    spec = {
+        "env_name": r.env_name,
+        "robots": list(r.robots),
+        "camera_names": robosuite_eval.camera_names(config.policy.image_keys),
+        "image_size": config.dataset.image_size,
+        "control_freq": r.control_freq,
+        "video_camera": "agentview" if video_episodes else None,
+        "video_size": 256,
+    }
+    n_workers = min(r.n_workers, len(seeds))
+    policy_fn = make_policy_fn(policy, params, n_workers, jax.random.PRNGKey(seed), **sampler_kwargs)
+    to_env = robomimic.rot6d_to_abs_actions if config.dataset.abs_action else np.asarray
+    return robosuite_eval.evaluate_robosuite(
+        policy_fn,
+        seeds,
+        spec,
+        obs_keys,
+        n_obs_steps=config.n_obs_steps,
+        n_action_steps=config.n_action_steps,
+        max_steps=config.eval.max_steps,
+        action_to_env=to_env,
+        n_workers=n_workers,
+        python=r.python or None,
+        video_path=video_path,
+        video_episodes=video_episodes,
+        progress=sys.stderr.isatty() or os.environ.get("DP_JAX_PROGRESS") == "1",
+    )
 
 
 def _evaluate_in_jax(

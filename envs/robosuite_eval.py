@@ -1,0 +1,177 @@
+"""robomimic-protocol evaluation in robosuite: environments in worker processes, the policy in this one.
+
+Each worker (``envs/robosuite_worker.py``) is a separate process holding one robosuite env; it may run under
+another Python (robosuite 1.5 needs numpy < 2 and MuJoCo 3.3, unlike dp_jax's venv): set ``python`` (or
+``$DP_JAX_ROBOSUITE_PYTHON``). Episodes run in rounds of ``n_workers``, in lock-step: every Ta control steps the
+last To observations of all running episodes go through one policy call. An episode ends at success or after
+``max_steps`` control steps (20 Hz); its score is 1 on success, else 0 (robosuite's sparse reward), so the mean
+score is the success rate. Offscreen rendering (camera observations, videos) uses ``MUJOCO_GL`` (default egl).
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import subprocess
+import sys
+import tempfile
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+# Policy observation key -> robosuite observation key, where they differ (robomimic renamed object-state).
+OBS_NAMES = {"object": "object-state"}
+
+
+def camera_names(obs_keys: Sequence[str]) -> list[str]:
+    """Image observation keys ``<camera>_image`` -> robosuite camera names."""
+    return [k.removesuffix("_image") for k in obs_keys if k.endswith("_image")]
+
+
+class WorkerError(ValueError):
+    """A robosuite worker could not start or died (one line: the interpreter and its last stderr line)."""
+
+
+class Worker:
+    """A robosuite worker process; ``send`` then ``receive`` so that several workers run at once."""
+
+    def __init__(self, python: str | None = None):
+        self.python = python or os.environ.get("DP_JAX_ROBOSUITE_PYTHON") or sys.executable
+        env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+        self.log = tempfile.TemporaryFile()
+        self.proc = subprocess.Popen(
+            [self.python, "-m", "envs.robosuite_worker"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=self.log,
+            cwd=REPO_ROOT,
+            env=env,
+        )
+
+    def send(self, *request) -> None:
+        try:
+            pickle.dump(request, self.proc.stdin)
+            self.proc.stdin.flush()
+        except BrokenPipeError:
+            raise self._failure() from None
+
+    def receive(self):
+        try:
+            reply = pickle.load(self.proc.stdout)
+        except EOFError:
+            raise self._failure() from None
+        if isinstance(reply, Exception):
+            raise reply
+        return reply
+
+    def _failure(self) -> WorkerError:
+        self.proc.wait()
+        self.log.seek(0)
+        lines = [ln for ln in self.log.read().decode(errors="replace").splitlines() if ln.strip()]
+        last = lines[-1] if lines else f"exit code {self.proc.returncode}"
+        return WorkerError(
+            f"robosuite worker ({self.python}) failed: {last} (needs robosuite and MuJoCo 3.3: "
+            "pip install 'dp-jax[robomimic]' into that interpreter, or set DP_JAX_ROBOSUITE_PYTHON)"
+        )
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.send("close")
+            except WorkerError:
+                pass
+            self.proc.wait(timeout=30)
+        self.log.close()
+
+
+def _policy_obs(raw: dict, obs_keys: Sequence[str]) -> dict:
+    """A robosuite observation -> the policy's keys (images uint8, low-dim float32)."""
+    out = {}
+    for k in obs_keys:
+        v = np.asarray(raw[OBS_NAMES.get(k, k)])
+        out[k] = v if v.dtype == np.uint8 else v.astype(np.float32)
+    return out
+
+
+def evaluate_robosuite(
+    policy_fn: Callable[[dict], np.ndarray],
+    seeds: Sequence[int],
+    spec: dict,
+    obs_keys: Sequence[str],
+    n_obs_steps: int,
+    n_action_steps: int,
+    max_steps: int,
+    action_to_env: Callable[[np.ndarray], np.ndarray],
+    n_workers: int = 1,
+    python: str | None = None,
+    video_path: str | os.PathLike | None = None,
+    video_episodes: int = 0,
+    progress: bool = False,
+) -> dict:
+    """Roll ``policy_fn`` out from each seed's initial state; returns the success summary.
+
+    Args:
+      policy_fn: obs {key: (n, To, ...)} -> actions (n, Ta, Da) in the policy's units (n <= n_workers).
+      spec: the worker's env spec (see envs/robosuite_worker.py); its camera_names must match obs_keys' images.
+      action_to_env: (..., Da) policy actions -> (..., 7 * n_arms) absolute env actions.
+      video_path: an mp4 of the first ``video_episodes`` episodes, one after another (``spec["video_camera"]``).
+    """
+    from tqdm import tqdm
+
+    workers = [Worker(python) for _ in range(min(n_workers, len(seeds)))]
+    success, lengths, frames = [], [], []
+    bar = tqdm(total=len(seeds), desc="robosuite", unit="episode", disable=not progress)
+    try:
+        for start in range(0, len(seeds), len(workers)):
+            round_seeds = list(seeds[start : start + len(workers)])
+            active = workers[: len(round_seeds)]
+            filmed = [start + i < video_episodes for i in range(len(active))]
+            for w, seed, film in zip(active, round_seeds, filmed):
+                w.send("make", dict(spec, video_camera=spec.get("video_camera") if film else None), seed)
+            history, episode_frames = [], [[] for _ in active]
+            for i, w in enumerate(active):
+                reply = w.receive()
+                history.append([_policy_obs(reply["obs"], obs_keys)] * n_obs_steps)
+                if filmed[i]:
+                    episode_frames[i].append(reply["frame"])
+            done = [False] * len(active)
+            ok = [False] * len(active)
+            steps = [0] * len(active)
+            while not all(done):
+                running = [i for i in range(len(active)) if not done[i]]
+                obs = {k: np.stack([np.stack([o[k] for o in history[i]]) for i in running]) for k in obs_keys}
+                actions = action_to_env(np.asarray(policy_fn(obs))[:, :n_action_steps])
+                for j, i in enumerate(running):
+                    active[i].send("step", actions[j, : max_steps - steps[i]], filmed[i])
+                for i in running:
+                    reply = active[i].receive()
+                    steps[i] += len(reply["obs"])
+                    history[i] = (history[i] + [_policy_obs(o, obs_keys) for o in reply["obs"]])[-n_obs_steps:]
+                    episode_frames[i].extend(reply["frames"])
+                    ok[i] = reply["success"]
+                    done[i] = ok[i] or steps[i] >= max_steps
+                    if done[i]:
+                        bar.update(1)
+            success.extend(ok)
+            lengths.extend(steps)
+            frames.extend(f for i, f in enumerate(episode_frames) if filmed[i])
+    finally:
+        bar.close()
+        for w in workers:
+            w.close()
+    if video_path is not None and frames:
+        from envs.pusht_reference import write_video
+
+        write_video([fr for episode in frames for fr in episode], video_path, fps=20)
+    rate = float(np.mean(success))
+    return {
+        "seeds": list(seeds),
+        "mean_score": rate,
+        "success_rate": rate,
+        "n_episodes": len(success),
+        "episode_success": [bool(s) for s in success],
+        "episode_max_reward": [float(s) for s in success],
+        "episode_steps": lengths,
+    }
