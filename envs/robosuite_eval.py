@@ -40,7 +40,7 @@ class Worker:
     def __init__(self, python: str | None = None):
         self.python = python or os.environ.get("DP_JAX_ROBOSUITE_PYTHON") or sys.executable
         env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-        self.log = tempfile.TemporaryFile()
+        self.log = tempfile.TemporaryFile()  # noqa: SIM115 (the worker's stderr, closed in close())
         self.proc = subprocess.Popen(
             [self.python, "-m", "envs.robosuite_worker"],
             stdin=subprocess.PIPE,

@@ -1,0 +1,73 @@
+"""robosuite evaluation of a robomimic-task policy. The episode test (marker ``robosuite``, deselected by default)
+needs an interpreter with robosuite 1.5 (the ``robomimic`` extra): $DP_JAX_ROBOSUITE_PYTHON, or this one."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from dp_jax import checkpoint, evaluate, normalizer, robomimic_config, training
+from dp_jax.policy import DiffusionPolicy
+
+PYTHON = os.environ.get("DP_JAX_ROBOSUITE_PYTHON") or sys.executable
+
+
+def _has_robosuite() -> bool:
+    return subprocess.run([PYTHON, "-c", "import robosuite"], check=False, capture_output=True).returncode == 0
+
+
+def _untrained_policy(config, shapes: dict):
+    rng = np.random.default_rng(0)
+    stats = {k: normalizer.fit_limits(rng.normal(size=(50, d))) for k, d in shapes.items()}
+    stats["action"] = normalizer.fit_limits(rng.uniform(-1, 1, (50, 10)), identity_dims=range(3, 10))
+    policy = DiffusionPolicy.from_config(config, stats, action_dim=10)
+    example = {k: np.zeros((1, config.n_obs_steps, d), np.float32) for k, d in shapes.items()}
+    state = training.create_train_state(policy, training.make_optimizer(config), jax.random.PRNGKey(0), example)
+    return policy, state, stats
+
+
+@pytest.mark.robosuite
+@pytest.mark.skipif(not _has_robosuite(), reason=f"no robosuite in {PYTHON}")
+def test_robosuite_lowdim_episode_and_evaluate_command(tmp_path):
+    config = robomimic_config.make_config("square", "smoke")
+    shapes = {"object": 14, "robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
+    _, state, stats = _untrained_policy(config, shapes)
+    ckpt = checkpoint.Checkpointer(tmp_path / "run")
+    meta = {
+        "stats": normalizer.stats_to_json(stats),
+        "obs_shapes": {k: [d] for k, d in shapes.items()},
+        "obs_dtypes": {k: "float32" for k in shapes},
+        "action_dim": 10,
+    }
+    ckpt.save(1, state, json.loads(config.to_json_best_effort()), meta)
+    ckpt.close()
+    # One short episode through the evaluation command, with a rollout video (offscreen rendering).
+    env = dict(os.environ, DP_JAX_ROBOSUITE_PYTHON=PYTHON)
+    out = subprocess.run(
+        [sys.executable, "-m", "dp_jax.evaluate", f"--workdir={tmp_path / 'run'}", "--num_episodes=1"],
+        check=False,
+        capture_output=True,
+        text=True,
+        env=env,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    result = json.loads((tmp_path / "run" / "eval_1" / "results.json").read_text())
+    assert result["env"] == "robosuite" and result["n_episodes"] == 1 and result["seeds"] == [100_000]
+    assert result["episode_steps"] == [config.eval.max_steps] and result["success_rate"] == 0.0
+    assert (tmp_path / "run" / "eval_1" / "rollouts.mp4").stat().st_size > 0
+
+
+def test_missing_robosuite_is_one_line(tmp_path):
+    config = robomimic_config.make_config("square", "smoke")
+    config.eval.robosuite.python = sys.executable + "-does-not-exist"
+    assert evaluate.resolve_env(config, None) == "robosuite"
+    with pytest.raises((ValueError, FileNotFoundError)) as err:
+        policy, state, _ = _untrained_policy(
+            config, {"object": 14, "robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
+        )
+        evaluate.evaluate_policy(policy, state.ema_params, config, tmp_path / "eval", video_episodes=0)
+    assert "\n" not in str(err.value)
