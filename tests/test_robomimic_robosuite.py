@@ -16,8 +16,8 @@ from dp_jax.policy import DiffusionPolicy
 PYTHON = os.environ.get("DP_JAX_ROBOSUITE_PYTHON") or sys.executable
 
 
-def _has_robosuite() -> bool:
-    return subprocess.run([PYTHON, "-c", "import robosuite"], check=False, capture_output=True).returncode == 0
+def _has_robosuite(python: str = PYTHON) -> bool:
+    return subprocess.run([python, "-c", "import robosuite"], check=False, capture_output=True).returncode == 0
 
 
 def _untrained_policy(config, shapes: dict):
@@ -61,13 +61,20 @@ def test_robosuite_lowdim_episode_and_evaluate_command(tmp_path):
     assert (tmp_path / "run" / "eval_1" / "rollouts.mp4").stat().st_size > 0
 
 
-def test_missing_robosuite_is_one_line(tmp_path):
+@pytest.mark.skipif(_has_robosuite(sys.executable), reason="this interpreter has robosuite")
+def test_worker_without_robosuite_fails_in_one_line(tmp_path):
+    """An interpreter without robosuite (this venv has none) -> one line naming the interpreter and the cause."""
+    from envs import robosuite_eval
+
     config = robomimic_config.make_config("square", "smoke")
-    config.eval.robosuite.python = sys.executable + "-does-not-exist"
     assert evaluate.resolve_env(config, None) == "robosuite"
-    with pytest.raises((ValueError, FileNotFoundError)) as err:
-        policy, state, _ = _untrained_policy(
-            config, {"object": 14, "robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
-        )
-        evaluate.evaluate_policy(policy, state.ema_params, config, tmp_path / "eval", video_episodes=0)
-    assert "\n" not in str(err.value)
+    python = str(tmp_path / "bin" / "python")
+    (tmp_path / "bin").mkdir()
+    os.symlink(sys.executable, python)
+    worker = robosuite_eval.Worker(python)
+    worker.send("make", {"env_name": "NutAssemblySquare"}, 0)
+    with pytest.raises(robosuite_eval.WorkerError) as err:
+        worker.receive()
+    worker.close()
+    msg = str(err.value)
+    assert "\n" not in msg and python in msg and "robosuite" in msg
