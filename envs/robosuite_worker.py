@@ -81,6 +81,9 @@ def privileged(env) -> dict:
     for name, body_id in getattr(env, "obj_body_id", {}).items():
         out[f"{name}_pos"] = np.array(env.sim.data.body_xpos[body_id])
         out[f"{name}_mat"] = np.array(env.sim.data.body_xmat[body_id]).reshape(3, 3)
+    if hasattr(env, "cube_body_id"):
+        out["cube_pos"] = np.array(env.sim.data.body_xpos[env.cube_body_id])
+        out["cube_mat"] = np.array(env.sim.data.body_xmat[env.cube_body_id]).reshape(3, 3)
     if hasattr(env, "peg1_body_id"):
         out["square_peg_pos"] = np.array(env.sim.data.body_xpos[env.peg1_body_id])
     if hasattr(env, "nuts"):
