@@ -180,6 +180,7 @@ def test_training_data_normalizes_positions_only(lowdim_file):
     assert datasets.load_training_data(c).buffer.n_episodes == 1
 
 
+@pytest.mark.slow  # 55 s on 2 idle cores, 125 s when shared: over the default suite's budget
 def test_train_smoke_from_robomimic_file(lowdim_file, tmp_path):
     from dp_jax import train
 
