@@ -24,8 +24,8 @@ IMAGE_KEYS = ("agentview_image", "robot0_eye_in_hand_image")
 ROBOT_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 DATA_HINT = (
     "robomimic datasets come from https://robomimic.github.io (Diffusion Policy's abs-action copies: "
-    "image_abs.hdf5 / low_dim_abs.hdf5 under data/robomimic/<task>/<ph|mh>/), or make them here with "
-    "`python tools/make_demos.py --task={task} --out={path}`; or pass --config.dataset.path=<file>"
+    "image_abs.hdf5 / low_dim_abs.hdf5 under data/robomimic/<task>/<ph|mh>/); pass --config.dataset.path=<file> "
+    "(scripted robosuite demos for {task} are not built yet)"
 )
 
 

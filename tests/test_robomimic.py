@@ -157,7 +157,7 @@ def test_configs_variants_and_missing_dataset(tmp_path):
     with pytest.raises(DatasetError) as err:
         datasets.load_training_data(square)
     msg = str(err.value)
-    assert "\n" not in msg and "robomimic.github.io" in msg and "tools/make_demos.py --task=square" in msg
+    assert "\n" not in msg and "robomimic.github.io" in msg and "--config.dataset.path" in msg
 
 
 def test_training_data_normalizes_positions_only(lowdim_file):
