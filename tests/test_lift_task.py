@@ -170,24 +170,26 @@ def test_config_defaults_and_overrides():
         load_config("lift", "image")
 
 
-def test_embedded_default_trains_evaluates_and_writes_a_video(tmp_path):
-    """The README's first command, at smoke size: demos made on first use, training, MJX evaluation, video."""
+def test_embedded_default_trains_evaluates_and_writes_a_video(demos, tmp_path):
+    """The README's first command at smoke size (on the demos the fixture generated through the same
+    ensure_demos): training, MJX evaluation, video, and the printed success rate and output paths."""
     import subprocess
     import sys
 
     root = Path(__file__).resolve().parents[1]
-    demos, workdir = tmp_path / "lift_4.zarr", tmp_path / "run"
+    path, workdir = demos[0], tmp_path / "run"
     cmd = [
         sys.executable,
         "-m",
         "dp_jax.train",
         "--config=configs/lift.py:smoke",
-        f"--config.dataset.path={demos}",
+        f"--config.dataset.path={path}",
+        f"--config.dataset.n_demos={N_DEMOS}",
         f"--workdir={workdir}",
     ]
     r = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600, env=dict(os.environ))
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "expert success rate" in r.stdout + r.stderr and (demos / "meta" / "episode_ends").exists()
+    assert "expert success rate" not in r.stdout + r.stderr, "the existing demos must be reused"
     result = json.loads((workdir / "eval_10" / "results.json").read_text())
     assert result["env"] == "lift_mjx" and result["n_episodes"] == 2
     assert f"success_rate {result['success_rate']:.3f} over 2 episodes (lift_mjx)" in r.stdout
