@@ -1,0 +1,308 @@
+"""Scripted experts with privileged object state in robosuite, writing robomimic-format hdf5 demonstrations.
+
+  python -m envs.robosuite_expert --task=square --n=200 --out=data/robomimic/square/scripted/image_abs.hdf5
+
+Runs under an interpreter with robosuite 1.5 (``tools/make_demos.py --task=lift|square`` starts it under
+$DP_JAX_ROBOSUITE_PYTHON). Needs only numpy, h5py, tqdm and robosuite.
+
+Experts (world-frame waypoints for the controlled site, reached by moving an absolute OSC target at a per-episode
+speed; gripper -1 open, +1 closed):
+  lift    above the cube, down, close, lift 20 cm.
+  square  above the nut's handle (yaw set so the fingers close across the handle), down, close, lift, over the
+          square peg (keeping the grasp offset), lower, release.
+Variation: robosuite's random object placement per seed, plus per-episode waypoint offsets (+-4 mm), speed
+(1.0..2.0 cm per control step), hold durations and Gaussian noise (1.5 mm) on the commanded position.
+
+File layout (robomimic): ``data/demo_i/{actions, actions_delta, states, rewards, dones, obs/<key>}`` with
+``actions`` absolute (pos 3 m + axis-angle 3 rad + gripper, as Diffusion Policy's *_abs.hdf5) and ``actions_delta``
+the same command as robosuite's delta OSC input ((target - current) / (0.05 m, 0.5 rad), clipped to [-1, 1]);
+``obs`` keys object, robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos, and with --images agentview_image and
+robot0_eye_in_hand_image (84x84 uint8); ``model_file`` attribute per demo; ``data`` attributes env_args (JSON),
+total, expert_success_rate, n_failed; ``mask/train`` and ``mask/valid`` (10%). Only successful episodes are kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+TASKS = {"lift": "Lift", "square": "NutAssemblySquare"}
+CONTROL_HZ = 20
+LOWDIM_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+IMAGE_KEYS = ("agentview_image", "robot0_eye_in_hand_image")
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", required=True, choices=sorted(TASKS), help="robosuite task")
+    p.add_argument("--n", type=int, default=200, help="successful episodes to keep (default: 200)")
+    p.add_argument("--out", required=True, help="output .hdf5 path")
+    p.add_argument("--seed", type=int, default=0, help="first episode seed (episode i uses seed + i)")
+    p.add_argument("--max_steps", type=int, default=400, help="control steps per episode (20 Hz; default 400)")
+    p.add_argument("--images", action="store_true", help="record 84x84 agentview and eye-in-hand images")
+    p.add_argument("--max_attempts", type=int, default=None, help="give up after this many (default: 2 n)")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    return p.parse_args(argv)
+
+
+def axis_angle(m: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation matrix -> (3,) rotation vector (rad), angle in [0, pi]."""
+    cos = np.clip((np.trace(m) - 1) / 2, -1.0, 1.0)
+    angle = np.arccos(cos)
+    if angle < 1e-7:
+        return np.zeros(3)
+    if angle > np.pi - 1e-4:  # axis from the symmetric part: R = 2 a a^T - I
+        a = np.sqrt(np.maximum((np.diag(m) + 1) / 2, 0))
+        i = int(np.argmax(a))
+        a = (m[:, i] + m[i, :]) / (4 * a[i]) if a[i] > 0 else a
+        a[i] = np.sqrt(max((m[i, i] + 1) / 2, 0))
+        return a / np.linalg.norm(a) * angle
+    w = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])
+    return w / (2 * np.sin(angle)) * angle
+
+
+def rotation(rotvec: np.ndarray) -> np.ndarray:
+    """(3,) rotation vector (rad) -> (3, 3) rotation matrix (Rodrigues)."""
+    angle = np.linalg.norm(rotvec)
+    if angle < 1e-12:
+        return np.eye(3)
+    k = np.cross(np.eye(3), rotvec / angle)
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def rot_z(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def grasp_rotation(eef_mat: np.ndarray, closing_axis_world: np.ndarray, across: np.ndarray) -> np.ndarray:
+    """The eef rotation pointing straight down whose finger-closing axis lies along ``across`` (world xy).
+
+    eef_mat: current (3, 3) world-from-eef; closing_axis_world: current direction the fingers close along."""
+    z = eef_mat[:, 2]
+    down = np.eye(3)
+    # Rotate the current frame so its approach axis points down (minimal rotation), then yaw to align.
+    v = np.cross(z, [0.0, 0.0, -1.0])
+    s, c = np.linalg.norm(v), np.dot(z, [0.0, 0.0, -1.0])
+    if s > 1e-9:
+        k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]]) / s
+        down = np.eye(3) + s * k + (1 - c) * k @ k
+    closing = down @ closing_axis_world
+    yaw = np.arctan2(across[1], across[0]) - np.arctan2(closing[1], closing[0])
+    yaw = (yaw + np.pi / 2) % np.pi - np.pi / 2  # the gripper is symmetric: turn by at most 90 degrees
+    return rot_z(yaw) @ down @ eef_mat
+
+
+class Leg(NamedTuple):
+    """One expert leg: move the controlled point (``frame="eef"``) or the held nut's centre (``frame="nut"``,
+    converted to an eef goal with the live nut-from-eef offset every step) to ``goal`` (3, m, world), or the
+    controlled point by ``goal`` from where it was when the leg began (``frame="start"``), with the
+    eef at ``rot`` (3, 3) and gripper ``grip`` (-1 open, +1 closed); the leg ends once that point is within
+    ``tol`` (m) of the goal (or ``MAX_LEG_STEPS`` control steps after the leg began), then holds ``hold`` steps."""
+
+    goal: np.ndarray
+    rot: np.ndarray
+    grip: float
+    hold: int
+    frame: str = "eef"
+    tol: float = 0.01
+
+
+MAX_LEG_STEPS = 80
+
+
+def plan(task: str, p: dict, closing_axis: np.ndarray, rng) -> list[Leg]:
+    """The task's legs from privileged state ``p`` (see envs/robosuite_worker.py ``privileged``); ``rng`` draws
+    the per-episode waypoint offsets (m) and holds (control steps)."""
+    jitter = lambda scale=0.004: rng.uniform(-scale, scale, 3)  # noqa: E731
+    hold = lambda lo, hi: int(rng.integers(lo, hi + 1))  # noqa: E731
+    if task == "lift":
+        cube = p["cube_pos"]
+        rot = grasp_rotation(p["eef_mat"], closing_axis, p["cube_mat"][:, 1])
+        grasp = cube + [0, 0, -0.005]
+        return [
+            Leg(cube + [0, 0, rng.uniform(0.06, 0.12)] + jitter(), rot, -1.0, hold(0, 3)),
+            Leg(grasp + jitter(0.003), rot, -1.0, hold(0, 4)),
+            Leg(grasp, rot, 1.0, hold(8, 12), tol=0.03),
+            Leg(cube + [0, 0, rng.uniform(0.15, 0.22)] + jitter(), rot, 1.0, hold(3, 8)),
+        ]
+    handle, nut, peg = p["SquareNut_handle_pos"], p["SquareNut_pos"], p["square_peg_pos"]
+    handle_dir = (handle - nut)[:2] / np.linalg.norm((handle - nut)[:2])
+    rot = grasp_rotation(p["eef_mat"], closing_axis, np.array([-handle_dir[1], handle_dir[0], 0.0]))
+    grasp = handle.copy()  # the fingertips touch the table a few mm lower
+    table_z = nut[2]  # the nut rests on the table at reset
+    # The Panda cannot reach past the peg with the handle pointing away from it (+x): turn the handle's direction
+    # into [100, 260] degrees (any yaw of the nut fits the peg); the nut turns about the grasp with the eef.
+    angle = np.arctan2(handle_dir[1], handle_dir[0]) % (2 * np.pi)
+    wanted = np.clip(angle, np.radians(100) + rng.uniform(0, 0.3), np.radians(260) - rng.uniform(0, 0.3))
+    carry = rot_z(wanted - angle) @ rot
+    return [
+        Leg(handle + [0, 0, rng.uniform(0.07, 0.12)] + jitter(), rot, -1.0, hold(0, 3)),
+        Leg(grasp + jitter() * [1, 1, 0.5], rot, -1.0, hold(1, 4), tol=0.006),
+        Leg(grasp, rot, 1.0, hold(14, 18), tol=0.03),
+        Leg(grasp + [0, 0, rng.uniform(0.14, 0.2)], carry, 1.0, hold(0, 3)),
+        # From here on the NUT centre is steered: it slips and turns in the grip while carried.
+        Leg(np.r_[peg[:2], table_z + rng.uniform(0.17, 0.22)], carry, 1.0, hold(2, 6), "nut", 0.003),
+        Leg(np.r_[peg[:2], table_z + 0.03], carry, 1.0, hold(1, 4), "nut", 0.005),
+        Leg(np.r_[peg[:2], table_z + 0.03], carry, -1.0, hold(6, 10), "nut", 1.0),
+        Leg(np.r_[0, 0, rng.uniform(0.05, 0.1)], carry, -1.0, hold(0, 4), "start"),
+    ]
+
+
+def closing_axis_world(env) -> np.ndarray:
+    """Unit world direction between the two fingers (the axis they close along)."""
+    sim = env.sim
+    left = sim.data.body_xpos[sim.model.body_name2id("gripper0_right_leftfinger")]
+    right = sim.data.body_xpos[sim.model.body_name2id("gripper0_right_rightfinger")]
+    d = left - right
+    return d / np.linalg.norm(d)
+
+
+def run_episode(env, task: str, seed: int, max_steps: int, images: bool):
+    """One scripted episode from the env's reset state -> (success at the last step, {key: (T, ...) array})."""
+    from envs.robosuite_worker import privileged
+
+    rng = np.random.default_rng(seed)
+    obs = env.reset()
+    first = privileged(env)
+    axis = closing_axis_world(env)
+    plan_seed = int(rng.integers(2**31))
+    legs = plan(task, first, axis, np.random.default_rng(plan_seed))
+    speed = rng.uniform(0.006, 0.014)  # m per control step
+    turn_speed = rng.uniform(0.04, 0.08)  # rad per control step
+    target_rot = first["eef_mat"]
+    noise = rng.uniform(0.0005, 0.002)  # m, std of the commanded position's Gaussian noise
+    target = first["eef_pos"].copy()
+    keys = ("object-state",) + LOWDIM_KEYS + (IMAGE_KEYS if images else ())
+    rec = {k: [] for k in keys + ("actions", "actions_delta", "states", "rewards")}
+    leg, held, leg_steps = 0, 0, 0
+    state = first
+    while len(rec["actions"]) < max_steps and leg < len(legs):
+        if leg < 2:  # the objects settle after the reset: track them until the grasp (same offsets and rotation)
+            legs = plan(task, dict(state, eef_mat=first["eef_mat"]), axis, np.random.default_rng(plan_seed))
+        g = legs[leg]
+        if leg_steps == 0:
+            start = state["eef_pos"]
+        offset = {"eef": 0.0, "start": start}.get(g.frame, state["eef_pos"] - state.get("SquareNut_pos", 0.0))
+        goal = g.goal + offset
+        delta = goal - target
+        dist = np.linalg.norm(delta)
+        target = goal.copy() if dist <= speed else target + delta / dist * speed
+        turn = axis_angle(g.rot @ target_rot.T)
+        angle = np.linalg.norm(turn)
+        target_rot = g.rot if angle <= turn_speed else rotation(turn / angle * turn_speed) @ target_rot
+        command = target + rng.normal(scale=noise, size=3)
+        action = np.r_[command, axis_angle(target_rot), g.grip]
+        rot_err = axis_angle(target_rot @ state["eef_mat"].T)
+        pos_err = command - state["eef_pos"]
+        action_delta = np.r_[np.clip(pos_err / 0.05, -1, 1), np.clip(rot_err / 0.5, -1, 1), g.grip]
+        for k in keys:
+            rec[k].append(np.asarray(obs[k]))
+        rec["states"].append(env.sim.get_state().flatten())
+        obs, reward, _, _ = env.step(action)
+        rec["actions"].append(action)
+        rec["actions_delta"].append(action_delta)
+        rec["rewards"].append(reward)
+        state = privileged(env)
+        leg_steps += 1
+        point = (
+            state["SquareNut_pos"] if g.frame == "nut" else state["eef_pos"] - (start if g.frame == "start" else 0)
+        )
+        if g.frame == "nut" and g.grip > 0 and point[2] < env.table_offset[2] + 0.02:  # resting: 1 cm above
+            break  # the nut fell out of the grip: a failed episode
+        if np.linalg.norm(g.goal - point) < g.tol or leg_steps > MAX_LEG_STEPS:
+            held += 1
+            if held > g.hold:
+                leg, held, leg_steps = leg + 1, 0, 0
+    return bool(env._check_success()), {k: np.stack(v) for k, v in rec.items()}
+
+
+def write_hdf5(path: Path, episodes: list, env, env_name: str, attempts: int, n_failed: int, seed: int) -> None:
+    """robomimic layout (see the module docstring), written to a temporary file and renamed into place."""
+    import h5py
+
+    tmp = path.with_name(f".{path.name}.tmp")
+    with h5py.File(tmp, "w") as f:
+        data = f.create_group("data")
+        total = 0
+        for i, (model_xml, ep) in enumerate(episodes):
+            g = data.create_group(f"demo_{i}")
+            n = len(ep["actions"])
+            g.attrs["num_samples"] = n
+            g.attrs["model_file"] = model_xml
+            for k in ("actions", "actions_delta", "states", "rewards"):
+                g.create_dataset(k, data=ep[k])
+            g.create_dataset("dones", data=np.r_[np.zeros(n - 1), 1].astype(np.int64))
+            for k in ep:
+                if k.startswith("robot0_") or k.endswith("_image") or k == "object-state":
+                    name = "object" if k == "object-state" else k
+                    g.create_dataset(
+                        f"obs/{name}", data=ep[k], compression="gzip" if k.endswith("_image") else None
+                    )
+            total += n
+        data.attrs["total"] = total
+        data.attrs["env_args"] = json.dumps(
+            {"env_name": env_name, "type": 1, "env_kwargs": {"control_freq": CONTROL_HZ, "control_delta": False}}
+        )
+        data.attrs["expert_success_rate"] = (attempts - n_failed) / attempts
+        data.attrs["n_failed"] = n_failed
+        data.attrs["first_seed"] = seed
+        names = [f"demo_{i}" for i in range(len(episodes))]
+        n_valid = max(1, len(names) // 10) if len(names) > 1 else 0
+        f.create_dataset("mask/train", data=np.array(names[n_valid:], dtype="S"))
+        f.create_dataset("mask/valid", data=np.array(names[:n_valid], dtype="S"))
+    os.replace(tmp, path)
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        sys.exit(f"{out} exists (pass --overwrite to replace it)")
+    from tqdm import tqdm
+
+    from envs.robosuite_worker import make_env
+
+    spec = {
+        "env_name": TASKS[args.task],
+        "robots": ["Panda"],
+        "camera_names": list(c.removesuffix("_image") for c in IMAGE_KEYS) if args.images else [],
+        "image_size": 84,
+        "control_freq": CONTROL_HZ,
+    }
+    max_attempts = args.max_attempts or 2 * args.n
+    episodes, n_failed, attempts = [], 0, 0
+    bar = tqdm(total=args.n, desc=f"{args.task} expert", unit="demo")
+    env = None
+    while len(episodes) < args.n and attempts < max_attempts:
+        seed = args.seed + attempts
+        if env is not None:
+            env.close()
+        env = make_env(spec, seed)
+        success, ep = run_episode(env, args.task, seed, args.max_steps, args.images)
+        attempts += 1
+        if success:
+            episodes.append((env.sim.model.get_xml(), ep))
+            bar.update(1)
+        else:
+            n_failed += 1
+        bar.set_postfix(success=f"{(attempts - n_failed) / attempts:.0%}")
+    bar.close()
+    rate = (attempts - n_failed) / max(attempts, 1)
+    print(f"expert success rate {rate:.1%} ({n_failed} failed of {attempts} episodes, left out)")
+    if not episodes:
+        sys.exit("no successful episodes: nothing written")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_hdf5(out, episodes, env, TASKS[args.task], attempts, n_failed, args.seed)
+    print(f"wrote {len(episodes)} episodes to {out}")
+    return {"expert_success_rate": rate, "n_failed": n_failed, "attempts": attempts}
+
+
+if __name__ == "__main__":
+    main()
