@@ -92,7 +92,7 @@ def _load_robomimic_task(config: ml_collections.ConfigDict) -> ReplayBuffer:
     d = config.dataset
     path = Path(d.path)
     if not path.is_file():
-        hint = robomimic_config.DATA_HINT.format(task=config.task, path=path)
+        hint = robomimic_config.data_hint(config.task)
         raise DatasetError(f"dataset not found: {d.path or '(config.dataset.path is empty)'}; {hint}")
     obs_keys = tuple(config.policy.image_keys) + tuple(config.policy.lowdim_keys)
     keys = {k: f"obs.{k}" for k in obs_keys} | {"action": d.action_key}

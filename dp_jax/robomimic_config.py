@@ -24,9 +24,19 @@ IMAGE_KEYS = ("agentview_image", "robot0_eye_in_hand_image")
 ROBOT_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 DATA_HINT = (
     "robomimic datasets come from https://robomimic.github.io (Diffusion Policy's abs-action copies: "
-    "image_abs.hdf5 / low_dim_abs.hdf5 under data/robomimic/<task>/<ph|mh>/); pass --config.dataset.path=<file> "
-    "(scripted robosuite demos for {task} are not built yet)"
+    "image_abs.hdf5 / low_dim_abs.hdf5 under data/robomimic/<task>/<ph|mh>/); pass --config.dataset.path=<file>"
 )
+# Tasks with a scripted robosuite expert (envs/robosuite_expert.py), and the hint's addition for them.
+SCRIPTED_TASKS = ("lift", "square")
+SCRIPTED_HINT = (
+    ", or write scripted demos: python tools/make_demos.py --task={task} --n=200 --out=<file> [--images] "
+    "(robosuite 1.5 in $DP_JAX_ROBOSUITE_PYTHON)"
+)
+
+
+def data_hint(task: str) -> str:
+    """Where the robomimic dataset of ``task`` comes from (one line, for a missing-dataset error)."""
+    return DATA_HINT + (SCRIPTED_HINT.format(task=task) if task in SCRIPTED_TASKS else "")
 
 
 def variants(prefix: str = "") -> tuple[str, ...]:

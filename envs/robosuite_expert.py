@@ -5,20 +5,27 @@
 Runs under an interpreter with robosuite 1.5 (``tools/make_demos.py --task=lift|square`` starts it under
 $DP_JAX_ROBOSUITE_PYTHON). Needs only numpy, h5py, tqdm and robosuite.
 
-Experts (world-frame waypoints for the controlled site, reached by moving an absolute OSC target at a per-episode
-speed; gripper -1 open, +1 closed):
-  lift    above the cube, down, close, lift 20 cm.
-  square  above the nut's handle (yaw set so the fingers close across the handle), down, close, lift, over the
-          square peg (keeping the grasp offset), lower, release.
-Variation: robosuite's random object placement per seed, plus per-episode waypoint offsets (+-4 mm), speed
-(1.0..2.0 cm per control step), hold durations and Gaussian noise (1.5 mm) on the commanded position.
+Experts (legs of world-frame goals from privileged object poses, reached by moving an absolute OSC pose target
+at a per-episode speed; gripper -1 open, +1 closed):
+  lift    above the cube (6..12 cm), down, close, lift to 15..22 cm above it.
+  square  above the nut's handle (7..12 cm; yaw set so the fingers close across the handle), down, close, lift
+          14..20 cm while turning the handle toward the robot, then steer the NUT's centre (live nut-from-eef
+          offset, as the nut slips in the grip) over the square peg to 3 mm, lower it to 3 cm above the table,
+          release, retreat 5..10 cm up.
+Variation: robosuite's random object placement per seed, plus per-episode waypoint offsets (up to 4 mm) and
+heights, speed (0.6..1.4 cm and 0.04..0.08 rad per control step), holds (pauses of 0..18 steps) and Gaussian
+noise (std 0.5..2 mm) on the commanded position. An episode counts as a success when robosuite's success check
+holds at its last step.
 
 File layout (robomimic): ``data/demo_i/{actions, actions_delta, states, rewards, dones, obs/<key>}`` with
-``actions`` absolute (pos 3 m + axis-angle 3 rad + gripper, as Diffusion Policy's *_abs.hdf5) and ``actions_delta``
-the same command as robosuite's delta OSC input ((target - current) / (0.05 m, 0.5 rad), clipped to [-1, 1]);
-``obs`` keys object, robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos, and with --images agentview_image and
-robot0_eye_in_hand_image (84x84 uint8); ``model_file`` attribute per demo; ``data`` attributes env_args (JSON),
-total, expert_success_rate, n_failed; ``mask/train`` and ``mask/valid`` (10%). Only successful episodes are kept.
+``actions`` absolute (pos 3 m + axis-angle 3 rad, world frame, + gripper; as Diffusion Policy's *_abs.hdf5) and
+``actions_delta`` the same command in robosuite's delta OSC units ((target - current) / (0.05 m, 0.5 rad), clipped
+to [-1, 1]); ``states`` the flattened MuJoCo state before each action; ``obs`` keys object, robot0_eef_pos,
+robot0_eef_quat, robot0_gripper_qpos, and with --images agentview_image and robot0_eye_in_hand_image (84x84 uint8,
+as robosuite renders them, i.e. as envs/robosuite_eval.py feeds a policy); attributes ``model_file`` and ``seed``
+per demo; ``data`` attributes env_args (JSON), total, expert_success_rate, n_failed, n_attempts; ``mask/train``
+and ``mask/valid`` (every 10th demo from the last). Only successful episodes are kept; ``<out>.json`` beside the file summarizes
+the run. Written to a temporary file and renamed into place.
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ import argparse
 import json
 import os
 import sys
+import time
 from pathlib import Path
 from typing import NamedTuple
 
@@ -120,8 +128,8 @@ MAX_LEG_STEPS = 80
 def plan(task: str, p: dict, closing_axis: np.ndarray, rng) -> list[Leg]:
     """The task's legs from privileged state ``p`` (see envs/robosuite_worker.py ``privileged``); ``rng`` draws
     the per-episode waypoint offsets (m) and holds (control steps)."""
-    jitter = lambda scale=0.004: rng.uniform(-scale, scale, 3)  # noqa: E731
-    hold = lambda lo, hi: int(rng.integers(lo, hi + 1))  # noqa: E731
+    jitter = lambda scale=0.004: rng.uniform(-scale, scale, 3)
+    hold = lambda lo, hi: int(rng.integers(lo, hi + 1))
     if task == "lift":
         cube = p["cube_pos"]
         rot = grasp_rotation(p["eef_mat"], closing_axis, p["cube_mat"][:, 1])
@@ -223,19 +231,21 @@ def run_episode(env, task: str, seed: int, max_steps: int, images: bool):
     return bool(env._check_success()), {k: np.stack(v) for k, v in rec.items()}
 
 
-def write_hdf5(path: Path, episodes: list, env, env_name: str, attempts: int, n_failed: int, seed: int) -> None:
-    """robomimic layout (see the module docstring), written to a temporary file and renamed into place."""
+def write_hdf5(path: Path, episodes: list, spec: dict, attempts: int, n_failed: int) -> None:
+    """[(seed, model xml, {key: (T, ...) array})] -> robomimic layout (see the module docstring), written to a
+    temporary file and renamed into place."""
     import h5py
 
     tmp = path.with_name(f".{path.name}.tmp")
     with h5py.File(tmp, "w") as f:
         data = f.create_group("data")
         total = 0
-        for i, (model_xml, ep) in enumerate(episodes):
+        for i, (seed, model_xml, ep) in enumerate(episodes):
             g = data.create_group(f"demo_{i}")
             n = len(ep["actions"])
             g.attrs["num_samples"] = n
             g.attrs["model_file"] = model_xml
+            g.attrs["seed"] = seed
             for k in ("actions", "actions_delta", "states", "rewards"):
                 g.create_dataset(k, data=ep[k])
             g.create_dataset("dones", data=np.r_[np.zeros(n - 1), 1].astype(np.int64))
@@ -247,16 +257,17 @@ def write_hdf5(path: Path, episodes: list, env, env_name: str, attempts: int, n_
                     )
             total += n
         data.attrs["total"] = total
+        env_kwargs = {k: v for k, v in spec.items() if k != "env_name"}
         data.attrs["env_args"] = json.dumps(
-            {"env_name": env_name, "type": 1, "env_kwargs": {"control_freq": CONTROL_HZ, "control_delta": False}}
+            {"env_name": spec["env_name"], "type": 1, "env_kwargs": dict(env_kwargs, control_delta=False)}
         )
         data.attrs["expert_success_rate"] = (attempts - n_failed) / attempts
         data.attrs["n_failed"] = n_failed
-        data.attrs["first_seed"] = seed
+        data.attrs["n_attempts"] = attempts
         names = [f"demo_{i}" for i in range(len(episodes))]
-        n_valid = max(1, len(names) // 10) if len(names) > 1 else 0
-        f.create_dataset("mask/train", data=np.array(names[n_valid:], dtype="S"))
-        f.create_dataset("mask/valid", data=np.array(names[:n_valid], dtype="S"))
+        valid = set(names[::-10]) if len(names) > 1 else set()  # 10%, at least one of two or more demos
+        f.create_dataset("mask/train", data=np.array([n for n in names if n not in valid], dtype="S"))
+        f.create_dataset("mask/valid", data=np.array([n for n in names if n in valid], dtype="S"))
     os.replace(tmp, path)
 
 
@@ -272,12 +283,13 @@ def main(argv=None) -> dict:
     spec = {
         "env_name": TASKS[args.task],
         "robots": ["Panda"],
-        "camera_names": list(c.removesuffix("_image") for c in IMAGE_KEYS) if args.images else [],
+        "camera_names": [c.removesuffix("_image") for c in IMAGE_KEYS] if args.images else [],
         "image_size": 84,
         "control_freq": CONTROL_HZ,
     }
     max_attempts = args.max_attempts or 2 * args.n
     episodes, n_failed, attempts = [], 0, 0
+    start = time.time()
     bar = tqdm(total=args.n, desc=f"{args.task} expert", unit="demo")
     env = None
     while len(episodes) < args.n and attempts < max_attempts:
@@ -288,20 +300,45 @@ def main(argv=None) -> dict:
         success, ep = run_episode(env, args.task, seed, args.max_steps, args.images)
         attempts += 1
         if success:
-            episodes.append((env.sim.model.get_xml(), ep))
+            episodes.append((seed, env.sim.model.get_xml(), ep))
             bar.update(1)
         else:
             n_failed += 1
         bar.set_postfix(success=f"{(attempts - n_failed) / attempts:.0%}")
     bar.close()
-    rate = (attempts - n_failed) / max(attempts, 1)
+    env.close()
+    rate = (attempts - n_failed) / attempts
     print(f"expert success rate {rate:.1%} ({n_failed} failed of {attempts} episodes, left out)")
     if not episodes:
         sys.exit("no successful episodes: nothing written")
+    if len(episodes) < args.n:
+        print(f"warning: only {len(episodes)} successful episodes after {attempts} attempts", file=sys.stderr)
     out.parent.mkdir(parents=True, exist_ok=True)
-    write_hdf5(out, episodes, env, TASKS[args.task], attempts, n_failed, args.seed)
-    print(f"wrote {len(episodes)} episodes to {out}")
-    return {"expert_success_rate": rate, "n_failed": n_failed, "attempts": attempts}
+    write_hdf5(out, episodes, spec, attempts, n_failed)
+    lengths = [len(ep["actions"]) for _, _, ep in episodes]
+    summary = {
+        "task": args.task,
+        "env_name": spec["env_name"],
+        "n_episodes": len(episodes),
+        "n_steps": int(sum(lengths)),
+        "episode_length_mean": float(np.mean(lengths)),
+        "episode_length_max": int(max(lengths)),
+        "episodes_simulated": attempts,
+        "expert_success_rate": rate,
+        "failures_left_out": n_failed,
+        "seeds": [args.seed, args.seed + attempts - 1],
+        "control_hz": CONTROL_HZ,
+        "images": args.images,
+        "action": "absolute OSC pose: pos (3, m, world) + axis-angle (3, rad, world) + gripper (1, -1 open .. +1"
+        " closed); actions_delta: robosuite delta OSC input (pos / 0.05 m, axis-angle / 0.5 rad, clipped to 1)",
+        "seconds": round(time.time() - start, 1),
+    }
+    summary_path = out.with_suffix(".json")
+    tmp = summary_path.with_name(f".{summary_path.name}.tmp")
+    tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    os.replace(tmp, summary_path)
+    print(f"wrote {len(episodes)} episodes / {sum(lengths)} steps to {out} and {summary_path}")
+    return summary
 
 
 if __name__ == "__main__":

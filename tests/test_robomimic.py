@@ -158,6 +158,12 @@ def test_configs_variants_and_missing_dataset(tmp_path):
         datasets.load_training_data(square)
     msg = str(err.value)
     assert "\n" not in msg and "robomimic.github.io" in msg and "--config.dataset.path" in msg
+    assert "python tools/make_demos.py --task=square" in msg
+    can = robomimic_config.make_config("can", "smoke")
+    can.dataset.path = str(tmp_path / "missing.hdf5")
+    with pytest.raises(DatasetError) as err:
+        datasets.load_training_data(can)
+    assert "robomimic.github.io" in str(err.value) and "make_demos" not in str(err.value)  # no Can expert
 
 
 def test_training_data_normalizes_positions_only(lowdim_file):

@@ -1,8 +1,13 @@
-"""Generate scripted-expert demonstrations as a Diffusion Policy replay-buffer zarr.
+"""Generate scripted-expert demonstrations: a Diffusion Policy replay-buffer zarr (lift_mjx) or robomimic hdf5.
 
     python tools/make_demos.py --task=lift_mjx --n=200 --out=data/lift_mjx/lift.zarr [--seed=0]
+    python tools/make_demos.py --task=square --n=200 --out=data/robomimic/square/scripted/image_abs.hdf5 --images
 
-Runs the expert in batches (``lax.scan`` over time, vmap over episodes), keeps only successful episodes
+lift / square (robosuite) run ``envs/robosuite_expert.py`` (its docstring describes the experts and the file)
+under $DP_JAX_ROBOSUITE_PYTHON, an interpreter with robosuite 1.5 (default: this one), one episode per seed, and
+write the hdf5 (successful episodes only) and ``<out>.json`` beside it.
+
+lift_mjx runs the expert in batches (``lax.scan`` over time, vmap over episodes), keeps only successful episodes
 (each cut ``--post_success_steps`` steps after its first success), and writes ``data/obs``, ``data/action``,
 every individual observation key, ``data/qpos`` (the physics state before each action) and
 ``meta/episode_ends`` atomically, plus ``<out>.json`` (a summary: success rate, failures left out, timings,
@@ -19,12 +24,14 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+REPO_ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO_ROOT))  # run from a checkout without installing
 
 import dp_jax  # noqa: E402
 
 dp_jax.set_cpu_xla_flags()  # before jax is imported (see docs/sim_notes.md)
 
+ROBOSUITE_TASKS = ("lift", "square")
 DATA_KEYS = (
     "obs",
     "action",
@@ -43,12 +50,31 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter
     )
-    p.add_argument("--task", default="lift_mjx", choices=["lift_mjx"], help="environment (default: lift_mjx)")
+    p.add_argument(
+        "--task",
+        default="lift_mjx",
+        choices=["lift_mjx", *ROBOSUITE_TASKS],
+        help="environment (default: lift_mjx)",
+    )
     p.add_argument("--n", type=int, default=200, help="successful episodes to keep (default: 200)")
-    p.add_argument("--out", required=True, help="output replay-buffer path, e.g. data/lift_mjx/lift.zarr")
-    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the resets and expert randomisation")
-    p.add_argument("--batch", type=int, default=64, help="episodes simulated together (default: 64)")
-    p.add_argument("--n_steps", type=int, default=60, help="control steps simulated per episode (10 Hz)")
+    p.add_argument("--out", required=True, help="output path: a .zarr (lift_mjx) or .hdf5 (lift, square)")
+    p.add_argument(
+        "--seed", type=int, default=0, help="PRNG seed (lift_mjx); first episode seed, then +1 (lift, square)"
+    )
+    p.add_argument("--batch", type=int, default=64, help="lift_mjx: episodes simulated together (default: 64)")
+    p.add_argument(
+        "--n_steps",
+        type=int,
+        default=None,
+        help="control steps per episode at most (default: 60 at 10 Hz for lift_mjx, 400 at 20 Hz for robosuite)",
+    )
+    p.add_argument("--images", action="store_true", help="lift, square: record 84x84 agentview + eye-in-hand")
+    p.add_argument(
+        "--max_attempts",
+        type=int,
+        default=None,
+        help="lift, square: give up after this many episodes (default 2n)",
+    )
     p.add_argument(
         "--post_success_steps", type=int, default=10, help="steps kept after the first success (default: 10)"
     )
@@ -59,7 +85,29 @@ def parse_args(argv=None):
         help="give up after this many batches (default: enough for a 50%% success rate)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.task not in ROBOSUITE_TASKS and (args.images or args.max_attempts is not None):
+        p.error("--images and --max_attempts are for the robosuite tasks (lift, square)")
+    return args
+
+
+def run_robosuite_expert(args) -> int:
+    """Run envs/robosuite_expert.py under $DP_JAX_ROBOSUITE_PYTHON; returns its exit code."""
+    import subprocess
+
+    python = os.environ.get("DP_JAX_ROBOSUITE_PYTHON") or sys.executable
+    check = subprocess.run([python, "-c", "import robosuite, h5py, tqdm"], check=False, capture_output=True)
+    if check.returncode != 0:
+        sys.exit(
+            f"--task={args.task} needs robosuite 1.5, h5py and tqdm in {python} "
+            "(pip install 'dp-jax[robomimic]' there, or set DP_JAX_ROBOSUITE_PYTHON)"
+        )
+    cmd = [python, "-m", "envs.robosuite_expert", f"--task={args.task}", f"--n={args.n}", f"--out={args.out}"]
+    cmd += [f"--seed={args.seed}", f"--max_steps={args.n_steps or 400}"]
+    cmd += ["--images"] * args.images + ["--overwrite"] * args.overwrite
+    cmd += [f"--max_attempts={args.max_attempts}"] if args.max_attempts is not None else []
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    return subprocess.run(cmd, check=False, cwd=REPO_ROOT, env=env).returncode
 
 
 def episodes_from_rollout(rollout: dict, post_success_steps: int):
@@ -106,6 +154,8 @@ def main(argv=None):
     out = Path(args.out)
     if out.exists() and not args.overwrite:
         sys.exit(f"{out} exists (pass --overwrite to replace it)")
+    if args.task in ROBOSUITE_TASKS:
+        sys.exit(run_robosuite_expert(args))
 
     import dataclasses
 
@@ -117,7 +167,7 @@ def main(argv=None):
     from envs.lift_mjx import OBS_KEYS, LiftEnv, make_rollout
 
     env = LiftEnv()
-    rollout = make_rollout(env, args.n_steps)
+    rollout = make_rollout(env, args.n_steps or 60)
     max_batches = args.max_batches or max(1, math.ceil(2 * args.n / args.batch))
     key = jax.random.PRNGKey(args.seed)
 

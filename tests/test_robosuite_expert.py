@@ -1,0 +1,76 @@
+"""Scripted robosuite experts through ``tools/make_demos.py --task=lift|square``. The smoke run (marker
+``robosuite``, deselected by default) needs an interpreter with robosuite 1.5: $DP_JAX_ROBOSUITE_PYTHON, or this one."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from dp_jax.data import robomimic
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+PYTHON = os.environ.get("DP_JAX_ROBOSUITE_PYTHON") or sys.executable
+
+
+def _has_robosuite(python: str = PYTHON) -> bool:
+    return subprocess.run([python, "-c", "import robosuite"], check=False, capture_output=True).returncode == 0
+
+
+def _make_demos(*args: str, python: str = PYTHON) -> subprocess.CompletedProcess:
+    env = dict(os.environ, DP_JAX_ROBOSUITE_PYTHON=python)
+    cmd = [sys.executable, str(REPO_ROOT / "tools" / "make_demos.py"), *args]
+    return subprocess.run(cmd, check=False, capture_output=True, text=True, env=env, cwd=REPO_ROOT)
+
+
+@pytest.mark.robosuite
+@pytest.mark.skipif(not _has_robosuite(), reason=f"no robosuite in {PYTHON}")
+def test_lift_expert_writes_a_robomimic_file(tmp_path):
+    out = tmp_path / "lift.hdf5"
+    run = _make_demos("--task=lift", "--n=2", f"--out={out}", "--seed=3")
+    assert run.returncode == 0, run.stderr[-2000:]
+    summary = json.loads(out.with_suffix(".json").read_text())
+    assert summary["n_episodes"] == 2 and summary["failures_left_out"] == summary["episodes_simulated"] - 2
+    with h5py.File(out) as f:
+        assert f["data"].attrs["n_failed"] == summary["failures_left_out"]
+        assert json.loads(f["data"].attrs["env_args"])["env_name"] == "Lift"
+        assert 3 <= f["data/demo_0"].attrs["seed"] < f["data/demo_1"].attrs["seed"]
+        assert [n.decode() for n in f["mask/valid"][()]] == ["demo_1"] and len(f["mask/train"]) == 1
+        states = f["data/demo_0/states"][()]
+    train = robomimic.load_robomimic(out, filter_key="train")
+    both = robomimic.load_robomimic(out)
+    assert train.n_episodes == 1 and both.n_episodes == 2
+    shapes = {k: v.shape[1:] for k, v in both.data.items()}
+    assert shapes == {
+        "action": (7,),
+        "actions_delta": (7,),
+        "object": (10,),
+        "robot0_eef_pos": (3,),
+        "robot0_eef_quat": (4,),
+        "robot0_gripper_qpos": (2,),
+    }
+    assert len(states) == both.episode_lengths[0]
+    actions = both.data["action"]
+    assert np.all(np.abs(actions[:, 6]) == 1) and np.all(np.linalg.norm(actions[:, 3:6], axis=1) <= np.pi + 1e-6)
+    assert np.all(np.abs(both.data["actions_delta"]) <= 1)
+    back = robomimic.rot6d_to_abs_actions(robomimic.abs_actions_to_rot6d(actions))
+    np.testing.assert_allclose(back[:, :3], actions[:, :3], atol=1e-5)
+    # The cube ends lifted: the last commanded position is well above the first (the table).
+    assert actions[both.episode_ends[0] - 1, 2] > both.data["object"][0, 2] + 0.1
+
+
+@pytest.mark.skipif(_has_robosuite(sys.executable), reason="this interpreter has robosuite")
+def test_make_demos_without_robosuite_fails_in_one_line(tmp_path):
+    run = _make_demos("--task=square", "--n=1", f"--out={tmp_path / 'x.hdf5'}", python=sys.executable)
+    lines = run.stderr.strip().splitlines()
+    assert run.returncode == 1 and len(lines) == 1 and sys.executable in lines[0] and "robosuite" in lines[0]
+    assert not (tmp_path / "x.hdf5").exists()
+
+
+def test_make_demos_images_only_for_robosuite_tasks(tmp_path):
+    run = _make_demos("--task=lift_mjx", "--images", f"--out={tmp_path / 'x.zarr'}")
+    assert run.returncode == 2 and "--images" in run.stderr.strip().splitlines()[-1]
