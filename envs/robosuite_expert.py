@@ -19,13 +19,13 @@ holds at its last step.
 
 File layout (robomimic): ``data/demo_i/{actions, actions_delta, states, rewards, dones, obs/<key>}`` with
 ``actions`` absolute (pos 3 m + axis-angle 3 rad, world frame, + gripper; as Diffusion Policy's *_abs.hdf5) and
-``actions_delta`` the same command in robosuite's delta OSC units ((target - current) / (0.05 m, 0.5 rad), clipped
-to [-1, 1]); ``states`` the flattened MuJoCo state before each action; ``obs`` keys object, robot0_eef_pos,
-robot0_eef_quat, robot0_gripper_qpos, and with --images agentview_image and robot0_eye_in_hand_image (84x84 uint8,
-as robosuite renders them, i.e. as envs/robosuite_eval.py feeds a policy); attributes ``model_file`` and ``seed``
-per demo; ``data`` attributes env_args (JSON), total, expert_success_rate, n_failed, n_attempts; ``mask/train``
-and ``mask/valid`` (every 10th demo from the last). Only successful episodes are kept; ``<out>.json`` beside the file summarizes
-the run. Written to a temporary file and renamed into place.
+``actions_delta`` the same command in robosuite's delta OSC units ((target - current) / (0.05 m, 0.5 rad),
+clipped to [-1, 1]); ``states`` the flattened MuJoCo state before each action; ``obs`` keys object,
+robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos, and with --images agentview_image and
+robot0_eye_in_hand_image (84x84 uint8, as robosuite renders them, i.e. as envs/robosuite_eval.py feeds a policy);
+attributes ``model_file`` and ``seed`` per demo; ``data`` attributes env_args (JSON), total, expert_success_rate,
+n_failed, n_attempts; ``mask/train`` and ``mask/valid`` (every 10th demo from the last). Only successful episodes
+are kept; ``<out>.json`` beside the file summarizes the run. Written to a temporary file and renamed into place.
 """
 
 from __future__ import annotations

@@ -1,5 +1,6 @@
 """Scripted robosuite experts through ``tools/make_demos.py --task=lift|square``. The smoke run (marker
-``robosuite``, deselected by default) needs an interpreter with robosuite 1.5: $DP_JAX_ROBOSUITE_PYTHON, or this one."""
+``robosuite``, deselected by default) needs an interpreter with robosuite 1.5: $DP_JAX_ROBOSUITE_PYTHON, or
+this one."""
 
 import json
 import os
