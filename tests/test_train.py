@@ -82,24 +82,12 @@ def test_smoke_train_is_killed_resumes_and_evaluates(tmp_path):
     assert result["mean_score"] == pytest.approx(sum(result["episode_max_reward"]) / 2)
     assert (workdir / f"eval_{step}" / "rollouts.mp4").stat().st_size > 1000
 
-    # 4. The same checkpoint in MJX Push-T: all episodes in one compiled rollout, reward curves saved.
-    out = tmp_path / "eval_mjx"
-    r = _run(
-        [
-            sys.executable,
-            "-m",
-            "dp_jax.evaluate",
-            f"--workdir={workdir}",
-            "--num_episodes=2",
-            "--env=pusht_mjx",
-            f"--out={out}",
-            "--video_episodes=0",
-        ]
-    )
-    assert r.returncode == 0, r.stderr[-2000:]
-    mjx_result = json.loads((out / "results.json").read_text())
-    curves = np.load(out / "rewards.npz")["reward"]
-    assert mjx_result["env"] == "pusht_mjx" and curves.shape == (2, 16)
+    # 4. The final policy's MJX Push-T evaluation from step 2: all episodes in one compiled rollout, reward curves
+    #    saved beside the results.
+    mjx_dir = workdir / f"eval_{final}_pusht_mjx"
+    mjx_result = json.loads((mjx_dir / "results.json").read_text())
+    curves = np.load(mjx_dir / "rewards.npz")["reward"]
+    assert curves.shape == (2, 16)
     np.testing.assert_allclose(mjx_result["episode_max_reward"], curves.max(axis=1), rtol=1e-6)
 
 
