@@ -173,10 +173,11 @@ def main(argv=None):
 
     kept, n_failed, n_run = [], 0, 0
     t_start = time.time()
-    bar = tqdm(range(max_batches), desc=f"{args.task} expert", unit="batch")
-    for i in bar:
+    bar = tqdm(total=args.n, desc=f"{args.task} expert", unit="demo")  # successful episodes kept so far
+    for i in range(max_batches):
         keys = jax.random.split(jax.random.fold_in(key, i), args.batch)
         episodes, failed = episodes_from_rollout(rollout(keys), args.post_success_steps)
+        bar.update(min(len(episodes), args.n - len(kept)))
         kept.extend(episodes)
         n_failed += failed
         n_run += args.batch
