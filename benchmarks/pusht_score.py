@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import datetime
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -69,13 +68,6 @@ def checkpoint_results(workdir: Path, suffix: str = "") -> list[dict]:
         if step.isdigit() and (d / "results.json").exists():
             found.append((int(step), d / "results.json"))
     return [dict(json.loads(p.read_text()), step=step) for step, p in sorted(found)]
-
-
-def write_json_atomic(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
 
 
 def mjx_vs_reference(gym_evals: list[dict], mjx_evals: list[dict]) -> dict:
@@ -151,13 +143,13 @@ def main(argv):
         "commit": _COMMIT.value,
         "date": datetime.date.today().isoformat(),
     }
-    write_json_atomic(Path(_RESULT.value), result)
+    train.write_json_atomic(Path(_RESULT.value), result)
     if _MJX_VS_REFERENCE.value:
         shared = {
             k: result[k] for k in ("config", "n_episodes", "seeds", "device", "jax_version", "commit", "date")
         }
         comparison = dict(shared, **mjx_vs_reference(evals, checkpoint_results(workdir, "_pusht_mjx")))
-        write_json_atomic(Path(_MJX_VS_REFERENCE.value), comparison)
+        train.write_json_atomic(Path(_MJX_VS_REFERENCE.value), comparison)
         print(f"MJX vs gym-pusht: max |score gap| {comparison['max_abs_score_gap']:.3f} over the checkpoints")
     print(json.dumps({k: v for k, v in result.items() if k not in ("seeds", "episode_max_reward")}, indent=2))
 

@@ -38,6 +38,8 @@ def default_workdir(config: ml_collections.ConfigDict) -> str:
 
 
 def write_json_atomic(path: Path, obj) -> None:
+    """Writes obj as JSON to path (its folder created if needed) through a temporary file and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(obj, indent=2))
     os.replace(tmp, path)

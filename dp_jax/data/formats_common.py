@@ -1,13 +1,8 @@
-"""What the dataset-format readers and writers share: key mappings, atomic directory writes, array checks."""
+"""What the dataset-format readers and writers share: key mappings and array checks."""
 
 from __future__ import annotations
 
-import contextlib
-import os
-import shutil
-import tempfile
-from collections.abc import Iterable, Iterator, Mapping
-from pathlib import Path
+from collections.abc import Iterable, Mapping
 
 import numpy as np
 
@@ -54,33 +49,6 @@ def parse_keys(text: str) -> dict[str, str] | None:
 def is_image(arr: np.ndarray) -> bool:
     """(N, H, W, C) uint8 with C in {1, 3}: stored as video frames."""
     return arr.ndim == 4 and arr.shape[-1] in (1, 3) and arr.dtype == np.uint8
-
-
-@contextlib.contextmanager
-def atomic_directory(path: str | os.PathLike, overwrite: bool = False) -> Iterator[Path]:
-    """Yield a fresh temporary directory beside ``path``; on success it is renamed to ``path`` (replacing an old
-    one if ``overwrite``), on error it is removed, so ``path`` never holds a half-written dataset.
-
-    Raises:
-      FileExistsError: ``path`` exists and ``overwrite`` is False.
-    """
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} already exists (pass overwrite to replace it)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
-    try:
-        yield tmp
-        if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-", dir=path.parent))
-            os.replace(path, old / path.name)
-            os.replace(tmp, path)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
 
 
 def check_episode_rows(where: str, key: str, n_rows: int, length: int) -> None:

@@ -36,8 +36,14 @@ from pathlib import Path
 
 import numpy as np
 
-from dp_jax.data.formats_common import atomic_directory, check_episode_rows, is_image, select_keys
-from dp_jax.data.replay_buffer import DatasetError, ReplayBuffer, load_zarr_replay_buffer, save_zarr_replay_buffer
+from dp_jax.data.formats_common import check_episode_rows, is_image, select_keys
+from dp_jax.data.replay_buffer import (
+    DatasetError,
+    ReplayBuffer,
+    atomic_directory,
+    load_zarr_replay_buffer,
+    save_zarr_replay_buffer,
+)
 
 READ_VERSIONS = ("v2.0", "v2.1", "v3.0")
 WRITE_VERSIONS = ("v2.1", "v3.0")

@@ -8,11 +8,12 @@ Layout (zarr format 2, as written by the reference ``ReplayBuffer``)::
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import shutil
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
 import numcodecs
@@ -147,6 +148,33 @@ def _chunk_rows(arr: np.ndarray) -> int:
     return int(min(max(1, len(arr)), max(1, _CHUNK_BYTES // row_bytes)))
 
 
+@contextlib.contextmanager
+def atomic_directory(path: str | os.PathLike, overwrite: bool = False) -> Iterator[Path]:
+    """Yield a fresh temporary directory beside ``path``; on success it is renamed to ``path`` (replacing an old
+    one if ``overwrite``), on error it is removed, so ``path`` never holds a half-written dataset.
+
+    Raises:
+      FileExistsError: ``path`` exists and ``overwrite`` is False.
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} already exists (pass overwrite to replace it)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    try:
+        yield tmp
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-", dir=path.parent))
+            os.replace(path, old / path.name)
+            os.replace(tmp, path)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+
+
 def save_zarr_replay_buffer(path: str | os.PathLike, buffer: ReplayBuffer, overwrite: bool = False) -> None:
     """Write ``buffer`` in the replay-buffer layout (zarr format 2, readable by the reference code).
 
@@ -156,12 +184,7 @@ def save_zarr_replay_buffer(path: str | os.PathLike, buffer: ReplayBuffer, overw
     Raises:
       FileExistsError: ``path`` exists and ``overwrite`` is False.
     """
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} already exists (pass overwrite=True to replace it)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
-    try:
+    with atomic_directory(path, overwrite) as tmp:
         root = zarr.open_group(str(tmp), mode="w", zarr_format=2)
         for key, value in buffer.data.items():
             value = np.asarray(value)
@@ -181,14 +204,3 @@ def save_zarr_replay_buffer(path: str | os.PathLike, buffer: ReplayBuffer, overw
             compressors=_COMPRESSOR,
         )
         ends[:] = buffer.episode_ends
-        if path.exists():
-            # Move the old copy aside first so the new one appears with a single rename.
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-", dir=path.parent))
-            os.replace(path, old / path.name)
-            os.replace(tmp, path)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
