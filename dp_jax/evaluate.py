@@ -11,6 +11,7 @@ robosuite worker processes (envs/robosuite_eval.py): 50 inits from seed 100000, 
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import sys
@@ -121,6 +122,11 @@ def evaluate_policy(
     video_episodes = config.eval.video_episodes if video_episodes is None else min(video_episodes, num_episodes)
     seeds = list(range(config.eval.first_seed, config.eval.first_seed + num_episodes))
     kwargs = {k: v for k, v in (("sampler", sampler), ("num_inference_steps", steps)) if v}
+    if video_episodes and importlib.util.find_spec("imageio_ffmpeg") is None:
+        print(
+            "rollout video skipped: imageio-ffmpeg is not installed (pip install 'dp-jax[sim]')", file=sys.stderr
+        )
+        video_episodes = 0
     video_path = out_dir / "rollouts.mp4" if video_episodes else None
     t0 = time.time()
     if env == "pusht_gym":
