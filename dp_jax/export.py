@@ -36,9 +36,31 @@ TASKS = {
 
 
 def export_policy(workdir, out_dir, step=None, sampler=None, steps=None, platforms=("cpu", "cuda"), batch_size=0):
-    """Writes the artifact into out_dir (atomically: a temporary directory renamed when complete). Returns out_dir."""
+    """Exports a training run's checkpoint (default: the latest) into out_dir. Returns out_dir."""
     policy, params, config, step = load_policy(workdir, step)
     _, _, meta = checkpoint.Checkpointer(workdir, read_only=True).load_json(step)
+    obs_spec = {k: (tuple(meta["obs_shapes"][k]), meta["obs_dtypes"][k]) for k in policy.obs_keys}
+    source = {"workdir": str(Path(workdir).absolute()), "step": step}
+    return write_artifact(
+        policy, params, config.task, obs_spec, out_dir, sampler, steps, platforms, batch_size, source
+    )
+
+
+def write_artifact(
+    policy,
+    params,
+    task: str,
+    obs_spec: dict,
+    out_dir,
+    sampler=None,
+    steps=None,
+    platforms=("cpu", "cuda"),
+    batch_size=0,
+    source=None,
+):
+    """Writes the artifact of (policy, params) into out_dir (atomically: a temporary directory renamed when
+    complete). obs_spec: {name: (per-frame shape, dtype name)} in policy.obs_keys order; source: where the
+    weights came from (recorded in the manifest). Returns out_dir."""
     sampler = sampler or policy.sampler
     steps = steps or policy.num_inference_steps
     weights, treedef = jax.tree.flatten(params)
@@ -52,8 +74,7 @@ def export_policy(workdir, out_dir, step=None, sampler=None, steps=None, platfor
 
     b = batch_size or jax.export.symbolic_shape("b")[0]
     obs_specs = [
-        jax.ShapeDtypeStruct((b, policy.n_obs_steps, *meta["obs_shapes"][k]), jnp.dtype(meta["obs_dtypes"][k]))
-        for k in obs_keys
+        jax.ShapeDtypeStruct((b, policy.n_obs_steps, *obs_spec[k][0]), jnp.dtype(obs_spec[k][1])) for k in obs_keys
     ]
     weight_specs = [jax.ShapeDtypeStruct(w.shape, w.dtype) for w in weights]
     key_spec = jax.ShapeDtypeStruct((2,), jnp.uint32)
@@ -67,27 +88,25 @@ def export_policy(workdir, out_dir, step=None, sampler=None, steps=None, platfor
     try:
         (tmp / "policy.jaxexport").write_bytes(exported.serialize())
         np.savez(tmp / "weights.npz", **{f"w{i}": np.asarray(w) for i, w in enumerate(weights)})
-        task = TASKS.get(config.task, {"action_meaning": "see the training config", "control_hz": None})
+        task_info = TASKS.get(task, {"action_meaning": "see the training config", "control_hz": None})
         manifest = {
             "format": "dp_jax exported policy v1",
             "function": "policy.jaxexport",
             "weights": "weights.npz",
             "call": "fn(weights: list, *observations in 'observations' order, key_data (2,) uint32) -> (B, Ta, Da)",
-            "observations": {
-                k: {"shape": meta["obs_shapes"][k], "dtype": meta["obs_dtypes"][k]} for k in obs_keys
-            },
-            "action": {"dim": policy.action_dim, "meaning": task["action_meaning"], "dtype": "float32"},
+            "observations": {k: {"shape": list(obs_spec[k][0]), "dtype": obs_spec[k][1]} for k in obs_keys},
+            "action": {"dim": policy.action_dim, "meaning": task_info["action_meaning"], "dtype": "float32"},
             "n_obs_steps": policy.n_obs_steps,
             "horizon": policy.horizon,
             "n_action_steps": policy.n_action_steps,
             "sampler": sampler,
             "num_inference_steps": steps,
-            "control_hz": task["control_hz"],
+            "control_hz": task_info["control_hz"],
             "batch_size": batch_size or "any",
             "platforms": list(platforms),
             "jax_version": jax.__version__,
-            "task": config.task,
-            "checkpoint": {"workdir": str(Path(workdir).absolute()), "step": step},
+            "task": task,
+            "checkpoint": source,
         }
         manifest["sha256"] = {name: sha256(tmp / name) for name in ("policy.jaxexport", "weights.npz")}
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))

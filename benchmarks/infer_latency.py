@@ -1,0 +1,165 @@
+r"""Batch-1 inference latency of the exported two-view image CNN policy, as a robot host runs it.
+
+  python benchmarks/infer_latency.py [--calls=300] [--samplers=ddim16,ddim10,ddpm100] [--dtypes=float32,bfloat16] \
+      [--throughput_batch=256] [--out=latency.json] [--commit=SHA]
+
+The policy is the robomimic image CNN of configs/square.py:image (two ResNet-18 views with GroupNorm and
+SpatialSoftmax, eef pose + gripper, the 512/1024/2048 U-Net, 10-dim actions) with freshly initialised weights:
+latency does not depend on their values. Two camera sizes: 96x96 views (center crop 84x84) and 240x320 views
+(crop 216x288, the paper's real-robot setting). Each is written with ``dp_jax.export.write_artifact`` for this
+machine's platform, loaded with ``dp_jax.runtime.ExportedPolicy`` and timed per call, host to host: uint8 images
+and float32 state in, the (1, Ta, 10) action chunk back on the host. ``--throughput_batch`` also times one call at
+that batch (actions/s, the evaluation setting).
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax
+import numpy as np
+from absl import flags
+
+from configs import square
+from dp_jax import cli, normalizer
+from dp_jax.export import write_artifact
+from dp_jax.policy import DiffusionPolicy
+from dp_jax.runtime import ExportedPolicy
+
+_CALLS = flags.DEFINE_integer("calls", 300, "Timed batch-1 calls per setting (after 5 warm-up calls).")
+_SAMPLERS = flags.DEFINE_list("samplers", ["ddim16", "ddim10", "ddpm100"], "<ddim|ddpm><steps> settings.")
+_DTYPES = flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "Compute dtypes (weights stay float32).")
+_SIZES = flags.DEFINE_list("sizes", ["96x96", "240x320"], "Camera image sizes HxW.")
+_THROUGHPUT_BATCH = flags.DEFINE_integer("throughput_batch", 256, "Batch of the throughput call; 0 skips it.")
+_OUT = flags.DEFINE_string("out", None, "JSON output path.")
+_COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
+
+CROPS = {(96, 96): (84, 84), (240, 320): (216, 288), (84, 84): (76, 76)}
+LOWDIM = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
+ACTION_DIM = 10
+
+
+def make_policy(size: tuple[int, int], dtype: str):
+    """(policy, params, obs_spec) for two views of ``size`` with fresh weights."""
+    config = square.get_config("image")
+    config.policy.crop_shape = CROPS[size]
+    config.policy.compute_dtype = dtype
+    rng = np.random.default_rng(0)
+    stats = {k: normalizer.fit_limits(rng.normal(size=(64, d))) for k, d in LOWDIM.items()}
+    stats["action"] = normalizer.fit_limits(rng.normal(size=(64, ACTION_DIM)))
+    policy = DiffusionPolicy.from_config(config, stats, ACTION_DIM)
+    obs_spec = {k: ((*size, 3), "uint8") for k in config.policy.image_keys}
+    obs_spec.update({k: ((d,), "float32") for k, d in LOWDIM.items()})
+    obs_spec = {k: obs_spec[k] for k in policy.obs_keys}
+    example = {k: np.zeros((1, config.n_obs_steps, *s), d) for k, (s, d) in obs_spec.items()}
+    params = jax.jit(policy.init)(jax.random.PRNGKey(0), example)
+    return policy, params, obs_spec, config.n_obs_steps
+
+
+def random_obs(obs_spec: dict, batch: int, n_obs_steps: int, rng) -> dict:
+    return {
+        k: (
+            rng.integers(0, 256, (batch, n_obs_steps, *s))
+            if d == "uint8"
+            else rng.normal(size=(batch, n_obs_steps, *s))
+        ).astype(d)
+        for k, (s, d) in obs_spec.items()
+    }
+
+
+def time_calls(policy: ExportedPolicy, obs: dict, calls: int) -> np.ndarray:
+    """Wall-clock ms of each call (the result is on the host when the call returns)."""
+    for i in range(5):
+        policy(obs, np.array([0, i], np.uint32))
+    ms = np.empty(calls)
+    for i in range(calls):
+        t0 = time.perf_counter()
+        policy(obs, np.array([1, i], np.uint32))
+        ms[i] = (time.perf_counter() - t0) * 1e3
+    return ms
+
+
+def main(argv):
+    del argv
+    platform = jax.default_backend()
+    rows = []
+    rng = np.random.default_rng(1)
+    for size_str in _SIZES.value:
+        size = tuple(int(v) for v in size_str.split("x"))
+        for dtype in _DTYPES.value:
+            policy, params, obs_spec, n_obs = make_policy(size, dtype)
+            n_params = sum(x.size for x in jax.tree.leaves(params))
+            for setting in _SAMPLERS.value:
+                sampler, steps = setting[:4], int(setting[4:])
+                with tempfile.TemporaryDirectory() as tmp:
+                    out = write_artifact(
+                        policy, params, "square", obs_spec, Path(tmp) / "policy", sampler, steps, (platform,)
+                    )
+                    exported = ExportedPolicy(out)
+                    ms = time_calls(exported, random_obs(obs_spec, 1, n_obs, rng), _CALLS.value)
+                    row = {
+                        "image_size": list(size),
+                        "crop": list(CROPS[size]),
+                        "views": 2,
+                        "compute_dtype": dtype,
+                        "sampler": sampler,
+                        "steps": steps,
+                        "n_params": int(n_params),
+                        "p50_ms": float(np.percentile(ms, 50)),
+                        "p99_ms": float(np.percentile(ms, 99)),
+                        "mean_ms": float(ms.mean()),
+                        "calls": _CALLS.value,
+                    }
+                    b = _THROUGHPUT_BATCH.value
+                    if b:
+                        big = random_obs(obs_spec, b, n_obs, rng)
+                        exported(big, np.array([2, 0], np.uint32))  # compile for this batch
+                        t0 = time.perf_counter()
+                        actions = exported(big, np.array([2, 1], np.uint32))
+                        dt = time.perf_counter() - t0
+                        row.update(
+                            throughput_batch=b, throughput_actions_per_s=actions.shape[0] * actions.shape[1] / dt
+                        )
+                rows.append(row)
+                print(
+                    f"{size_str} {dtype:8s} {setting:8s}: p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
+                    + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else ""),
+                    flush=True,
+                )
+
+    best = {}
+    for size, name in (((96, 96), "two_view"), ((240, 320), "two_view_240x320")):
+        cands = [
+            (r["p50_ms"], r)
+            for r in rows
+            if r["image_size"] == list(size) and r["sampler"] == "ddim" and r["steps"] == 16
+        ]
+        if cands:
+            _, r = min(cands, key=lambda c: c[0])
+            best[f"{platform}_p50_ms_{name}_ddim16"] = r["p50_ms"]
+            best[f"{platform}_p99_ms_{name}_ddim16"] = r["p99_ms"]
+            best[f"{name}_ddim16_dtype"] = r["compute_dtype"]
+    result = {
+        "device": jax.devices()[0].device_kind,
+        "platform": platform,
+        "jax_version": jax.__version__,
+        "commit": _COMMIT.value,
+        "date": datetime.date.today().isoformat(),
+        **best,
+        "rows": rows,
+    }
+    if _OUT.value:
+        Path(_OUT.value).parent.mkdir(parents=True, exist_ok=True)
+        Path(_OUT.value).write_text(json.dumps(result, indent=2))
+    print(json.dumps(best, indent=2))
+
+
+if __name__ == "__main__":
+    cli.run(main)
