@@ -135,6 +135,7 @@ def main(argv):
         "train_wall_s": summary["train_wall_s"],
         "samples_per_s": summary["samples_per_s"],
         "batch_size": config.train.batch_size,
+        "max_train_episodes": config.dataset.max_train_episodes,  # 0: every episode but the validation ones
         "compute_dtype": config.policy.compute_dtype,
         "steps_per_call": config.train.steps_per_call,
         "eval_wall_s": sum(r["eval_wall_s"] for r in evals),
