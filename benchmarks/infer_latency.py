@@ -88,7 +88,7 @@ def time_calls(policy: ExportedPolicy, obs: dict, calls: int) -> np.ndarray:
 
 def main(argv):
     del argv
-    platform = jax.default_backend()
+    platform = {"gpu": "cuda"}.get(jax.default_backend(), jax.default_backend())  # jax.export names
     rows = []
     rng = np.random.default_rng(1)
     for size_str in _SIZES.value:
