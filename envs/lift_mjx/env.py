@@ -35,9 +35,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
 from dp_jax import rotation
+from envs._mjx import mjx
 from envs.lift_mjx import model as lift_model
 
 OBS_KEYS = ("eef_pos", "eef_rot6d", "gripper_width", "cube_pos", "cube_quat", "eef_to_cube")

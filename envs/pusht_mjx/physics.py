@@ -57,7 +57,6 @@ module does so if it is imported first).
 
 from __future__ import annotations
 
-
 import dp_jax  # noqa: E402
 
 dp_jax.set_cpu_xla_flags()  # before jax is imported
@@ -69,10 +68,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
-from mujoco.mjx._src import forward as _mjx_forward
-from mujoco.mjx._src import solver as _mjx_solver
 
+from envs._mjx import mjx
+from envs._mjx import mjx_forward as _mjx_forward
+from envs._mjx import mjx_solver as _mjx_solver
 from envs.pusht_reference import BLOCK_COG_LOCAL, reference_initial_state, reset_pose_after_reference_reset
 
 __all__ = [
