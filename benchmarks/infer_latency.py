@@ -28,7 +28,7 @@ import numpy as np
 from absl import flags
 
 from configs import square
-from dp_jax import cli, normalizer
+from dp_jax import cli, normalizer, train
 from dp_jax.export import write_artifact
 from dp_jax.policy import DiffusionPolicy
 from dp_jax.runtime import ExportedPolicy
@@ -40,6 +40,9 @@ _SIZES = flags.DEFINE_list("sizes", ["96x96", "240x320"], "Camera image sizes Hx
 _THROUGHPUT_BATCH = flags.DEFINE_integer("throughput_batch", 256, "Batch of the throughput call; 0 skips it.")
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
 _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
+_MERGE_INTO = flags.DEFINE_string(
+    "merge_into", None, "IN:OUT: copy the deploy_latency.json at IN to OUT with the DDIM-16 figures added."
+)
 
 CROPS = {(96, 96): (84, 84), (240, 320): (216, 288), (84, 84): (76, 76)}
 LOWDIM = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
@@ -143,9 +146,10 @@ def main(argv):
         ]
         if cands:
             _, r = min(cands, key=lambda c: c[0])
-            best[f"{platform}_p50_ms_{name}_ddim16"] = r["p50_ms"]
-            best[f"{platform}_p99_ms_{name}_ddim16"] = r["p99_ms"]
-            best[f"{name}_ddim16_dtype"] = r["compute_dtype"]
+            prefix = "gpu" if platform == "cuda" else platform  # deploy_latency.json's key names
+            best[f"{prefix}_p50_ms_{name}_ddim16"] = r["p50_ms"]
+            best[f"{prefix}_p99_ms_{name}_ddim16"] = r["p99_ms"]
+            best[f"{prefix}_{name}_ddim16_dtype"] = r["compute_dtype"]
     result = {
         "device": jax.devices()[0].device_kind,
         "platform": platform,
@@ -156,8 +160,13 @@ def main(argv):
         "rows": rows,
     }
     if _OUT.value:
-        Path(_OUT.value).parent.mkdir(parents=True, exist_ok=True)
-        Path(_OUT.value).write_text(json.dumps(result, indent=2))
+        train.write_json_atomic(Path(_OUT.value), result)
+    if _MERGE_INTO.value:  # the robot-host figures beside the CPU loopback ones of benchmarks/deploy_latency.py
+        src, dst = _MERGE_INTO.value.split(":")
+        merged = json.loads(Path(src).read_text())
+        merged.update(best, inference_device=result["device"], inference_jax_version=jax.__version__,
+                      inference_commit=_COMMIT.value, inference_date=result["date"])  # fmt: skip
+        train.write_json_atomic(Path(dst), merged)
     print(json.dumps(best, indent=2))
 
 

@@ -133,19 +133,20 @@ class SlowPolicy:
         return self._policy(obs, key_data)
 
 
-def run_episode(policy, tmp_path, robot_flags, stale_ms=300.0):
-    """Bridge here (its threads), simulated Push-T robot in a subprocess; returns (bridge, robot) summaries."""
+def run_episode(policy, tmp_path, robot_flags, stale_ms=300.0, control_hz=10):
+    """Bridge here (its threads), simulated Push-T robot in a subprocess, both at control_hz; returns (bridge,
+    robot) summaries."""
     from dp_jax.transport.dds import DdsTransport
 
     transport = DdsTransport(DOMAIN)
     cfg = BridgeConfig(["/camera/image_raw"], ["/pusht/block_keypoints", "/joint_states"], [18, 2],
-                       "/joint_states", ["x", "y"], control_hz=10, stale_ms=stale_ms, lead_ms=10)  # fmt: skip
+                       "/joint_states", ["x", "y"], control_hz=control_hz, stale_ms=stale_ms, lead_ms=10)  # fmt: skip
     bridge = Bridge(policy, transport, cfg)
     bridge.warm_up()
     bridge.start()
     out = tmp_path / "robot.json"
     cmd = [sys.executable, "tools/sim_robot.py", "--transport=dds", f"--domain_id={DOMAIN}", f"--out={out}",
-           "--start_timeout_s=20", *robot_flags]  # fmt: skip
+           f"--control_hz={control_hz}", "--start_timeout_s=20", *robot_flags]  # fmt: skip
     try:
         r = subprocess.run(
             cmd, cwd=ROOT, env=dict(os.environ), check=False, capture_output=True, text=True, timeout=60
@@ -163,16 +164,17 @@ def assert_timely(robot):
         assert all(t > chunk["arrival_ns"] for t in chunk["times_ns"])
     due = [e["due_ns"] for e in robot["executed"]]
     assert due == sorted(set(due))
-    assert all(abs(e["exec_ns"] - e["due_ns"]) <= 50_000_000 for e in robot["executed"])  # half a period
+    assert all(abs(e["exec_ns"] - e["due_ns"]) <= 50_000_000 for e in robot["executed"])  # within 50 ms
 
 
-def test_bridge_drives_a_pusht_episode(policy, tmp_path):
-    bridge, robot = run_episode(policy, tmp_path, ["--max_steps=50", "--seed=100001"])
-    assert robot["steps"] == 50 and 0.0 <= robot["max_reward"] <= 1.0
+def test_bridge_drives_a_full_pusht_episode(policy, tmp_path):
+    """All 300 steps of a Push-T episode (the untrained policy never succeeds), at 20 Hz to keep CI short."""
+    bridge, robot = run_episode(policy, tmp_path, ["--max_steps=300", "--seed=100001"], control_hz=20)
+    assert robot["steps"] == 300 and 0.0 <= robot["max_reward"] <= 1.0
     assert_timely(robot)
-    assert len(robot["executed"]) >= 45  # one policy action per tick, give or take start-up
+    assert len(robot["executed"]) >= 290  # one policy action per tick, give or take start-up
     assert not any(len(c["times_ns"]) == 0 for c in robot["received"])  # no watchdog hold during the episode
-    assert bridge["chunks_published"] >= 45 and bridge["latency_p50_ms"] < 100
+    assert bridge["chunks_published"] >= 290 and bridge["latency_p50_ms"] < 50
     assert bridge["rejected_messages"] == {"/camera/image_raw": 0, "/pusht/block_keypoints": 0, "/joint_states": 0}
 
 

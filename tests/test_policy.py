@@ -126,3 +126,24 @@ def test_learning_rate_warms_up_linearly_then_decays_to_zero():
     assert float(lr(10)) == pytest.approx(1e-4)
     assert float(lr(60)) == pytest.approx(5e-5, rel=1e-4)  # half-way through the cosine
     assert float(lr(110)) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_evaluation_without_a_video_encoder_keeps_its_results(tmp_path, monkeypatch, capsys):
+    """With imageio-ffmpeg missing, evaluation warns once, writes no video and still writes results.json."""
+    import importlib.util
+    import json
+
+    from dp_jax import evaluate
+
+    policy, params, _ = _keypoint_policy()
+    config = _config()
+    config.eval.max_steps = 8
+    real_find_spec = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "imageio_ffmpeg" else real_find_spec(name, *a)
+    )
+    result = evaluate.evaluate_policy(policy, params, config, tmp_path, num_episodes=1, video_episodes=1)
+    assert "rollout video skipped: imageio-ffmpeg is not installed" in capsys.readouterr().err
+    assert not (tmp_path / "rollouts.mp4").exists()
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["n_episodes"] == 1 and saved["mean_score"] == result["mean_score"]
