@@ -168,13 +168,13 @@ def assert_timely(robot):
 
 
 def test_bridge_drives_a_full_pusht_episode(policy, tmp_path):
-    """All 300 steps of a Push-T episode (the untrained policy never succeeds), at 20 Hz to keep CI short."""
-    bridge, robot = run_episode(policy, tmp_path, ["--max_steps=300", "--seed=100001"], control_hz=20)
+    """All 300 steps of a Push-T episode (the untrained policy never succeeds), at 30 Hz to keep CI short."""
+    bridge, robot = run_episode(policy, tmp_path, ["--max_steps=300", "--seed=100001"], control_hz=30)
     assert robot["steps"] == 300 and 0.0 <= robot["max_reward"] <= 1.0
     assert_timely(robot)
     assert len(robot["executed"]) >= 290  # one policy action per tick, give or take start-up
     assert not any(len(c["times_ns"]) == 0 for c in robot["received"])  # no watchdog hold during the episode
-    assert bridge["chunks_published"] >= 290 and bridge["latency_p50_ms"] < 50
+    assert bridge["chunks_published"] >= 290 and bridge["latency_p50_ms"] < 33
     assert bridge["rejected_messages"] == {"/camera/image_raw": 0, "/pusht/block_keypoints": 0, "/joint_states": 0}
 
 

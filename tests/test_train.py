@@ -82,6 +82,17 @@ def test_smoke_train_is_killed_resumes_and_evaluates(tmp_path):
     assert result["mean_score"] == pytest.approx(sum(result["episode_max_reward"]) / 2)
     assert (workdir / f"eval_{step}" / "rollouts.mp4").stat().st_size > 1000
 
+    # 3b. Resuming with another network shape is one line naming the checkpoint, which is left as it was.
+    line = _one_line_error(
+        _run(
+            _train_cmd(
+                workdir, f"--config.train.num_steps={step + 20}", "--config.policy.unet.down_dims=(16,32,64)"
+            )
+        )
+    )
+    assert f"checkpoints/{step}" in line and "shape" in line and "params" in line
+    assert _finished_steps(workdir)[-1] == step, "the saved checkpoint must be left as it was"
+
     # 4. The final policy's MJX Push-T evaluation from step 2: all episodes in one compiled rollout, reward curves
     #    saved beside the results.
     mjx_dir = workdir / f"eval_{final}_pusht_mjx"
@@ -124,14 +135,3 @@ def test_unknown_eval_env_is_one_line_before_training(tmp_path):
 def test_unknown_config_key_is_an_error_naming_it(tmp_path):
     r = _run(_train_cmd(tmp_path / "run", "--config.train.nmu_steps=3"))
     assert r.returncode != 0 and "nmu_steps" in r.stderr
-
-
-def test_checkpoint_of_another_shape_is_one_line(tmp_path):
-    workdir = tmp_path / "run"
-    r = _run(_train_cmd(workdir, "--config.train.num_steps=20"))
-    assert r.returncode == 0, r.stderr[-2000:]
-    line = _one_line_error(
-        _run(_train_cmd(workdir, "--config.train.num_steps=40", "--config.policy.unet.down_dims=(16,32,64)"))
-    )
-    assert "checkpoints/20" in line and "shape" in line and "params" in line
-    assert _finished_steps(workdir) == [20], "the saved checkpoint must be left as it was"
