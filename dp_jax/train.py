@@ -70,7 +70,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
 
     ckpt = checkpoint.Checkpointer(workdir, max_to_keep=config.train.max_checkpoints)
     rng = jax.random.PRNGKey(config.seed)
-    abstract = jax.eval_shape(lambda r: training.create_train_state(policy, optimizer, r, example_obs), rng)
+    init = lambda r: training.create_train_state(policy, optimizer, r, example_obs)  # noqa: E731
+    abstract = jax.eval_shape(init, rng)
     shardings = training.state_shardings(abstract, mesh, config.train.get("shard_params", False))
     if ckpt.latest_step() is not None:  # restored straight into this run's shardings, whatever wrote it
         state = ckpt.restore(
@@ -78,7 +79,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
         )
         print(f"resumed from {workdir / 'checkpoints' / str(ckpt.latest_step())}")
     else:
-        init = lambda r: training.create_train_state(policy, optimizer, r, example_obs)  # noqa: E731
         state = jax.jit(init, out_shardings=shardings)(rng)
     n_params = sum(x.size for x in jax.tree.leaves(state.params))
     device_data = training.replicate(data.device_data, mesh)
