@@ -30,7 +30,9 @@ from dp_jax import cli, evaluate, train  # noqa: E402
 from dp_jax.data import formats, pusht  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file and variant.", lock_config=False)
-_WORKDIR = flags.DEFINE_string("workdir", None, "Directory for the LeRobot copy and both training runs.", required=True)
+_WORKDIR = flags.DEFINE_string(
+    "workdir", None, "Directory for the LeRobot copy and both training runs.", required=True
+)
 _RESULT = flags.DEFINE_string("result", None, "Result JSON to write.", required=True)
 _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
 

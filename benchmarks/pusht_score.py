@@ -108,11 +108,15 @@ def main(argv):
     config.eval.video_episodes = 0
     summary = train.train_and_evaluate(config, workdir)
     evals = checkpoint_results(workdir)
-    if not evals or evals[-1]["step"] != summary["train_steps"]:  # no periodic evaluation of the final policy
+    finished = summary["train_steps"] >= config.train.num_steps  # not stopped by config.train.time_limit_s
+    if not evals or (finished and evals[-1]["step"] != summary["train_steps"]):  # final policy not yet evaluated
+        envs = config.eval.envs or (None,)  # the same simulators and folder names as the periodic evaluations
         policy, params, config, step = evaluate.load_policy(workdir)
-        evaluate.evaluate_policy(
-            policy, params, config, workdir / f"eval_{step}", num_episodes=_EVAL_EPISODES.value, video_episodes=0
-        )
+        for i, env in enumerate(envs):
+            out_dir = workdir / (f"eval_{step}" if i == 0 else f"eval_{step}_{env}")
+            evaluate.evaluate_policy(
+                policy, params, config, out_dir, num_episodes=_EVAL_EPISODES.value, video_episodes=0, env=env
+            )
         evals = checkpoint_results(workdir)
     best = max(evals, key=lambda r: r["mean_score"])
     final = evals[-1]
@@ -132,7 +136,9 @@ def main(argv):
         "sampler": best["sampler"],
         "num_inference_steps": best["num_inference_steps"],
         "train_steps": summary["train_steps"],
-        "train_wall_s": summary["train_wall_s"],
+        "train_wall_s": summary["total_train_wall_s"],  # every run that trained this workdir, resumed ones added
+        "train_wall_s_last_run": summary["train_wall_s"],
+        "num_steps_planned": config.train.num_steps,
         "samples_per_s": summary["samples_per_s"],
         "batch_size": config.train.batch_size,
         "max_train_episodes": config.dataset.max_train_episodes,  # 0: every episode but the validation ones

@@ -106,6 +106,7 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
     c.train.log_every = 500
     c.train.checkpoint_every = 5_000
     c.train.max_checkpoints = 2
+    c.train.time_limit_s = 0.0  # > 0: checkpoint and stop after this many seconds (resume to go on)
 
     c.eval = ml_collections.ConfigDict()
     c.eval.every_steps = 0  # periodic rollouts during training; 0 disables

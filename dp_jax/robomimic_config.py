@@ -132,6 +132,7 @@ def make_config(task: str, variant: str) -> ml_collections.ConfigDict:
     c.train.log_every = 500
     c.train.checkpoint_every = 10_000
     c.train.max_checkpoints = 2
+    c.train.time_limit_s = 0.0  # > 0: checkpoint and stop after this many seconds (resume to go on)
 
     c.eval = ml_collections.ConfigDict()
     c.eval.every_steps = 0

@@ -2,10 +2,12 @@ r"""Train a diffusion policy: one loop for every task; tasks differ only by conf
 
   python -m dp_jax.train --config=configs/pusht.py[:variant] [--config.key=value ...] [--workdir=DIR]
 
-Resumes from the latest checkpoint when DIR already has one. Writes to DIR:
+Resumes from the latest checkpoint when DIR already has one. With --config.train.time_limit_s=S a run checkpoints
+and stops once S seconds have passed (the learning-rate schedule still spans num_steps), so a long recipe can be
+trained in several runs under a job time limit. Writes to DIR:
   checkpoints/<step>/   orbax checkpoints (params, EMA params, optimizer state, step, RNG) + config and stats JSON
   tb/                   TensorBoard scalars (loss, learning rate, validation loss, rollout scores)
-  train_summary.json    steps, wall-clock and throughput of the run
+  train_summary.json    steps, wall-clock and throughput of the run; total_train_wall_s adds up the resumed runs
   eval_<step>/          rollout results and a video, when periodic evaluation is on (eval_<step>_<env>/ for the
                         second and later simulators of config.eval.envs)
 """
@@ -43,6 +45,20 @@ def write_json_atomic(path: Path, obj) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(obj, indent=2))
     os.replace(tmp, path)
+
+
+def previous_runs_wall_s(summary_path: Path, start_step: int) -> float:
+    """Wall-clock seconds of the earlier runs that trained this workdir up to start_step (0.0 for a fresh run).
+
+    Taken from the summary the last run wrote, if it ended at start_step; a run killed before writing its summary
+    (or a fresh workdir) contributes nothing, so the total is a lower bound after a crash.
+    """
+    if not start_step or not summary_path.exists():
+        return 0.0
+    previous = json.loads(summary_path.read_text())
+    if previous.get("train_steps") != start_step:
+        return 0.0
+    return float(previous.get("total_train_wall_s", previous["train_wall_s"]))
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -> dict:
@@ -168,14 +184,22 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
                     flush=True,
                 )
         paused_s += time.time() - t_pause
+        time_limit_s = t.get("time_limit_s", 0.0)
+        if time_limit_s and step < t.num_steps and time.time() - t_start >= time_limit_s:
+            if step % t.checkpoint_every:
+                ckpt.save(step, state, config_json, meta_json)
+            print(f"time limit of {time_limit_s:g}s reached at step {step}; the same command resumes", flush=True)
+            break
     bar.close()
     writer.close()
     ckpt.close()
 
+    train_wall_s = time.time() - t_start
     summary = {
         "train_steps": step,
         "resumed_from_step": start_step,
-        "train_wall_s": time.time() - t_start,
+        "train_wall_s": train_wall_s,
+        "total_train_wall_s": train_wall_s + previous_runs_wall_s(workdir / "train_summary.json", start_step),
         "steady_steps_per_s": steady_steps / steady_time if steady_time else None,
         "samples_per_s": steady_steps * t.batch_size / steady_time if steady_time else None,
         "n_params": int(n_params),

@@ -93,6 +93,17 @@ def test_smoke_train_is_killed_resumes_and_evaluates(tmp_path):
     assert f"checkpoints/{step}" in line and "shape" in line and "params" in line
     assert _finished_steps(workdir)[-1] == step, "the saved checkpoint must be left as it was"
 
+    # 3c. A run with a time limit stops after its first compiled call, checkpoints there, and its summary adds the
+    #     earlier runs' wall-clock (the schedule still spans num_steps: the next run would go on to it).
+    previous = json.loads((workdir / "train_summary.json").read_text())
+    r = _run(_train_cmd(workdir, f"--config.train.num_steps={step + 20}", "--config.train.time_limit_s=1e-3"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"time limit of 0.001s reached at step {step + 5}" in r.stdout
+    assert _finished_steps(workdir)[-1] == step + 5
+    summary = json.loads((workdir / "train_summary.json").read_text())
+    assert summary["train_steps"] == step + 5 and summary["resumed_from_step"] == step
+    assert summary["total_train_wall_s"] == pytest.approx(previous["total_train_wall_s"] + summary["train_wall_s"])
+
     # 4. The final policy's MJX Push-T evaluation from step 2: all episodes in one compiled rollout, reward curves
     #    saved beside the results.
     mjx_dir = workdir / f"eval_{final}_pusht_mjx"
