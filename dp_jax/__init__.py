@@ -7,22 +7,33 @@ JAX alone.
 __version__ = "0.1.0"
 
 
-def set_cpu_xla_flags() -> None:
-    """Turns off XLA's CPU fusion emitters (adds to XLA_FLAGS); must run before jax is imported.
+def sim_compiler_options() -> dict | None:
+    """XLA compile options for jitted simulator code (MJX physics, the JAX renderers); None where none are needed.
 
-    MJX forward kinematics slows down exponentially with kinematic-chain depth on the CPU with them on, and the
-    JAX Push-T renderer runs ~2x faster without them. Only the CPU backend reads the flag, and jaxlib 0.11 no longer
-    knows it (XLA then refuses to start), so it is set for older jaxlib only.
+    On the CPU with jaxlib < 0.11, XLA's fusion emitters make MJX forward kinematics slow down exponentially with
+    kinematic-chain depth (three batched MJX Lift steps: 21 s with them, 0.09 s without) and the Push-T renderer ~2x
+    slower. Turning them off for the whole process (XLA_FLAGS) instead triples the compile time of everything else
+    (the policy, the train step), so only simulator computations get the option. Only the CPU backend reads it, and
+    jaxlib 0.11 no longer knows it, so there it is not set.
     """
-    import os
     from importlib import metadata
 
     try:
         major, minor = (int(x) for x in metadata.version("jaxlib").split(".")[:2])
     except (metadata.PackageNotFoundError, ValueError):
-        return
-    if (major, minor) >= (0, 11):
-        return
-    flag = "--xla_cpu_use_fusion_emitters=false"
-    if "--xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flag}".strip()
+        return None
+    return {"xla_cpu_use_fusion_emitters": False} if (major, minor) < (0, 11) else None
+
+
+def sim_jit(fun=None, **jit_kwargs):
+    """``jax.jit`` with :func:`sim_compiler_options`, for computations that step or render a simulator.
+
+    Use it as ``sim_jit(f)``, ``@sim_jit`` or ``@sim_jit(static_argnames=...)``; keyword arguments go to jax.jit.
+    """
+    import functools
+
+    import jax
+
+    if fun is None:
+        return functools.partial(sim_jit, **jit_kwargs)
+    return jax.jit(fun, compiler_options=sim_compiler_options(), **jit_kwargs)

@@ -18,10 +18,6 @@ import sys
 import time
 from pathlib import Path
 
-import dp_jax
-
-dp_jax.set_cpu_xla_flags()  # before jax is imported
-
 import jax
 import jax.numpy as jnp
 import ml_collections

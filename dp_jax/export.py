@@ -64,6 +64,17 @@ def write_artifact(
     sampler = sampler or policy.sampler
     steps = steps or policy.num_inference_steps
     weights, treedef = jax.tree.flatten(params)
+    weight_specs = [jax.ShapeDtypeStruct(w.shape, w.dtype) for w in weights]
+    compute_dtype = jnp.dtype(policy.net.dtype)
+    if compute_dtype != jnp.float32:
+        # Every layer casts its kernel to the compute dtype on use; taking the kernels in that dtype moves the cast
+        # (of ~all the weights, at every denoising step) to load time, with bit-identical results. The file keeps
+        # float32; dp_jax.runtime casts to the function's input dtypes when it loads the weights.
+        paths = [jax.tree_util.keystr(path) for path, _ in jax.tree_util.tree_flatten_with_path(params)[0]]
+        weight_specs = [
+            jax.ShapeDtypeStruct(w.shape, compute_dtype) if path.endswith("['kernel']") else w
+            for path, w in zip(paths, weight_specs)
+        ]
     obs_keys = policy.obs_keys
 
     def infer(flat_weights, *obs_and_key):
@@ -76,7 +87,6 @@ def write_artifact(
     obs_specs = [
         jax.ShapeDtypeStruct((b, policy.n_obs_steps, *obs_spec[k][0]), jnp.dtype(obs_spec[k][1])) for k in obs_keys
     ]
-    weight_specs = [jax.ShapeDtypeStruct(w.shape, w.dtype) for w in weights]
     key_spec = jax.ShapeDtypeStruct((2,), jnp.uint32)
     exported = jax.export.export(jax.jit(infer), platforms=tuple(platforms))(weight_specs, *obs_specs, key_spec)
 

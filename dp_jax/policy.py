@@ -24,8 +24,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from dp_jax import diffusion
-from dp_jax import normalizer
+from dp_jax import diffusion, normalizer
 from dp_jax.models.transformer import TransformerDenoiser
 from dp_jax.models.unet1d import ConditionalUnet1D
 from dp_jax.models.vision import ResNet18Encoder, center_crop, random_crop

@@ -17,6 +17,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
+import dp_jax
 from dp_jax.policy import DiffusionPolicy
 
 State = Any
@@ -107,7 +108,7 @@ def make_rollout(
             result["frames"] = jnp.concatenate([render(init_states)[None], flat[2]], axis=0)
         return result
 
-    return jax.jit(run)
+    return dp_jax.sim_jit(run)  # MJX inside: simulator compile options
 
 
 def summarize(result: dict) -> dict:

@@ -47,8 +47,13 @@ class ExportedPolicy:
             if sha256(file) != digest:
                 raise ArtifactError(f"{file}: SHA-256 differs from {MANIFEST}; the artifact was altered")
         self._fn = jax.export.deserialize(bytearray((self.path / self.manifest["function"]).read_bytes()))
-        with np.load(self.path / self.manifest["weights"]) as w:
-            self._weights = [jax.device_put(w[f"w{i}"]) for i in range(len(w.files))]
+        # Compiled once per batch size (Exported.call outside jit re-lowers on every call: ~5 ms of host time).
+        self._call = jax.jit(self._fn.call)
+        with np.load(self.path / self.manifest["weights"]) as w:  # in the dtypes the function takes (bf16 kernels)
+            self._weights = [
+                jax.device_put(w[f"w{i}"].astype(aval.dtype))
+                for i, aval in zip(range(len(w.files)), self._fn.in_avals)
+            ]
         self.obs_spec = self.manifest["observations"]
         self.n_obs_steps = self.manifest["n_obs_steps"]
 
@@ -83,4 +88,4 @@ class ExportedPolicy:
         if key_data.shape != (2,) or key_data.dtype != np.uint32:
             raise ArtifactError(f"key_data: shape {key_data.shape} dtype {key_data.dtype}, expected (2,) uint32")
         args = [obs[k] for k in self.obs_spec]
-        return np.asarray(self._fn.call(self._weights, *args, key_data))
+        return np.asarray(self._call(self._weights, *args, key_data))

@@ -35,10 +35,6 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import dp_jax
-
-dp_jax.set_cpu_xla_flags()  # before jax is imported
-
 import jax
 import numpy as np
 

@@ -1,15 +1,10 @@
 """Test-wide settings that must be in place before JAX starts."""
 
-import dp_jax
+import json
 
-dp_jax.set_cpu_xla_flags()  # MJX on the CPU needs it before any test module imports jax
-
-
-import json  # noqa: E402
-
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import jax
+import numpy as np
+import pytest
 
 
 @pytest.fixture(scope="session")

@@ -23,8 +23,20 @@ def workdir(tmp_path_factory, write_untrained_checkpoint):
     return write_untrained_checkpoint(tmp_path_factory.mktemp("run"), pusht.get_config("smoke"), steps=(7,))
 
 
-def test_exported_policy_matches_in_process_bitwise_without_model_code(workdir, tmp_path):
+@pytest.fixture(scope="module")
+def workdir_bf16(tmp_path_factory, write_untrained_checkpoint):
+    config = pusht.get_config("smoke")
+    config.policy.compute_dtype = "bfloat16"
+    return write_untrained_checkpoint(tmp_path_factory.mktemp("run_bf16"), config, steps=(7,))
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_exported_policy_matches_in_process_bitwise_without_model_code(dtype, request, tmp_path):
+    """bfloat16: the function takes its kernels in bf16 (cast once at load instead of at every denoising step)."""
+    workdir = request.getfixturevalue("workdir" if dtype == "float32" else "workdir_bf16")
     out = export_policy(workdir, tmp_path / "policy", platforms=("cpu", "cuda"))
+    in_dtypes = {str(a.dtype) for a in ExportedPolicy(out)._fn.in_avals}
+    assert in_dtypes == ({"float32", "uint32"} if dtype == "float32" else {"float32", "bfloat16", "uint32"})
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["observations"] == {"obs": {"shape": [20], "dtype": "float32"}}
     assert manifest["n_action_steps"] == 8 and manifest["platforms"] == ["cpu", "cuda"]

@@ -2,21 +2,18 @@
 
 from __future__ import annotations
 
-
 import json
 import subprocess
 import sys
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
-import mujoco
-
-import jax
-
-import jax.numpy as jnp
-
+import dp_jax
 from dp_jax import rotation
 from dp_jax.data.replay_buffer import load_zarr_replay_buffer, save_zarr_replay_buffer
 from envs.lift_mjx import OBS_DIM, OBS_KEYS, LiftEnv, forward_kinematics, make_rollout, solve_ik
@@ -84,7 +81,7 @@ def test_ik_reaches_random_reachable_targets():
     )
     target_pos, target_rot, _, _ = jax.vmap(forward_kinematics)(q_true)
     seeds = home + jax.random.uniform(key_seed, (256, 7), minval=-0.1, maxval=0.1)
-    q = jax.jit(jax.vmap(lambda s, p, r: solve_ik(s, p, r, 30)))(seeds, target_pos, target_rot)
+    q = dp_jax.sim_jit(jax.vmap(lambda s, p, r: solve_ik(s, p, r, 30)))(seeds, target_pos, target_rot)
     pos, rot, _, _ = jax.vmap(forward_kinematics)(q)
     pos_err = np.linalg.norm(np.asarray(pos - target_pos), axis=-1)
     rot_err = np.degrees(np.asarray(rotation.rotation_angle_between(rot, target_rot)))

@@ -2,17 +2,14 @@
 
 import types
 
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
 import dp_jax
-
-dp_jax.set_cpu_xla_flags()
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-
-from envs.lift_mjx.render import BACKGROUND, Camera, make_renderer  # noqa: E402
+from envs.lift_mjx.render import BACKGROUND, Camera, make_renderer
 
 # Looking along -x at the origin, 1 m tall on 100 rows: 1 cm pixels.
 FRONT = Camera(target=(0.0, 0.0, 0.0), azimuth=0.0, elevation=0.0, extent=1.0, width=100, height=100)
@@ -72,7 +69,7 @@ def test_lift_scene_shows_the_cube_where_it_is():
 
     env = task.lift_env_for_rollout()
     state = jax.tree.map(lambda x: x[0], task.initial_states(100000, 1))
-    image = np.asarray(jax.jit(env.render)(state))
+    image = np.asarray(dp_jax.sim_jit(env.render)(state))
     assert image.shape == (120, 160, 3) and image.dtype == np.uint8
     cube = np.asarray(state.data.geom_xpos[-1])  # the cube is the last geom of the scene
     row, col = (round(v) for v in Camera().project(cube))

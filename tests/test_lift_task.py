@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+import dp_jax
 from dp_jax import datasets
 from dp_jax.data.replay_buffer import load_zarr_replay_buffer
 from dp_jax.rollout import BatchedEnv
@@ -125,7 +126,9 @@ def test_rollout_env_observe_and_reward(demos):
     raw = load_zarr_replay_buffer(path, keys=["qpos", "obs"])
     last = int(raw.episode_ends[0]) - 1
     lifted = state.replace(
-        data=jax.jit(mjx.forward)(task.default_env().mjx_model, state.data.replace(qpos=raw.data["qpos"][last]))
+        data=dp_jax.sim_jit(mjx.forward)(
+            task.default_env().mjx_model, state.data.replace(qpos=raw.data["qpos"][last])
+        )
     )
     reward, success = env.reward(lifted)
     assert float(reward) == 1.0 and bool(success)

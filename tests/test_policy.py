@@ -140,7 +140,9 @@ def test_evaluation_without_a_video_encoder_keeps_its_results(tmp_path, monkeypa
     config.eval.max_steps = 8
     real_find_spec = importlib.util.find_spec
     monkeypatch.setattr(
-        importlib.util, "find_spec", lambda name, *a: None if name == "imageio_ffmpeg" else real_find_spec(name, *a)
+        importlib.util,
+        "find_spec",
+        lambda name, *a: None if name == "imageio_ffmpeg" else real_find_spec(name, *a),
     )
     result = evaluate.evaluate_policy(policy, params, config, tmp_path, num_episodes=1, video_episodes=1)
     assert "rollout video skipped: imageio-ffmpeg is not installed" in capsys.readouterr().err

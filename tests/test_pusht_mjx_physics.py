@@ -1,10 +1,5 @@
 """MJX Push-T physics (envs/pusht_mjx/physics.py) against the pymunk law it reproduces and the human data."""
 
-import os
-
-if "--xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
-
 from pathlib import Path
 
 import jax
@@ -12,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import dp_jax
 from envs import pusht_reference as ref
 from envs.pusht_mjx import physics as P
 
@@ -26,12 +22,12 @@ def phys():
 
 @pytest.fixture(scope="module")
 def step1(phys):
-    return jax.jit(phys.step)
+    return dp_jax.sim_jit(phys.step)
 
 
 @pytest.fixture(scope="module")
 def stepv(phys):
-    return jax.jit(jax.vmap(phys.step))
+    return dp_jax.sim_jit(jax.vmap(phys.step))
 
 
 def _s5(state):

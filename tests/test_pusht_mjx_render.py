@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import os
 
-if "--xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 from pathlib import Path
@@ -64,6 +62,7 @@ def _inside_poses(n, seed):
 @pytest.fixture(scope="module")
 def gym_env():
     import gym_pusht  # noqa: F401
+
     from envs.pusht_reference import make_env
 
     env = make_env("image")

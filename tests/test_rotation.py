@@ -6,10 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from dp_jax import rotation
-
-from scipy.spatial.transform import Rotation
 
 N = 500
 

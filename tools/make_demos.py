@@ -27,10 +27,6 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))  # run from a checkout without installing
 
-import dp_jax  # noqa: E402
-
-dp_jax.set_cpu_xla_flags()  # before jax is imported (see docs/sim_notes.md)
-
 ROBOSUITE_TASKS = ("lift", "square")
 DATA_KEYS = (
     "obs",

@@ -20,9 +20,9 @@ episode), both atomically.
 from __future__ import annotations
 
 import argparse
-import os
 import datetime
 import json
+import os
 import sys
 import tempfile
 import time
@@ -34,14 +34,11 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-import dp_jax  # noqa: E402
-
-dp_jax.set_cpu_xla_flags()  # before jax is imported
-
 import jax
 import jax.numpy as jnp
 from tqdm.auto import tqdm
 
+import dp_jax  # noqa: E402
 from envs.pusht_mjx import physics as P
 
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "pusht" / "pusht_cchi_v7_replay.zarr"
@@ -81,7 +78,7 @@ def one_step_predictions(phys, s0, v0, act, batch: int = 2048, progress: bool = 
     def one(s5, v, a):
         return P.get_state5(phys.step(phys.reset(s5, v), a))
 
-    f = jax.jit(jax.vmap(one))
+    f = dp_jax.sim_jit(jax.vmap(one))
     n = len(s0)
     out = []
     for i in tqdm(range(0, n, batch), desc="one-step", disable=not progress, leave=False):
@@ -102,7 +99,7 @@ def open_loop(phys, state, action, ends, chunk: int = 16, progress: bool = True)
     for e, (a0, a1) in enumerate(zip(starts, ends)):
         acts[e, : a1 - a0] = action[a0:a1]
         acts[e, a1 - a0 :] = action[a1 - 1]
-    st = jax.jit(jax.vmap(phys.reset))(jnp.asarray(state[starts], jnp.float32))
+    st = dp_jax.sim_jit(jax.vmap(phys.reset))(jnp.asarray(state[starts], jnp.float32))
 
     def run(st, acts_chunk):  # acts_chunk (N, chunk, 2)
         def body(st, a):
@@ -111,7 +108,7 @@ def open_loop(phys, state, action, ends, chunk: int = 16, progress: bool = True)
 
         return jax.lax.scan(body, st, jnp.swapaxes(acts_chunk, 0, 1))
 
-    run = jax.jit(run)
+    run = dp_jax.sim_jit(run)
     traj = [np.asarray(state[starts], np.float64)[:, None]]
     n_chunks = -(-(t_max - 1) // chunk)
     pad = n_chunks * chunk - (t_max - 1)
@@ -133,12 +130,12 @@ def throughput(phys, batch_sizes=(1, 256), n_steps: int = 50, seed: int = 0):
         )
         acts = jnp.asarray(rng.uniform(50, 450, (n_steps, b, 2)), jnp.float32)
         if b == 1:
-            st = jax.jit(phys.reset)(jnp.asarray(s5[0], jnp.float32))
-            f = jax.jit(phys.step)
+            st = dp_jax.sim_jit(phys.reset)(jnp.asarray(s5[0], jnp.float32))
+            f = dp_jax.sim_jit(phys.step)
             acts = acts[:, 0]
         else:
-            st = jax.jit(jax.vmap(phys.reset))(jnp.asarray(s5, jnp.float32))
-            f = jax.jit(jax.vmap(phys.step))
+            st = dp_jax.sim_jit(jax.vmap(phys.reset))(jnp.asarray(s5, jnp.float32))
+            f = dp_jax.sim_jit(jax.vmap(phys.step))
         st = jax.block_until_ready(f(st, acts[0]))
         t0 = time.perf_counter()
         for t in range(n_steps):

@@ -7,7 +7,6 @@ import math
 
 import numpy as np
 import pytest
-
 import torch
 
 from benchmarks.torch_baseline import bench
@@ -197,6 +196,7 @@ def test_ddim_step_matches_dp_jax(t, prev_t):
 @pytest.mark.parametrize("t, prev_t", [(99, 98), (50, 49), (90, 84), (0, -1)])
 def test_ddpm_step_matches_dp_jax(t, prev_t):
     import jax
+
     from dp_jax import diffusion
 
     schedule = diffusion.make_schedule("squaredcos_cap_v2", 100)

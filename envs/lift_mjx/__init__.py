@@ -6,14 +6,9 @@
   ``success(state)``; 10-dim absolute end-effector pose actions (pos3 + rot6d + gripper), DLS IK in JAX.
 * :mod:`envs.lift_mjx.expert` - the scripted, randomised expert and its batched ``lax.scan`` rollout.
 
-Importing this package sets ``XLA_FLAGS=--xla_cpu_use_fusion_emitters=false`` unless already set (MJX forward
-kinematics of a 7-link chain is exponentially slow on the CPU without it); it only takes effect if JAX has not
-yet run a computation.
+Jit its functions with :func:`dp_jax.sim_jit`: on the CPU, MJX forward kinematics of the 7-link chain is
+exponentially slow under XLA's default options.
 """
-
-import dp_jax  # noqa: E402
-
-dp_jax.set_cpu_xla_flags()  # before jax is imported (see docs/sim_notes.md)
 
 from envs.lift_mjx.env import (
     ACTION_DIM,

@@ -27,10 +27,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import dp_jax  # noqa: E402
-
-dp_jax.set_cpu_xla_flags()  # before jax is imported (see docs/sim_notes.md)
-
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+import dp_jax
 from dp_jax import rotation
 from envs.lift_mjx.env import LiftEnv
 
@@ -154,7 +155,7 @@ def make_rollout(env: LiftEnv, n_steps: int):
         _, traj = jax.lax.scan(body, (state, carry), jnp.arange(n_steps))
         return traj, plan_length(params)
 
-    @jax.jit
+    @dp_jax.sim_jit
     def rollout(keys):
         traj, lengths = jax.vmap(one_episode)(keys)
         return {**traj, "plan_length": lengths}

@@ -18,14 +18,11 @@ import json
 import os
 from pathlib import Path
 
-import dp_jax  # noqa: E402
-
-dp_jax.set_cpu_xla_flags()  # before jax is imported (see docs/sim_notes.md)
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+import dp_jax
 from dp_jax.data.replay_buffer import DatasetError, ReplayBuffer, load_zarr_replay_buffer
 from envs.lift_mjx.env import ACTION_DIM, OBS_DIM, LiftEnv, LiftState
 from envs.lift_mjx.render import make_renderer
@@ -176,7 +173,7 @@ def initial_states(seed: int, n: int, env: LiftEnv | None = None) -> LiftState:
 @functools.cache
 def _seeded_resets(env: LiftEnv):
     """jit(vmap(reset from a seed)) per env, so repeated calls with the same n reuse one compilation."""
-    return jax.jit(jax.vmap(lambda s: env.reset(jax.random.PRNGKey(s))))
+    return dp_jax.sim_jit(jax.vmap(lambda s: env.reset(jax.random.PRNGKey(s))))
 
 
 __all__ = ["default_env", "ensure_demos", "initial_states", "lift_env_for_rollout", "load_lift", "summary_path"]

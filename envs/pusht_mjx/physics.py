@@ -51,15 +51,10 @@ Public API: :data:`PHYSICS` (a cached :class:`PushTPhysics`), :func:`make_model`
 :class:`PushTState`. Everything takes and returns pixels / radians in the pymunk convention
 ``[agent_x, agent_y, block_x, block_y, block_angle]`` (block x, y = body-frame origin).
 
-Set ``XLA_FLAGS=--xla_cpu_use_fusion_emitters=false`` before jax is imported when MJX runs on the CPU (this
-module does so if it is imported first).
+Its jitted functions compile with :func:`dp_jax.sim_compiler_options` (MJX on the CPU needs them).
 """
 
 from __future__ import annotations
-
-import dp_jax  # noqa: E402
-
-dp_jax.set_cpu_xla_flags()  # before jax is imported
 
 import functools
 
@@ -69,6 +64,7 @@ import mujoco
 import numpy as np
 from flax import struct
 
+import dp_jax
 from envs._mjx import mjx
 from envs._mjx import mjx_forward as _mjx_forward
 from envs._mjx import mjx_solver as _mjx_solver
@@ -345,15 +341,15 @@ class PushTPhysics:
     # ---------------------------------------------------------------------------------------------------------
     @functools.cached_property
     def jit_step(self):
-        return jax.jit(self.step)
+        return dp_jax.sim_jit(self.step)
 
     @functools.cached_property
     def jit_step_batch(self):
-        return jax.jit(jax.vmap(self.step))
+        return dp_jax.sim_jit(jax.vmap(self.step))
 
     @functools.cached_property
     def jit_reset_batch(self):
-        return jax.jit(jax.vmap(self.reset))
+        return dp_jax.sim_jit(jax.vmap(self.reset))
 
 
 @functools.cache

@@ -46,17 +46,11 @@ from __future__ import annotations
 
 import functools
 
-# XLA:CPU's fusion emitters (jax >= 0.7) make this renderer ~2x slower on the CPU (4.5k vs 8.5-10k images/s at
-# batch 512; an earlier unvectorised version was 80x slower). The flag only takes effect if set before jax
-# initialises its backend (docs/sim_notes.md; physics.py does the same).
-import dp_jax  # noqa: E402
-
-dp_jax.set_cpu_xla_flags()  # before jax is imported
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+import dp_jax
 from envs.pusht_mjx.coverage import GOAL_POSE, TEE_POLYGONS_LOCAL
 
 __all__ = [
@@ -235,7 +229,7 @@ def _paint_dynamic(labels, agent_pos, block_pose, px, py):
 # ----------------------------------------------------------------------------------------------------------------
 # Static scene and resize tables (numpy, cached)
 # ----------------------------------------------------------------------------------------------------------------
-@jax.jit
+@dp_jax.sim_jit
 def _static_512_jax():
     px = jnp.arange(SURFACE_SIZE, dtype=jnp.int32)
     py = px
@@ -368,7 +362,7 @@ def render_pusht(agent_pos, block_pose, size: int = 96, windowed: bool = True) -
     return jax.lax.dynamic_update_slice(img, patch, (ar0, ac0, 0))
 
 
-@functools.partial(jax.jit, static_argnames=("size", "windowed"))
+@dp_jax.sim_jit(static_argnames=("size", "windowed"))
 def render_pusht_batch(agent_pos, block_pose, size: int = 96, windowed: bool = True) -> jax.Array:
     """Jitted vmap of :func:`render_pusht`: (B, 2), (B, 3) -> (B, size, size, 3) uint8."""
     return jax.vmap(lambda a, b: render_pusht(a, b, size=size, windowed=windowed))(agent_pos, block_pose)
