@@ -1,7 +1,7 @@
 r"""Batch-1 inference latency of the exported two-view image CNN policy, as a robot host runs it.
 
   python benchmarks/infer_latency.py [--calls=300] [--samplers=ddim16,ddim10,ddpm100] [--dtypes=float32,bfloat16] \
-      [--throughput_batch=256] [--out=latency.json] [--commit=SHA]
+      [--unrolls=1,16] [--throughput_batch=256] [--out=latency.json] [--commit=SHA]
 
 The policy is the robomimic image CNN of configs/square.py:image (two ResNet-18 views with GroupNorm and
 SpatialSoftmax, eef pose + gripper, the 512/1024/2048 U-Net, 10-dim actions) with freshly initialised weights:
@@ -15,7 +15,9 @@ that batch (actions/s, the evaluation setting).
 from __future__ import annotations
 
 import datetime
+import itertools
 import json
+import os
 import sys
 import tempfile
 import time
@@ -36,6 +38,7 @@ from dp_jax.runtime import ExportedPolicy
 _CALLS = flags.DEFINE_integer("calls", 300, "Timed batch-1 calls per setting (after 5 warm-up calls).")
 _SAMPLERS = flags.DEFINE_list("samplers", ["ddim16", "ddim10", "ddpm100"], "<ddim|ddpm><steps> settings.")
 _DTYPES = flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "Compute dtypes (weights stay float32).")
+_UNROLLS = flags.DEFINE_list("unrolls", ["1"], "Denoising steps per sampler-loop iteration (16: no loop).")
 _SIZES = flags.DEFINE_list("sizes", ["96x96", "240x320"], "Camera image sizes HxW.")
 _THROUGHPUT_BATCH = flags.DEFINE_integer("throughput_batch", 256, "Batch of the throughput call; 0 skips it.")
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
@@ -99,11 +102,19 @@ def main(argv):
         for dtype in _DTYPES.value:
             policy, params, obs_spec, n_obs = make_policy(size, dtype)
             n_params = sum(x.size for x in jax.tree.leaves(params))
-            for setting in _SAMPLERS.value:
+            for setting, unroll in itertools.product(_SAMPLERS.value, map(int, _UNROLLS.value)):
                 sampler, steps = setting[:4], int(setting[4:])
                 with tempfile.TemporaryDirectory() as tmp:
                     out = write_artifact(
-                        policy, params, "square", obs_spec, Path(tmp) / "policy", sampler, steps, (platform,)
+                        policy,
+                        params,
+                        "square",
+                        obs_spec,
+                        Path(tmp) / "policy",
+                        sampler,
+                        steps,
+                        (platform,),
+                        unroll=unroll,
                     )
                     exported = ExportedPolicy(out)
                     ms = time_calls(exported, random_obs(obs_spec, 1, n_obs, rng), _CALLS.value)
@@ -114,6 +125,7 @@ def main(argv):
                         "compute_dtype": dtype,
                         "sampler": sampler,
                         "steps": steps,
+                        "unroll": unroll,
                         "n_params": int(n_params),
                         "p50_ms": float(np.percentile(ms, 50)),
                         "p99_ms": float(np.percentile(ms, 99)),
@@ -132,7 +144,7 @@ def main(argv):
                         )
                 rows.append(row)
                 print(
-                    f"{size_str} {dtype:8s} {setting:8s}: p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
+                    f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d}: p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
                     + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else ""),
                     flush=True,
                 )
@@ -154,6 +166,7 @@ def main(argv):
         "device": jax.devices()[0].device_kind,
         "platform": platform,
         "jax_version": jax.__version__,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "commit": _COMMIT.value,
         "date": datetime.date.today().isoformat(),
         **best,

@@ -203,6 +203,7 @@ def sample(
     method: str = "ddpm",
     num_inference_steps: int | None = None,
     clip_sample: bool = True,
+    unroll: int = 1,
 ) -> jax.Array:
     """Draws samples by denoising x_T ~ N(0, I) in one lax.scan over the inference timesteps.
 
@@ -214,6 +215,8 @@ def sample(
       method: "ddpm" or "ddim", static.
       num_inference_steps: N in [1, K], static; defaults to K.
       clip_sample: clip each predicted x0 to [-1, 1].
+      unroll: denoising steps per loop iteration (lax.scan's unroll; N: no loop), static. Same results; a
+        trade of compile time against per-iteration overhead at small batch.
 
     Returns:
       (B, T, D) float32 samples x_0.
@@ -237,5 +240,5 @@ def sample(
         return x_prev, None
 
     steps = (jnp.asarray(timesteps), jnp.asarray(prev_timesteps), jax.random.split(steps_key, n))
-    x0, _ = jax.lax.scan(body, x_T, steps)
+    x0, _ = jax.lax.scan(body, x_T, steps, unroll=unroll)
     return x0

@@ -57,10 +57,12 @@ def write_artifact(
     platforms=("cpu", "cuda"),
     batch_size=0,
     source=None,
+    unroll=1,
 ):
     """Writes the artifact of (policy, params) into out_dir (atomically: a temporary directory renamed when
     complete). obs_spec: {name: (per-frame shape, dtype name)} in policy.obs_keys order; source: where the
-    weights came from (recorded in the manifest). Returns out_dir."""
+    weights came from (recorded in the manifest); unroll: denoising steps per sampler-loop iteration. Returns
+    out_dir."""
     sampler = sampler or policy.sampler
     steps = steps or policy.num_inference_steps
     weights, treedef = jax.tree.flatten(params)
@@ -81,7 +83,7 @@ def write_artifact(
         *obs, key_data = obs_and_key
         p = jax.tree.unflatten(treedef, flat_weights)
         key = jax.random.wrap_key_data(key_data)
-        return policy.predict_action(p, dict(zip(obs_keys, obs)), key, sampler, steps)["action"]
+        return policy.predict_action(p, dict(zip(obs_keys, obs)), key, sampler, steps, unroll)["action"]
 
     b = batch_size or jax.export.symbolic_shape("b")[0]
     obs_specs = [
@@ -111,6 +113,7 @@ def write_artifact(
             "n_action_steps": policy.n_action_steps,
             "sampler": sampler,
             "num_inference_steps": steps,
+            "sampler_unroll": unroll,
             "control_hz": task_info["control_hz"],
             "batch_size": batch_size or "any",
             "platforms": list(platforms),

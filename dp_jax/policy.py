@@ -199,10 +199,12 @@ class DiffusionPolicy:
         rng: jax.Array,
         sampler: str | None = None,
         num_inference_steps: int | None = None,
+        unroll: int = 1,
     ) -> dict:
         """Samples an action sequence for raw observations {key: (B, To, ...)}. Pure; jit- and vmap-able.
 
-        The observation features are computed once; only the denoiser runs inside the sampler's scan.
+        The observation features are computed once; only the denoiser runs inside the sampler's scan (``unroll``
+        denoising steps per iteration, see :func:`dp_jax.diffusion.sample`).
         """
         obs = self.normalize_obs({k: obs[k] for k in self.obs_keys})
         cond = self.net.apply({"params": params}, obs, method=PolicyNet.encode)
@@ -219,6 +221,7 @@ class DiffusionPolicy:
             method=sampler or self.sampler,
             num_inference_steps=num_inference_steps or self.num_inference_steps,
             clip_sample=self.clip_sample,
+            unroll=unroll,
         )
         action_pred = normalizer.unnormalize(sample, self.stats["action"])
         start = self.n_obs_steps - 1

@@ -315,6 +315,9 @@ def test_sample_jit_and_vmap_match_unbatched(method):
     assert vmapped.shape == (4,) + shape
     np.testing.assert_allclose(jitted, eager, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(vmapped, eager, rtol=1e-5, atol=1e-5)
+    for unroll in (4, 16):  # 4 steps per loop iteration, or no loop: the same samples
+        unrolled = np.asarray(jax.jit(jax.vmap(functools.partial(fn, unroll=unroll)))(keys))
+        np.testing.assert_allclose(unrolled, vmapped, rtol=1e-5, atol=1e-6, err_msg=f"unroll={unroll}")
 
 
 def test_sample_schedule_is_a_traced_argument():
