@@ -31,6 +31,10 @@ LOOPBACK = (
 )
 DOMAIN = 100 + os.getpid() % 100  # apart from other test runs on the machine
 
+# Wall-clock deadlines over DDS: run alone (`-m realtime -n 0`), not beside the other worker's XLA compilation, which
+# under xdist on 2 cores delayed a delivery past its 10 ms lead.
+pytestmark = pytest.mark.realtime
+
 
 @pytest.fixture(scope="module", autouse=True)
 def loopback_dds():
