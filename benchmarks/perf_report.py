@@ -1,0 +1,145 @@
+r"""Combine one GPU run's dp_jax and PyTorch measurements into benchmarks/results/perf_<card>.json.
+
+  python benchmarks/perf_report.py --jax=jax.json --torch=torch.json --latency=infer_latency.json \
+      [--limits=benchmarks/results/limits.json] --commit=SHA --out_dir=benchmarks/results
+
+Inputs: `benchmarks/train_throughput.py --out` (dp_jax training rows), `benchmarks/torch_baseline/bench.py --out`
+(the baseline's training rows, one per precision mode), `benchmarks/infer_latency.py --out` (batch-1 latency) and
+`benchmarks/count_limits.py`'s floors. The dp_jax and PyTorch files must come from the same card (the same run);
+ratios are only taken there. One row per config measured by both:
+
+  dp_jax_samples_per_s         the fastest dp_jax dtype
+  baseline_samples_per_s       PyTorch at its default precision (mode eager_fp32)
+  baseline_best_samples_per_s  the fastest PyTorch mode that ran
+  train_speedup_vs_default / _vs_best   the ratios
+  floor_ms, fraction_of_floor  counted floor per step / dp_jax's ms per step (1.0: at the floor)
+  mfu                          counted training FLOPs per second / the limits file's bf16 matrix rate
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+# train_throughput.py variants (configs/pusht.py) -> the config names of torch_baseline and limits.json.
+CONFIG_NAMES = {
+    "keypoint": "pusht_keypoint_cnn",
+    "image": "pusht_image_cnn",
+    "keypoint_transformer": "pusht_keypoint_transformer",
+    "image_transformer": "pusht_image_transformer",
+}
+DEFAULT_MODE = "eager_fp32"
+
+
+def card_slug(device: str) -> str:
+    """'NVIDIA H100 80GB HBM3' -> 'h100'; 'NVIDIA H200' -> 'h200'."""
+    m = re.search(r"\b([A-Z]\d{2,4})\b", device)
+    return (m.group(1) if m else re.sub(r"\W+", "_", device)).lower()
+
+
+def perf_rows(jax_result: dict, torch_result: dict, limits: dict) -> list[dict]:
+    """One row per config that both dp_jax and the baseline measured (see the module docstring)."""
+    floors = {r["config"]: r for r in limits["rows"]}
+    peak = limits["assumptions"]["bf16_flops_per_s"]
+    rows = []
+    for variant, name in CONFIG_NAMES.items():
+        ours = [r for r in jax_result["rows"] if r["variant"] == variant]
+        theirs = [r for r in torch_result["train_rows"] if r["config"] == name and r.get("samples_per_s")]
+        default = [r for r in theirs if r["mode"] == DEFAULT_MODE]
+        if not ours or not default:
+            continue
+        best_ours = max(ours, key=lambda r: r["samples_per_s"])
+        best_theirs = max(theirs, key=lambda r: r["samples_per_s"])
+        ms = best_ours["ms_per_step"]
+        floor = floors.get(name)
+        rows.append(
+            {
+                "config": name,
+                "dp_jax_dtype": best_ours["dtype"],
+                "dp_jax_samples_per_s": best_ours["samples_per_s"],
+                "dp_jax_ms_per_step": ms,
+                "baseline_samples_per_s": default[0]["samples_per_s"],
+                "baseline_best_samples_per_s": best_theirs["samples_per_s"],
+                "baseline_best_mode": best_theirs["mode"],
+                "train_speedup_vs_default": best_ours["samples_per_s"] / default[0]["samples_per_s"],
+                "train_speedup_vs_best": best_ours["samples_per_s"] / best_theirs["samples_per_s"],
+                "floor_ms": floor["train_floor_ms"] if floor else None,
+                "fraction_of_floor": floor["train_floor_ms"] / ms if floor else None,
+                "mfu": floor["train_flops_per_step"] / (ms * 1e-3) / peak if floor else None,
+            }
+        )
+    return rows
+
+
+def two_view_p50(latency: dict) -> float | None:
+    """The fastest batch-1 p50 (ms) of the two-view 96x96 policy with DDIM 16 steps."""
+    p50 = [
+        r["p50_ms"]
+        for r in latency["rows"]
+        if r["image_size"] == [96, 96] and r["sampler"] == "ddim" and r["steps"] == 16
+    ]
+    return min(p50) if p50 else None
+
+
+def report(jax_result: dict, torch_result: dict, latency: dict, limits: dict, commit: str) -> dict:
+    if jax_result["device"] != torch_result["device"]:
+        raise ValueError(
+            f"dp_jax ran on {jax_result['device']!r} and the baseline on {torch_result['device']!r}: "
+            "ratios need both from the same card (the same run)"
+        )
+    return {
+        "device": jax_result["device"],
+        "jax_version": jax_result["jax_version"],
+        "torch_version": torch_result["torch_version"],
+        "date": datetime.date.today().isoformat(),
+        "commit": commit,
+        "floors": f"counted by benchmarks/count_limits.py ({limits['device']})",
+        "rows": perf_rows(jax_result, torch_result, limits),
+        "infer_p50_ms_two_view_ddim16": two_view_p50(latency)
+        if latency["device"] == jax_result["device"]
+        else None,
+    }
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--jax", required=True, help="benchmarks/train_throughput.py --out JSON")
+    p.add_argument("--torch", required=True, help="benchmarks/torch_baseline/bench.py --out JSON")
+    p.add_argument("--latency", required=True, help="benchmarks/infer_latency.py --out JSON (same card)")
+    p.add_argument("--limits", default=str(ROOT / "benchmarks" / "results" / "limits.json"))
+    p.add_argument("--commit", default="unknown")
+    p.add_argument("--out_dir", default=str(ROOT / "benchmarks" / "results"))
+    args = p.parse_args(argv)
+    inputs = {}
+    for key in ("jax", "torch", "latency", "limits"):
+        path = Path(getattr(args, key))
+        try:
+            inputs[key] = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            sys.exit(f"--{key}={path}: {e}")
+    try:
+        result = report(inputs["jax"], inputs["torch"], inputs["latency"], inputs["limits"], args.commit)
+    except ValueError as e:
+        sys.exit(f"error: {e}")
+    out = Path(args.out_dir) / f"perf_{card_slug(result['device'])}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    tmp.replace(out)
+    for r in result["rows"]:
+        print(
+            f"{r['config']:28s} dp_jax {r['dp_jax_samples_per_s']:9.0f}  "
+            f"baseline {r['baseline_samples_per_s']:9.0f} "
+            f"(best {r['baseline_best_samples_per_s']:9.0f})  x{r['train_speedup_vs_default']:.1f} / "
+            f"x{r['train_speedup_vs_best']:.1f}  floor fraction {r['fraction_of_floor'] or float('nan'):.2f}"
+        )
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
