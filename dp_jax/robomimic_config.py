@@ -30,7 +30,7 @@ DATA_HINT = (
 SCRIPTED_TASKS = ("lift", "square")
 SCRIPTED_HINT = (
     ", or write scripted demos: python tools/make_demos.py --task={task} --n=200 --out=<file> [--images] "
-    "(robosuite 1.5 in $DP_JAX_ROBOSUITE_PYTHON)"
+    "(robosuite 1.5: python -m envs.robosuite_setup)"
 )
 
 
@@ -147,7 +147,7 @@ def make_config(task: str, variant: str) -> ml_collections.ConfigDict:
     c.eval.robosuite.robots = ("Panda",)
     c.eval.robosuite.control_freq = 20
     c.eval.robosuite.n_workers = 2  # environment processes
-    c.eval.robosuite.python = ""  # interpreter with robosuite; "" = $DP_JAX_ROBOSUITE_PYTHON or this one
+    c.eval.robosuite.python = ""  # interpreter with robosuite; "" = envs.robosuite_setup.robosuite_python()
 
     if smoke:
         c.dataset.path = ""  # set by the caller

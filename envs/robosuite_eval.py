@@ -1,11 +1,12 @@
 """robomimic-protocol evaluation in robosuite: environments in worker processes, the policy in this one.
 
 Each worker (``envs/robosuite_worker.py``) is a separate process holding one robosuite env; it may run under
-another Python (robosuite 1.5 needs numpy < 2 and MuJoCo 3.3, unlike dp_jax's venv): set ``python`` (or
-``$DP_JAX_ROBOSUITE_PYTHON``). Episodes run in rounds of ``n_workers``, in lock-step: every Ta control steps the
-last To observations of all running episodes go through one policy call. An episode ends at success or after
-``max_steps`` control steps (20 Hz); its score is 1 on success, else 0 (robosuite's sparse reward), so the mean
-score is the success rate. Offscreen rendering (camera observations, videos) uses ``MUJOCO_GL`` (default egl).
+another Python (robosuite 1.5 needs MuJoCo 3.3, unlike dp_jax's MuJoCo 4): ``python``, else
+:func:`envs.robosuite_setup.robosuite_python` (``$DP_JAX_ROBOSUITE_PYTHON`` or the checkout's ``.robosuite``).
+Episodes run in rounds of ``n_workers``, in lock-step: every Ta control steps the last To observations of all
+running episodes go through one policy call. An episode ends at success or after ``max_steps`` control steps
+(20 Hz); its score is 1 on success, else 0 (robosuite's sparse reward), so the mean score is the success rate.
+Offscreen rendering (camera observations, videos) uses ``MUJOCO_GL`` (default egl).
 """
 
 from __future__ import annotations
@@ -13,12 +14,13 @@ from __future__ import annotations
 import os
 import pickle
 import subprocess
-import sys
 import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
+
+from envs.robosuite_setup import robosuite_python
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 # Policy observation key -> robosuite observation key, where they differ (robomimic renamed object-state).
@@ -38,7 +40,7 @@ class Worker:
     """A robosuite worker process; ``send`` then ``receive`` so that several workers run at once."""
 
     def __init__(self, python: str | None = None):
-        self.python = python or os.environ.get("DP_JAX_ROBOSUITE_PYTHON") or sys.executable
+        self.python = python or robosuite_python()
         env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
         self.log = tempfile.TemporaryFile()  # noqa: SIM115 (the worker's stderr, closed in close())
         self.proc = subprocess.Popen(
@@ -73,7 +75,7 @@ class Worker:
         last = lines[-1] if lines else f"exit code {self.proc.returncode}"
         return WorkerError(
             f"robosuite worker ({self.python}) failed: {last} (needs robosuite and MuJoCo 3.3: "
-            "pip install 'dp-jax[robomimic]' into that interpreter, or set DP_JAX_ROBOSUITE_PYTHON)"
+            "python -m envs.robosuite_setup makes one, or set DP_JAX_ROBOSUITE_PYTHON)"
         )
 
     def close(self) -> None:

@@ -1,5 +1,6 @@
-"""robosuite evaluation of a robomimic-task policy. The episode test (marker ``robosuite``, deselected by default)
-needs an interpreter with robosuite 1.5 (the ``robomimic`` extra): $DP_JAX_ROBOSUITE_PYTHON, or this one."""
+"""robosuite evaluation of a robomimic-task policy. The episode test (marker ``robosuite``) needs the robosuite
+interpreter: ``python -m envs.robosuite_setup`` (the README's test command runs it first) or
+$DP_JAX_ROBOSUITE_PYTHON."""
 
 import json
 import os
@@ -12,12 +13,16 @@ import pytest
 
 from dp_jax import checkpoint, evaluate, normalizer, robomimic_config, training
 from dp_jax.policy import DiffusionPolicy
+from envs.robosuite_setup import has_robosuite, robosuite_python
 
-PYTHON = os.environ.get("DP_JAX_ROBOSUITE_PYTHON") or sys.executable
+PYTHON = robosuite_python()
 
 
-def _has_robosuite(python: str = PYTHON) -> bool:
-    return subprocess.run([python, "-c", "import robosuite"], check=False, capture_output=True).returncode == 0
+@pytest.fixture(scope="module")
+def robosuite_interpreter():
+    assert has_robosuite(PYTHON), (
+        f"no robosuite in {PYTHON}: run python -m envs.robosuite_setup (or set DP_JAX_ROBOSUITE_PYTHON)"
+    )
 
 
 def _untrained_policy(config, shapes: dict):
@@ -31,7 +36,7 @@ def _untrained_policy(config, shapes: dict):
 
 
 @pytest.mark.robosuite
-@pytest.mark.skipif(not _has_robosuite(), reason=f"no robosuite in {PYTHON}")
+@pytest.mark.usefixtures("robosuite_interpreter")
 def test_robosuite_lowdim_episode_and_evaluate_command(tmp_path):
     config = robomimic_config.make_config("square", "smoke")
     shapes = {"object": 14, "robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
@@ -61,7 +66,7 @@ def test_robosuite_lowdim_episode_and_evaluate_command(tmp_path):
     assert (tmp_path / "run" / "eval_1" / "rollouts.mp4").stat().st_size > 0
 
 
-@pytest.mark.skipif(_has_robosuite(sys.executable), reason="this interpreter has robosuite")
+@pytest.mark.skipif(has_robosuite(sys.executable), reason="this interpreter has robosuite")
 def test_worker_without_robosuite_fails_in_one_line(tmp_path):
     """An interpreter without robosuite (this venv has none) -> one line naming the interpreter and the cause."""
     from envs import robosuite_eval

@@ -1,6 +1,6 @@
-"""Scripted robosuite experts through ``tools/make_demos.py --task=lift|square``. The smoke run (marker
-``robosuite``, deselected by default) needs an interpreter with robosuite 1.5: $DP_JAX_ROBOSUITE_PYTHON, or
-this one."""
+"""Scripted robosuite experts through ``tools/make_demos.py --task=lift|square``. The smoke runs (marker
+``robosuite``) need the robosuite interpreter: ``python -m envs.robosuite_setup`` (the README's test command runs
+it first) or $DP_JAX_ROBOSUITE_PYTHON."""
 
 import json
 import os
@@ -13,13 +13,17 @@ import numpy as np
 import pytest
 
 from dp_jax.data import robomimic
+from envs.robosuite_setup import has_robosuite, robosuite_python
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-PYTHON = os.environ.get("DP_JAX_ROBOSUITE_PYTHON") or sys.executable
+PYTHON = robosuite_python()
 
 
-def _has_robosuite(python: str = PYTHON) -> bool:
-    return subprocess.run([python, "-c", "import robosuite"], check=False, capture_output=True).returncode == 0
+@pytest.fixture(scope="module")
+def robosuite_interpreter():
+    assert has_robosuite(PYTHON), (
+        f"no robosuite in {PYTHON}: run python -m envs.robosuite_setup (or set DP_JAX_ROBOSUITE_PYTHON)"
+    )
 
 
 def _make_demos(*args: str, python: str = PYTHON) -> subprocess.CompletedProcess:
@@ -29,7 +33,7 @@ def _make_demos(*args: str, python: str = PYTHON) -> subprocess.CompletedProcess
 
 
 @pytest.mark.robosuite
-@pytest.mark.skipif(not _has_robosuite(), reason=f"no robosuite in {PYTHON}")
+@pytest.mark.usefixtures("robosuite_interpreter")
 def test_lift_expert_writes_a_robomimic_file(tmp_path):
     out = tmp_path / "lift.hdf5"
     run = _make_demos("--task=lift", "--n=2", f"--out={out}", "--seed=3")
@@ -64,7 +68,7 @@ def test_lift_expert_writes_a_robomimic_file(tmp_path):
     assert actions[both.episode_ends[0] - 1, 2] > both.data["object"][0, 2] + 0.1
 
 
-@pytest.mark.skipif(_has_robosuite(sys.executable), reason="this interpreter has robosuite")
+@pytest.mark.skipif(has_robosuite(sys.executable), reason="this interpreter has robosuite")
 def test_make_demos_without_robosuite_fails_in_one_line(tmp_path):
     run = _make_demos("--task=square", "--n=1", f"--out={tmp_path / 'x.hdf5'}", python=sys.executable)
     lines = run.stderr.strip().splitlines()

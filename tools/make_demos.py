@@ -88,15 +88,17 @@ def parse_args(argv=None):
 
 
 def run_robosuite_expert(args) -> int:
-    """Run envs/robosuite_expert.py under $DP_JAX_ROBOSUITE_PYTHON; returns its exit code."""
+    """Run envs/robosuite_expert.py under envs.robosuite_setup.robosuite_python(); returns its exit code."""
     import subprocess
 
-    python = os.environ.get("DP_JAX_ROBOSUITE_PYTHON") or sys.executable
+    from envs.robosuite_setup import robosuite_python
+
+    python = robosuite_python()
     check = subprocess.run([python, "-c", "import robosuite, h5py, tqdm"], check=False, capture_output=True)
     if check.returncode != 0:
         sys.exit(
             f"--task={args.task} needs robosuite 1.5, h5py and tqdm in {python} "
-            "(pip install 'dp-jax[robomimic]' there, or set DP_JAX_ROBOSUITE_PYTHON)"
+            "(python -m envs.robosuite_setup makes one, or set DP_JAX_ROBOSUITE_PYTHON)"
         )
     cmd = [python, "-m", "envs.robosuite_expert", f"--task={args.task}", f"--n={args.n}", f"--out={args.out}"]
     cmd += [f"--seed={args.seed}", f"--max_steps={args.n_steps or 400}"]
