@@ -1,0 +1,72 @@
+r"""A robomimic task from scripted demos: train, evaluate in robosuite, write the result JSON.
+
+  python benchmarks/robomimic_score.py --config=configs/square.py:lowdim --config.dataset.path=square_200.hdf5 \
+      --workdir=/tmp/square --result=benchmarks/results/square_lowdim_cnn.json [--commit=SHA]
+
+The demos come from ``tools/make_demos.py --task=square|lift --n=200 [--images] --out=<file>.hdf5``, which writes
+the expert's summary (episodes kept, expert success rate) beside them as ``<file>.json``; its figures go into the
+result. The final policy is evaluated on ``config.eval.num_episodes`` test inits (50, seeds from 100000) in robosuite
+worker processes (``envs.robosuite_setup.robosuite_python()``: ``$DP_JAX_ROBOSUITE_PYTHON`` or ``.robosuite/``).
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax
+from absl import flags
+from ml_collections import config_flags
+
+from dp_jax import cli, train
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "Config file and variant.", lock_config=False)
+_WORKDIR = flags.DEFINE_string("workdir", None, "Training directory.", required=True)
+_RESULT = flags.DEFINE_string("result", None, "Result JSON to write.", required=True)
+_COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
+
+
+def main(argv):
+    del argv
+    config = _CONFIG.value
+    demos_json = Path(config.dataset.path).with_suffix(".json")
+    if not demos_json.exists():
+        raise ValueError(f"{demos_json}: no demo summary beside the dataset (tools/make_demos.py writes one)")
+    demos = json.loads(demos_json.read_text())
+    config.eval.at_end = True
+    config.eval.video_episodes = 0
+    workdir = Path(_WORKDIR.value)
+    summary = train.train_and_evaluate(config, workdir)
+    evaluation = json.loads((workdir / f"eval_{summary['train_steps']}" / "results.json").read_text())
+    result = {
+        "config": f"{config.task} {config.obs_type} {config.policy.backbone}",
+        "success_rate": evaluation["success_rate"],
+        "mean_score": evaluation["mean_score"],
+        "n_episodes": evaluation["n_episodes"],
+        "seeds": evaluation["seeds"],
+        "n_demos": demos["n_episodes"],
+        "expert_success_rate": demos["expert_success_rate"],
+        "demo_images": demos["images"],
+        "train_steps": summary["train_steps"],
+        "train_wall_s": summary["total_train_wall_s"],
+        "samples_per_s": summary["samples_per_s"],
+        "eval_wall_s": evaluation.get("eval_wall_s"),
+        "batch_size": config.train.batch_size,
+        "sampler": config.diffusion.sampler,
+        "num_inference_steps": config.diffusion.num_inference_steps,
+        "compute_dtype": config.policy.compute_dtype,
+        "device": jax.devices()[0].device_kind,
+        "jax_version": jax.__version__,
+        "commit": _COMMIT.value,
+        "date": datetime.date.today().isoformat(),
+    }
+    train.write_json_atomic(Path(_RESULT.value), result)
+    print(json.dumps({k: v for k, v in result.items() if k != "seeds"}, indent=2))
+
+
+if __name__ == "__main__":
+    cli.run(main)
