@@ -12,9 +12,9 @@ def sim_compiler_options() -> dict | None:
 
     On the CPU with jaxlib < 0.11, XLA's fusion emitters make MJX forward kinematics slow down exponentially with
     kinematic-chain depth (three batched MJX Lift steps: 21 s with them, 0.09 s without) and the Push-T renderer ~2x
-    slower. Turning them off for the whole process (XLA_FLAGS) instead triples the compile time of everything else
-    (the policy, the train step), so only simulator computations get the option. Only the CPU backend reads it, and
-    jaxlib 0.11 no longer knows it, so there it is not set.
+    slower. Turned off for the whole process (XLA_FLAGS) they also slowed other compilations (the smoke Push-T train
+    state's init: 14.1 s instead of 8.8 s), so only simulator computations get the option. Only the CPU backend reads
+    it, and jaxlib 0.11 no longer knows it, so there it is not set.
     """
     from importlib import metadata
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -58,9 +59,11 @@ def main(argv=None) -> None:
     )
     for cmd in steps:
         if subprocess.run(cmd, check=False).returncode != 0:
-            sys.exit(f"envs.robosuite_setup: `{' '.join(cmd[:4])} ...` failed; {args.dir} is incomplete")
+            shutil.rmtree(args.dir, ignore_errors=True)  # no half-made interpreter left for robosuite_python()
+            sys.exit(f"envs.robosuite_setup: `{' '.join(cmd[:4])} ...` failed; {args.dir} removed")
     if not has_robosuite(str(python)):
-        sys.exit(f"envs.robosuite_setup: {python} still cannot import robosuite")
+        shutil.rmtree(args.dir, ignore_errors=True)
+        sys.exit(f"envs.robosuite_setup: the new {python} cannot import robosuite; {args.dir} removed")
     print(f"robosuite interpreter: {python}")
 
 
