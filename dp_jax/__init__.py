@@ -10,11 +10,11 @@ __version__ = "0.1.0"
 def sim_compiler_options() -> dict | None:
     """XLA compile options for jitted simulator code (MJX physics, the JAX renderers); None where none are needed.
 
-    On the CPU with jaxlib < 0.11, XLA's fusion emitters make MJX forward kinematics slow down exponentially with
-    kinematic-chain depth (three batched MJX Lift steps: 21 s with them, 0.09 s without) and the Push-T renderer ~2x
-    slower. Turned off for the whole process (XLA_FLAGS) they also slowed other compilations (the smoke Push-T train
-    state's init: 14.1 s instead of 8.8 s), so only simulator computations get the option. Only the CPU backend reads
-    it, and jaxlib 0.11 no longer knows it, so there it is not set.
+    On the CPU with jaxlib < 0.11, XLA's fusion emitters make MJX forward kinematics slow down exponentially
+    with kinematic-chain depth (three batched MJX Lift steps: 21 s with them, 0.09 s without) and the Push-T
+    renderer ~2x slower. Turned off for the whole process (XLA_FLAGS) they also slowed other compilations (the
+    smoke Push-T train state's init: 14.1 s instead of 8.8 s), so only simulator computations get the option.
+    Only the CPU backend reads it, and jaxlib 0.11 no longer knows it, so there it is not set.
     """
     from importlib import metadata
 
