@@ -144,7 +144,8 @@ def main(argv):
                         )
                 rows.append(row)
                 print(
-                    f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d}: p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
+                    f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d}: "
+                    f"p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
                     + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else ""),
                     flush=True,
                 )

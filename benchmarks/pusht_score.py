@@ -110,10 +110,8 @@ def main(argv):
     evals = checkpoint_results(workdir)
     finished = summary["train_steps"] >= config.train.num_steps  # not stopped by config.train.time_limit_s
     if not evals or (finished and evals[-1]["step"] != summary["train_steps"]):  # final policy not yet evaluated
-        envs = config.eval.envs or (None,)  # the same simulators and folder names as the periodic evaluations
-        policy, params, config, step = evaluate.load_policy(workdir)
-        for i, env in enumerate(envs):
-            out_dir = workdir / (f"eval_{step}" if i == 0 else f"eval_{step}_{env}")
+        policy, params, _, step = evaluate.load_policy(workdir)
+        for env, out_dir in evaluate.eval_dirs(workdir, step, config):  # as the periodic evaluations
             evaluate.evaluate_policy(
                 policy, params, config, out_dir, num_episodes=_EVAL_EPISODES.value, video_episodes=0, env=env
             )

@@ -4,9 +4,12 @@ The policy library. It imports no simulator, no torch and no tensorflow, so a ro
 JAX alone.
 """
 
+import functools
+
 __version__ = "0.1.0"
 
 
+@functools.cache
 def sim_compiler_options() -> dict | None:
     """XLA compile options for jitted simulator code (MJX physics, the JAX renderers); None where none are needed.
 
@@ -30,8 +33,6 @@ def sim_jit(fun=None, **jit_kwargs):
 
     Use it as ``sim_jit(f)``, ``@sim_jit`` or ``@sim_jit(static_argnames=...)``; keyword arguments go to jax.jit.
     """
-    import functools
-
     import jax
 
     if fun is None:

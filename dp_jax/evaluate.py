@@ -82,6 +82,15 @@ ENV_TASKS = {
 ENVS = tuple(ENV_TASKS)
 
 
+def eval_dirs(workdir: str | Path, step: int, config: ml_collections.ConfigDict) -> list[tuple[str | None, Path]]:
+    """(simulator, results folder) for each of config.eval.envs (None: the task's default) at a training step:
+    ``eval_<step>/`` for the first, ``eval_<step>_<env>/`` for the others."""
+    envs = config.eval.get("envs") or (None,)
+    return [
+        (env, Path(workdir) / (f"eval_{step}" if i == 0 else f"eval_{step}_{env}")) for i, env in enumerate(envs)
+    ]
+
+
 def resolve_env(config: ml_collections.ConfigDict, env: str | None) -> str:
     """env, or the task's default simulator when None; ValueError if it cannot evaluate config.task."""
     env = env or DEFAULT_ENVS.get(config.task)

@@ -65,18 +65,18 @@ def write_artifact(
     out_dir."""
     sampler = sampler or policy.sampler
     steps = steps or policy.num_inference_steps
-    weights, treedef = jax.tree.flatten(params)
-    weight_specs = [jax.ShapeDtypeStruct(w.shape, w.dtype) for w in weights]
-    compute_dtype = jnp.dtype(policy.net.dtype)
-    if compute_dtype != jnp.float32:
-        # Every layer casts its kernel to the compute dtype on use; taking the kernels in that dtype moves the cast
-        # (of ~all the weights, at every denoising step) to load time, with bit-identical results. The file keeps
-        # float32; dp_jax.runtime casts to the function's input dtypes when it loads the weights.
-        paths = [jax.tree_util.keystr(path) for path, _ in jax.tree_util.tree_flatten_with_path(params)[0]]
-        weight_specs = [
-            jax.ShapeDtypeStruct(w.shape, compute_dtype) if path.endswith("['kernel']") else w
-            for path, w in zip(paths, weight_specs)
-        ]
+    with_paths, treedef = jax.tree_util.tree_flatten_with_path(params)
+    weights = [w for _, w in with_paths]
+    # Every layer casts its kernel to the compute dtype on use; taking the kernels in that dtype moves the cast (of
+    # ~all the weights, at every denoising step) to load time, with bit-identical results. The file keeps float32;
+    # dp_jax.runtime casts to the function's input dtypes when it loads the weights.
+    kernel_dtype = jnp.dtype(policy.net.dtype)
+    weight_specs = [
+        jax.ShapeDtypeStruct(
+            w.shape, kernel_dtype if jax.tree_util.keystr(path).endswith("['kernel']") else w.dtype
+        )
+        for path, w in with_paths
+    ]
     obs_keys = policy.obs_keys
 
     def infer(flat_weights, *obs_and_key):

@@ -50,10 +50,8 @@ class ExportedPolicy:
         # Compiled once per batch size (Exported.call outside jit re-lowers on every call: ~5 ms of host time).
         self._call = jax.jit(self._fn.call)
         with np.load(self.path / self.manifest["weights"]) as w:  # in the dtypes the function takes (bf16 kernels)
-            self._weights = [
-                jax.device_put(w[f"w{i}"].astype(aval.dtype))
-                for i, aval in zip(range(len(w.files)), self._fn.in_avals)
-            ]
+            avals = self._fn.in_avals[: len(w.files)]  # the weights come first
+            self._weights = [jax.device_put(w[f"w{i}"].astype(aval.dtype)) for i, aval in enumerate(avals)]
         self.obs_spec = self.manifest["observations"]
         self.n_obs_steps = self.manifest["n_obs_steps"]
 

@@ -128,6 +128,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
         disable=not sys.stderr.isatty() and os.environ.get("DP_JAX_PROGRESS") != "1",
     )
     steady_steps, steady_time, t_compiled, paused_s = 0, 0.0, None, 0.0
+    time_limit_s = t.get("time_limit_s", 0.0)
     losses = []
     while step < t.num_steps:
         state, metrics = train_step(state, device_data)
@@ -165,8 +166,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
         if periodic or (step >= t.num_steps and (config.eval.every_steps or config.eval.at_end)):
             from dp_jax import evaluate
 
-            for i, env in enumerate(config.eval.get("envs") or (None,)):  # None: the task's default simulator
-                out_dir = workdir / (f"eval_{step}" if i == 0 else f"eval_{step}_{env}")
+            for i, (env, out_dir) in enumerate(evaluate.eval_dirs(workdir, step, config)):
                 result = evaluate.evaluate_policy(
                     policy, state.ema_params, config, out_dir, num_episodes=config.eval.num_episodes, env=env
                 )
@@ -180,7 +180,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
                     flush=True,
                 )
         paused_s += time.time() - t_pause
-        time_limit_s = t.get("time_limit_s", 0.0)
         if time_limit_s and step < t.num_steps and time.time() - t_start >= time_limit_s:
             if step % t.checkpoint_every:
                 ckpt.save(step, state, config_json, meta_json)
