@@ -92,6 +92,47 @@ def time_calls(policy: ExportedPolicy, obs: dict, calls: int) -> np.ndarray:
     return ms
 
 
+def summarize(rows: list[dict], platform: str) -> tuple[dict, dict]:
+    """(best, result): the fastest DDIM-16 p50/p99 per camera size under deploy_latency.json's key names, and the
+    whole result file's contents."""
+    best = {}
+    for size, name in (((96, 96), "two_view"), ((240, 320), "two_view_240x320")):
+        cands = [r for r in rows if r["image_size"] == list(size) and r["sampler"] == "ddim" and r["steps"] == 16]
+        if cands:
+            r = min(cands, key=lambda r: r["p50_ms"])
+            prefix = "gpu" if platform == "cuda" else platform
+            best[f"{prefix}_p50_ms_{name}_ddim16"] = r["p50_ms"]
+            best[f"{prefix}_p99_ms_{name}_ddim16"] = r["p99_ms"]
+            best[f"{prefix}_{name}_ddim16_dtype"] = r["compute_dtype"]
+            best[f"{prefix}_{name}_ddim16_unroll"] = r["unroll"]
+    result = {
+        "device": jax.devices()[0].device_kind,
+        "platform": platform,
+        "jax_version": jax.__version__,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "commit": _COMMIT.value,
+        "date": datetime.date.today().isoformat(),
+        **best,
+        "rows": rows,
+    }
+    return best, result
+
+
+def write_results(rows: list[dict], platform: str) -> dict:
+    """Writes --out (and --merge_into) from the rows so far; returns the best figures."""
+    best, result = summarize(rows, platform)
+    if _OUT.value:
+        train.write_json_atomic(Path(_OUT.value), result)
+    if _MERGE_INTO.value and best:  # the robot-host figures beside the CPU loopback ones of deploy_latency.py
+        src, dst = _MERGE_INTO.value.split(":")
+        merged = json.loads(Path(src).read_text())
+        merged.update(best, inference_device=result["device"], inference_jax_version=jax.__version__,
+                      inference_commit=_COMMIT.value, inference_date=result["date"],
+                      inference_xla_flags=result["xla_flags"])  # fmt: skip
+        train.write_json_atomic(Path(dst), merged)
+    return best
+
+
 def main(argv):
     del argv
     platform = {"gpu": "cuda"}.get(jax.default_backend(), jax.default_backend())  # jax.export names
@@ -143,6 +184,7 @@ def main(argv):
                             throughput_batch=b, throughput_actions_per_s=actions.shape[0] * actions.shape[1] / dt
                         )
                 rows.append(row)
+                write_results(rows, platform)  # a run cut short keeps its rows
                 print(
                     f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d}: "
                     f"p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
@@ -150,37 +192,7 @@ def main(argv):
                     flush=True,
                 )
 
-    best = {}
-    for size, name in (((96, 96), "two_view"), ((240, 320), "two_view_240x320")):
-        cands = [
-            (r["p50_ms"], r)
-            for r in rows
-            if r["image_size"] == list(size) and r["sampler"] == "ddim" and r["steps"] == 16
-        ]
-        if cands:
-            _, r = min(cands, key=lambda c: c[0])
-            prefix = "gpu" if platform == "cuda" else platform  # deploy_latency.json's key names
-            best[f"{prefix}_p50_ms_{name}_ddim16"] = r["p50_ms"]
-            best[f"{prefix}_p99_ms_{name}_ddim16"] = r["p99_ms"]
-            best[f"{prefix}_{name}_ddim16_dtype"] = r["compute_dtype"]
-    result = {
-        "device": jax.devices()[0].device_kind,
-        "platform": platform,
-        "jax_version": jax.__version__,
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "commit": _COMMIT.value,
-        "date": datetime.date.today().isoformat(),
-        **best,
-        "rows": rows,
-    }
-    if _OUT.value:
-        train.write_json_atomic(Path(_OUT.value), result)
-    if _MERGE_INTO.value:  # the robot-host figures beside the CPU loopback ones of benchmarks/deploy_latency.py
-        src, dst = _MERGE_INTO.value.split(":")
-        merged = json.loads(Path(src).read_text())
-        merged.update(best, inference_device=result["device"], inference_jax_version=jax.__version__,
-                      inference_commit=_COMMIT.value, inference_date=result["date"])  # fmt: skip
-        train.write_json_atomic(Path(dst), merged)
+    best = write_results(rows, platform)
     print(json.dumps(best, indent=2))
 
 
