@@ -26,10 +26,11 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-# train_throughput.py variants (configs/pusht.py) -> the config names of torch_baseline and limits.json.
+# train_throughput.py variants -> the config names of torch_baseline and limits.json.
 CONFIG_NAMES = {
     "keypoint": "pusht_keypoint_cnn",
     "image": "pusht_image_cnn",
+    "two_view": "robomimic_two_view_image_cnn",
     "keypoint_transformer": "pusht_keypoint_transformer",
     "image_transformer": "pusht_image_transformer",
 }

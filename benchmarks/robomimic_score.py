@@ -5,7 +5,8 @@ r"""A robomimic task from scripted demos: train, evaluate in robosuite, write th
 
 The demos come from ``tools/make_demos.py --task=square|lift --n=200 [--images] --out=<file>.hdf5``, which writes
 the expert's summary (episodes kept, expert success rate) beside them as ``<file>.json``; its figures go into the
-result. The final policy is evaluated on ``config.eval.num_episodes`` test inits (50, seeds from 100000) in robosuite
+result. Evaluations during training (``--config.eval.every_steps``) are listed under ``evaluations``; ``success_rate`` is
+the final one's. The final policy is evaluated on ``config.eval.num_episodes`` test inits (50, seeds from 100000) in robosuite
 worker processes (``envs.robosuite_setup.robosuite_python()``: ``$DP_JAX_ROBOSUITE_PYTHON`` or ``.robosuite/``).
 """
 
@@ -22,7 +23,7 @@ import jax
 from absl import flags
 from ml_collections import config_flags
 
-from dp_jax import cli, train
+from dp_jax import cli, evaluate, train
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file and variant.", lock_config=False)
 _WORKDIR = flags.DEFINE_string("workdir", None, "Training directory.", required=True)
@@ -41,13 +42,20 @@ def main(argv):
     config.eval.video_episodes = 0
     workdir = Path(_WORKDIR.value)
     summary = train.train_and_evaluate(config, workdir)
-    evaluation = json.loads((workdir / f"eval_{summary['train_steps']}" / "results.json").read_text())
+    steps = sorted({int(d.name.split("_")[1]) for d in workdir.glob("eval_*") if d.name.split("_")[1].isdigit()})
+    evaluations = {}
+    for step in steps:
+        (_, folder), *_ = evaluate.eval_dirs(workdir, step, config)
+        if (folder / "results.json").exists():
+            evaluations[step] = json.loads((folder / "results.json").read_text())
+    evaluation = evaluations[summary["train_steps"]]
     result = {
         "config": f"{config.task} {config.obs_type} {config.policy.backbone}",
         "success_rate": evaluation["success_rate"],
         "mean_score": evaluation["mean_score"],
         "n_episodes": evaluation["n_episodes"],
         "seeds": evaluation["seeds"],
+        "evaluations": [{"step": k, "success_rate": v["success_rate"]} for k, v in evaluations.items()],
         "n_demos": demos["n_episodes"],
         "expert_success_rate": demos["expert_success_rate"],
         "demo_images": demos["images"],

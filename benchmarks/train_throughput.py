@@ -1,10 +1,13 @@
 r"""Steady-state training throughput of dp_jax configs (data pipeline, optimizer and EMA included).
 
-  python benchmarks/train_throughput.py --dataset_dir=DIR --variants=keypoint,image --dtypes=float32,bfloat16 \
-      [--calls=5] [--out=throughput.json]
+  python benchmarks/train_throughput.py --dataset_dir=DIR --variants=keypoint,image,two_view \
+      --dtypes=float32,bfloat16 [--calls=5] [--out=throughput.json]
 
-DIR holds pusht_keypoint.zarr / pusht_image.zarr (or the full pusht_cchi_v7_replay.zarr for both). Each row is one
-(variant, dtype): compile time, then `calls` timed calls of the jitted multi-step train step.
+Variants are configs/pusht.py's (DIR holds pusht_keypoint.zarr / pusht_image.zarr, or the full
+pusht_cchi_v7_replay.zarr for both) plus ``two_view``: configs/square.py:image (two 84x84 views cropped to 76x76,
+eef pose and gripper, 10-dim actions, batch 64) on a synthetic robomimic file of Lift ph's size (9,666 steps, random
+pixels; speed does not depend on the values), written to a temporary folder. Each row is one (variant, dtype):
+compile time, then `calls` timed calls of the jitted multi-step train step.
 """
 
 from __future__ import annotations
@@ -12,20 +15,23 @@ from __future__ import annotations
 import datetime
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import h5py  # noqa: E402
 import jax  # noqa: E402
+import numpy as np  # noqa: E402
 from absl import app, flags  # noqa: E402
 
-from configs import pusht  # noqa: E402
+from configs import pusht, square  # noqa: E402
 from dp_jax import datasets, training  # noqa: E402
 from dp_jax.policy import DiffusionPolicy  # noqa: E402
 
 _DATASET_DIR = flags.DEFINE_string("dataset_dir", ".carry", "Directory with the Push-T zarr files.")
-_VARIANTS = flags.DEFINE_list("variants", ["keypoint", "image"], "configs/pusht.py variants.")
+_VARIANTS = flags.DEFINE_list("variants", ["keypoint", "image"], "configs/pusht.py variants, or two_view.")
 _DTYPES = flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "Compute dtypes.")
 _CALLS = flags.DEFINE_integer("calls", 5, "Timed calls per row.")
 _STEPS_PER_CALL = flags.DEFINE_integer("steps_per_call", 50, "Optimizer steps per call.")
@@ -39,6 +45,26 @@ def dataset_path(variant: str) -> str:
         if (d / name).exists():
             return str(d / name)
     raise FileNotFoundError(f"{d}: no pusht_{obs}.zarr or pusht_cchi_v7_replay.zarr")
+
+
+def write_synthetic_robomimic(path: Path, n_steps: int = 9666, episode_len: int = 150, seed: int = 0) -> None:
+    """A robomimic-layout file for configs/square.py:image: ``n_steps`` steps in episodes of ``episode_len``, random
+    uint8 84x84 views, eef pose, gripper and absolute 7-dim actions (pos, axis-angle below pi, gripper +-1)."""
+    rng = np.random.default_rng(seed)
+    with h5py.File(path, "w") as f:
+        for i, start in enumerate(range(0, n_steps, episode_len)):
+            n = min(episode_len, n_steps - start)
+            g = f.create_group(f"data/demo_{i}")
+            for key in ("agentview_image", "robot0_eye_in_hand_image"):
+                g[f"obs/{key}"] = rng.integers(0, 256, (n, 84, 84, 3), dtype=np.uint8)
+            g["obs/robot0_eef_pos"] = rng.normal(size=(n, 3))
+            quat = rng.normal(size=(n, 4))
+            g["obs/robot0_eef_quat"] = quat / np.linalg.norm(quat, axis=1, keepdims=True)
+            g["obs/robot0_gripper_qpos"] = rng.normal(size=(n, 2))
+            g["actions"] = np.concatenate(
+                [rng.uniform(-0.5, 0.5, (n, 3)), rng.uniform(-1.5, 1.5, (n, 3)), rng.choice([-1.0, 1.0], (n, 1))],
+                axis=1,
+            )
 
 
 def measure_config(config, calls: int) -> dict:
@@ -73,12 +99,18 @@ def measure_config(config, calls: int) -> dict:
 
 
 def measure(variant: str, dtype: str) -> dict:
-    config = pusht.get_config(variant)
-    config.dataset.path = dataset_path(variant)
-    config.policy.compute_dtype = dtype
-    config.train.steps_per_call = _STEPS_PER_CALL.value
-    config.train.num_steps = 100 * _STEPS_PER_CALL.value
-    return {"variant": variant, "dtype": dtype, **measure_config(config, _CALLS.value)}
+    with tempfile.TemporaryDirectory() as tmp:
+        if variant == "two_view":
+            config = square.get_config("image")
+            config.dataset.path = str(Path(tmp) / "synthetic_image_abs.hdf5")
+            write_synthetic_robomimic(Path(config.dataset.path))
+        else:
+            config = pusht.get_config(variant)
+            config.dataset.path = dataset_path(variant)
+        config.policy.compute_dtype = dtype
+        config.train.steps_per_call = _STEPS_PER_CALL.value
+        config.train.num_steps = 100 * _STEPS_PER_CALL.value
+        return {"variant": variant, "dtype": dtype, **measure_config(config, _CALLS.value)}
 
 
 def main(argv):
