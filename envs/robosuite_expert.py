@@ -31,10 +31,14 @@ are kept; ``<out>.json`` beside the file summarizes the run. Written to a tempor
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import json
+import multiprocessing
 import os
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import NamedTuple
 
@@ -55,8 +59,12 @@ def parse_args(argv=None):
     p.add_argument("--max_steps", type=int, default=400, help="control steps per episode (20 Hz; default 400)")
     p.add_argument("--images", action="store_true", help="record 84x84 agentview and eye-in-hand images")
     p.add_argument("--max_attempts", type=int, default=None, help="give up after this many (default: 2 n)")
+    p.add_argument("--workers", type=int, default=1, help="episodes simulated in parallel processes (default 1)")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.workers < 1:
+        p.error(f"--workers={args.workers}: must be at least 1")
+    return args
 
 
 def axis_angle(m: np.ndarray) -> np.ndarray:
@@ -271,14 +279,24 @@ def write_hdf5(path: Path, episodes: list, spec: dict, attempts: int, n_failed: 
     os.replace(tmp, path)
 
 
+def simulate_seed(spec: dict, task: str, max_steps: int, images: bool, seed: int):
+    """One expert episode in a fresh env -> (seed, success, model xml, {key: (T, ...) array})."""
+    from envs.robosuite_worker import make_env
+
+    env = make_env(spec, seed)
+    try:
+        success, ep = run_episode(env, task, seed, max_steps, images)
+        return seed, success, env.sim.model.get_xml(), ep
+    finally:
+        env.close()
+
+
 def main(argv=None) -> dict:
     args = parse_args(argv)
     out = Path(args.out)
     if out.exists() and not args.overwrite:
         sys.exit(f"{out} exists (pass --overwrite to replace it)")
     from tqdm import tqdm
-
-    from envs.robosuite_worker import make_env
 
     spec = {
         "env_name": TASKS[args.task],
@@ -291,22 +309,25 @@ def main(argv=None) -> dict:
     episodes, n_failed, attempts = [], 0, 0
     start = time.time()
     bar = tqdm(total=args.n, desc=f"{args.task} expert", unit="demo")
-    env = None
-    while len(episodes) < args.n and attempts < max_attempts:
-        seed = args.seed + attempts
-        if env is not None:
-            env.close()
-        env = make_env(spec, seed)
-        success, ep = run_episode(env, args.task, seed, args.max_steps, args.images)
-        attempts += 1
-        if success:
-            episodes.append((seed, env.sim.model.get_xml(), ep))
-            bar.update(1)
+    job = functools.partial(simulate_seed, spec, args.task, args.max_steps, args.images)
+    with contextlib.ExitStack() as stack:
+        if args.workers > 1:  # spawn: no EGL or MuJoCo state shared with the parent
+            ctx = multiprocessing.get_context("spawn")
+            run = stack.enter_context(ProcessPoolExecutor(args.workers, mp_context=ctx)).map
         else:
-            n_failed += 1
-        bar.set_postfix(success=f"{(attempts - n_failed) / attempts:.0%}")
+            run = map
+        while len(episodes) < args.n and attempts < max_attempts:
+            # A wave of seeds, in seed order; the wave is sized so that it rarely overshoots n by much.
+            wave = min(max(args.workers, args.n - len(episodes)), max_attempts - attempts)
+            for seed, success, model_xml, ep in run(job, range(args.seed + attempts, args.seed + attempts + wave)):
+                attempts += 1
+                if success and len(episodes) < args.n:
+                    episodes.append((seed, model_xml, ep))
+                    bar.update(1)
+                elif not success:
+                    n_failed += 1
+                bar.set_postfix(success=f"{(attempts - n_failed) / attempts:.0%}")
     bar.close()
-    env.close()
     rate = (attempts - n_failed) / attempts
     print(f"expert success rate {rate:.1%} ({n_failed} failed of {attempts} episodes, left out)")
     if not episodes:

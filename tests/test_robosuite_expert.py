@@ -66,6 +66,13 @@ def test_lift_expert_writes_a_robomimic_file(tmp_path):
     np.testing.assert_allclose(back[:, :3], actions[:, :3], atol=1e-5)
     # The cube ends lifted: the last commanded position is well above the first (the table).
     assert actions[both.episode_ends[0] - 1, 2] > both.data["object"][0, 2] + 0.1
+    # Parallel workers keep the same episodes: the first n successes in seed order, bitwise.
+    out2 = tmp_path / "lift_parallel.hdf5"
+    run = _make_demos("--task=lift", "--n=2", f"--out={out2}", "--seed=3", "--workers=2")
+    assert run.returncode == 0, run.stderr[-2000:]
+    parallel = robomimic.load_robomimic(out2)
+    np.testing.assert_array_equal(parallel.data["action"], actions)
+    np.testing.assert_array_equal(parallel.episode_lengths, both.episode_lengths)
 
 
 @pytest.mark.skipif(has_robosuite(sys.executable), reason="this interpreter has robosuite")

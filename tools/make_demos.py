@@ -72,6 +72,9 @@ def parse_args(argv=None):
         help="lift, square: give up after this many episodes (default 2n)",
     )
     p.add_argument(
+        "--workers", type=int, default=1, help="lift, square: episodes simulated in parallel processes (default 1)"
+    )
+    p.add_argument(
         "--post_success_steps", type=int, default=10, help="steps kept after the first success (default: 10)"
     )
     p.add_argument(
@@ -82,8 +85,8 @@ def parse_args(argv=None):
     )
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     args = p.parse_args(argv)
-    if args.task not in ROBOSUITE_TASKS and (args.images or args.max_attempts is not None):
-        p.error("--images and --max_attempts are for the robosuite tasks (lift, square)")
+    if args.task not in ROBOSUITE_TASKS and (args.images or args.max_attempts is not None or args.workers != 1):
+        p.error("--images, --max_attempts and --workers are for the robosuite tasks (lift, square)")
     return args
 
 
@@ -101,7 +104,7 @@ def run_robosuite_expert(args) -> int:
             "(python -m envs.robosuite_setup makes one, or set DP_JAX_ROBOSUITE_PYTHON)"
         )
     cmd = [python, "-m", "envs.robosuite_expert", f"--task={args.task}", f"--n={args.n}", f"--out={args.out}"]
-    cmd += [f"--seed={args.seed}", f"--max_steps={args.n_steps or 400}"]
+    cmd += [f"--seed={args.seed}", f"--max_steps={args.n_steps or 400}", f"--workers={args.workers}"]
     cmd += ["--images"] * args.images + ["--overwrite"] * args.overwrite
     cmd += [f"--max_attempts={args.max_attempts}"] if args.max_attempts is not None else []
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
