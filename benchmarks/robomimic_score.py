@@ -42,6 +42,9 @@ def main(argv):
     config.eval.video_episodes = 0
     workdir = Path(_WORKDIR.value)
     summary = train.train_and_evaluate(config, workdir)
+    if summary["train_steps"] < config.train.num_steps:  # stopped by config.train.time_limit_s
+        print(f"stopped at step {summary['train_steps']}: run the same command again to go on; no result written")
+        return
     steps = sorted({int(d.name.split("_")[1]) for d in workdir.glob("eval_*") if d.name.split("_")[1].isdigit()})
     evaluations = {}
     for step in steps:
