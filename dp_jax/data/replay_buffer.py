@@ -16,12 +16,8 @@ import tempfile
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
-import numcodecs
 import numpy as np
-import zarr
 
-# Same codec as the reference datasets: zstd with bit shuffle compresses both images and low-dim floats well.
-_COMPRESSOR = numcodecs.Blosc(cname="zstd", clevel=5, shuffle=numcodecs.Blosc.BITSHUFFLE)
 _CHUNK_BYTES = 4 << 20  # target chunk size when saving
 
 
@@ -118,6 +114,8 @@ def load_zarr_replay_buffer(path: str | os.PathLike, keys: Sequence[str] | None 
     path = Path(path)
     if not path.exists():
         raise DatasetError(f"dataset not found: {path}")
+    import zarr  # here, not at import: robomimic (hdf5) users and robot hosts need no zarr
+
     try:
         root = zarr.open_group(str(path), mode="r")
     except (FileNotFoundError, zarr.errors.NodeNotFoundError):
@@ -184,6 +182,11 @@ def save_zarr_replay_buffer(path: str | os.PathLike, buffer: ReplayBuffer, overw
     Raises:
       FileExistsError: ``path`` exists and ``overwrite`` is False.
     """
+    import numcodecs
+    import zarr
+
+    # Same codec as the reference datasets: zstd with bit shuffle compresses both images and low-dim floats well.
+    compressor = numcodecs.Blosc(cname="zstd", clevel=5, shuffle=numcodecs.Blosc.BITSHUFFLE)
     with atomic_directory(path, overwrite) as tmp:
         root = zarr.open_group(str(tmp), mode="w", zarr_format=2)
         for key, value in buffer.data.items():
@@ -193,7 +196,7 @@ def save_zarr_replay_buffer(path: str | os.PathLike, buffer: ReplayBuffer, overw
                 shape=value.shape,
                 dtype=value.dtype,
                 chunks=(_chunk_rows(value),) + value.shape[1:],
-                compressors=_COMPRESSOR,
+                compressors=compressor,
             )
             arr[:] = value
         ends = root.create_array(
@@ -201,6 +204,6 @@ def save_zarr_replay_buffer(path: str | os.PathLike, buffer: ReplayBuffer, overw
             shape=buffer.episode_ends.shape,
             dtype=np.int64,
             chunks=(max(1, buffer.n_episodes),),
-            compressors=_COMPRESSOR,
+            compressors=compressor,
         )
         ends[:] = buffer.episode_ends
