@@ -4,7 +4,8 @@ r"""Combine one GPU run's dp_jax and PyTorch measurements into benchmarks/result
       [--limits=benchmarks/results/limits.json] --commit=SHA --out_dir=benchmarks/results
 
 Inputs: `benchmarks/train_throughput.py --out` (dp_jax training rows), `benchmarks/torch_baseline/bench.py --out`
-(the baseline's training rows, one per precision mode), `benchmarks/infer_latency.py --out` (batch-1 latency) and
+(the baseline's training rows, one per precision mode; several files, e.g. eager and torch.compile modes run in two
+calls on one machine, are joined), `benchmarks/infer_latency.py --out` (batch-1 latency) and
 `benchmarks/count_limits.py`'s floors. The dp_jax and PyTorch files must come from the same card (the same run);
 ratios are only taken there. One row per config measured by both:
 
@@ -87,6 +88,14 @@ def two_view_p50(latency: dict) -> float | None:
     return min(p50) if p50 else None
 
 
+def join_torch(results: list[dict]) -> dict:
+    """Several bench.py result files of one card -> one, with every file's training rows."""
+    devices = {r["device"] for r in results}
+    if len(devices) > 1:
+        raise ValueError(f"the --torch files come from different cards: {sorted(devices)}")
+    return {**results[0], "train_rows": [row for r in results for row in r["train_rows"]]}
+
+
 def report(jax_result: dict, torch_result: dict, latency: dict, limits: dict, commit: str) -> dict:
     if jax_result["device"] != torch_result["device"]:
         raise ValueError(
@@ -110,7 +119,7 @@ def report(jax_result: dict, torch_result: dict, latency: dict, limits: dict, co
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--jax", required=True, help="benchmarks/train_throughput.py --out JSON")
-    p.add_argument("--torch", required=True, help="benchmarks/torch_baseline/bench.py --out JSON")
+    p.add_argument("--torch", required=True, nargs="+", help="benchmarks/torch_baseline/bench.py --out JSON(s)")
     p.add_argument("--latency", required=True, help="benchmarks/infer_latency.py --out JSON (same card)")
     p.add_argument("--limits", default=str(ROOT / "benchmarks" / "results" / "limits.json"))
     p.add_argument("--commit", default="unknown")
@@ -118,13 +127,17 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     inputs = {}
     for key in ("jax", "torch", "latency", "limits"):
-        path = Path(getattr(args, key))
-        try:
-            inputs[key] = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            sys.exit(f"--{key}={path}: {e}")
+        paths = getattr(args, key)
+        loaded = []
+        for path in map(Path, paths if isinstance(paths, list) else [paths]):
+            try:
+                loaded.append(json.loads(path.read_text()))
+            except (OSError, json.JSONDecodeError) as e:
+                sys.exit(f"--{key}={path}: {e}")
+        inputs[key] = loaded if key == "torch" else loaded[0]
     try:
-        result = report(inputs["jax"], inputs["torch"], inputs["latency"], inputs["limits"], args.commit)
+        torch_result = join_torch(inputs["torch"])
+        result = report(inputs["jax"], torch_result, inputs["latency"], inputs["limits"], args.commit)
     except ValueError as e:
         sys.exit(f"error: {e}")
     out = Path(args.out_dir) / f"perf_{card_slug(result['device'])}.json"

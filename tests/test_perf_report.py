@@ -69,14 +69,36 @@ def test_different_cards_and_unreadable_inputs_are_one_line_errors(tmp_path):
     paths["torch"].write_text("{not json")
     args = [f"--{k}={v}" for k, v in paths.items()] + [f"--out_dir={tmp_path / 'out'}"]
     r = subprocess.run(
-        [sys.executable, "benchmarks/perf_report.py", *args], cwd=ROOT, capture_output=True, text=True
+        [sys.executable, "benchmarks/perf_report.py", *args], check=False, cwd=ROOT, capture_output=True, text=True
     )
     assert r.returncode != 0 and r.stderr.strip().count("\n") == 0 and str(paths["torch"]) in r.stderr
     assert not (tmp_path / "out").exists()
     paths["torch"].write_text(json.dumps(TORCH))
     r = subprocess.run(
-        [sys.executable, "benchmarks/perf_report.py", *args], cwd=ROOT, capture_output=True, text=True
+        [sys.executable, "benchmarks/perf_report.py", *args], check=False, cwd=ROOT, capture_output=True, text=True
     )
     assert r.returncode == 0, r.stderr
     written = json.loads((tmp_path / "out" / "perf_h100.json").read_text())
     assert written["rows"][0]["train_speedup_vs_default"] == pytest.approx(8.0)
+
+
+def test_torch_files_of_one_card_are_joined_and_of_two_cards_refused(tmp_path):
+    eager = dict(TORCH, train_rows=[r for r in TORCH["train_rows"] if r["mode"] == "eager_fp32"])
+    compiled = dict(TORCH, train_rows=[r for r in TORCH["train_rows"] if r["mode"] != "eager_fp32"])
+    joined = perf_report.join_torch([eager, compiled])
+    (row,) = perf_report.report(JAX, joined, LATENCY, LIMITS, "abc")["rows"]
+    assert row["baseline_samples_per_s"] == 8000.0 and row["baseline_best_mode"] == "compile"
+    with pytest.raises(ValueError, match="different cards"):
+        perf_report.join_torch([eager, dict(compiled, device="NVIDIA H200")])
+    paths = []
+    for i, obj in enumerate((JAX, eager, compiled, LATENCY, LIMITS)):
+        paths.append(tmp_path / f"{i}.json")
+        paths[-1].write_text(json.dumps(obj))
+    args = [f"--jax={paths[0]}", "--torch", str(paths[1]), str(paths[2]), f"--latency={paths[3]}"]
+    args += [f"--limits={paths[4]}", f"--out_dir={tmp_path}"]
+    r = subprocess.run(
+        [sys.executable, "benchmarks/perf_report.py", *args], check=False, cwd=ROOT, capture_output=True, text=True
+    )
+    assert r.returncode == 0, r.stderr
+    written = json.loads((tmp_path / "perf_h100.json").read_text())
+    assert written["rows"][0]["train_speedup_vs_best"] == pytest.approx(64000 / 16000)

@@ -1,0 +1,30 @@
+#!/bin/bash
+# One device call (~9 min): exported two-view latency (bf16 DDIM 16 at 96x96; unroll 1 and 16 under XLA command
+# buffers, unroll 1 with the default flags), then Square and Lift low-dim from 200 scripted demos each, trained
+# (bf16) and evaluated in robosuite with 16 workers. Carry: .whl_min .carry_rs .carry/{square,lift}_lowdim_200_f32.*
+# (32 MB; see benchmarks/GPU.md). Usage: bash benchmarks/gpu/robomimic_lowdim.sh SHA [END_S] [SQUARE_STEPS] [LIFT_STEPS]
+SHA=$1; END=${2:-590}; SQ=${3:-20000}; LIFT=${4:-10000}; ROOT=$PWD
+python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_min/*.whl \
+  && export PYTHONPATH=/tmp/site:$ROOT PYTHONUNBUFFERED=1 || exit
+nvidia-smi --query-gpu=name --format=csv,noheader
+(mkdir -p /tmp/rs && python3 -m zipfile -e .carry_rs/robosuite_py312.zip /tmp/rs) &
+CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+A="--samplers=ddim16 --dtypes=bfloat16 --calls=200 --throughput_batch=0 --sizes=96x96 --commit=$SHA"
+XLA_FLAGS=$CB timeout 75 python benchmarks/infer_latency.py $A --unrolls=1,16 --out=$OUT/lat_cmdbuf.json 2>&1 | grep "p50\|Error"
+echo "=== default flags at $SECONDS s"
+timeout 45 python benchmarks/infer_latency.py $A --unrolls=1 --out=$OUT/lat_default.json 2>&1 | grep "p50\|Error"
+wait
+export DP_JAX_ROBOSUITE_PYTHON=$ROOT/.carry_rs/rspython MUJOCO_GL=egl
+run() {  # config-file variant steps
+  echo "=== $1 at $SECONDS s"
+  timeout $((END - SECONDS)) python benchmarks/robomimic_score.py --config=configs/$1.py:$2 \
+    --config.dataset.path=.carry/${1}_lowdim_200_f32.hdf5 --config.train.num_steps=$3 \
+    --config.eval.every_steps=$(($3 / 2)) --config.train.checkpoint_every=$(($3 / 2)) \
+    --config.policy.compute_dtype=bfloat16 --config.eval.robosuite.n_workers=16 \
+    --workdir=/tmp/$1 --result=$OUT/${1}_lowdim_cnn.json --commit=$SHA 2>&1 \
+    | grep -v -i warn | awk '!/^step [0-9]+: loss/ || /^step [0-9]*[05]000: loss/' | grep -v '"seeds"' | tail -22
+  for d in /tmp/$1/eval_*; do cp $d/results.json $OUT/${1}_$(basename $d).json 2>/dev/null; done
+}
+run square lowdim $SQ
+run lift robomimic_lowdim $LIFT
+echo "done at $SECONDS s"
