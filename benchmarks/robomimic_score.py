@@ -5,9 +5,9 @@ r"""A robomimic task from scripted demos: train, evaluate in robosuite, write th
 
 The demos come from ``tools/make_demos.py --task=square|lift --n=200 [--images] --out=<file>.hdf5``, which writes
 the expert's summary (episodes kept, expert success rate) beside them as ``<file>.json``; its figures go into the
-result. Evaluations during training (``--config.eval.every_steps``) are listed under ``evaluations``; ``success_rate`` is
-the final one's. The final policy is evaluated on ``config.eval.num_episodes`` test inits (50, seeds from 100000) in robosuite
-worker processes (``envs.robosuite_setup.robosuite_python()``: ``$DP_JAX_ROBOSUITE_PYTHON`` or ``.robosuite/``).
+result. Evaluations during training (``--config.eval.every_steps``) are listed under ``evaluations``;
+``success_rate`` is the final one's. The final policy is evaluated on ``config.eval.num_episodes`` test inits (50,
+seeds from 100000) in robosuite worker processes (``envs.robosuite_setup.robosuite_python()``: ``$DP_JAX_ROBOSUITE_PYTHON`` or ``.robosuite/``).
 """
 
 from __future__ import annotations

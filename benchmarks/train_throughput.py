@@ -4,10 +4,10 @@ r"""Steady-state training throughput of dp_jax configs (data pipeline, optimizer
       --dtypes=float32,bfloat16 [--calls=5] [--out=throughput.json]
 
 Variants are configs/pusht.py's (DIR holds pusht_keypoint.zarr / pusht_image.zarr, or the full
-pusht_cchi_v7_replay.zarr for both) plus ``two_view``: configs/square.py:image (two 84x84 views cropped to 76x76,
-eef pose and gripper, 10-dim actions, batch 64) on a synthetic robomimic file of Lift ph's size (9,666 steps, random
-pixels; speed does not depend on the values), written to a temporary folder. Each row is one (variant, dtype):
-compile time, then `calls` timed calls of the jitted multi-step train step.
+pusht_cchi_v7_replay.zarr for both) plus ``two_view``: configs/square.py:image (two 84x84 views cropped to
+76x76, eef pose and gripper, 10-dim actions, batch 64) on a synthetic robomimic file of Lift ph's size (9,666
+steps, random pixels; speed does not depend on the values), written to a temporary folder. Each row is one
+(variant, dtype): compile time, then `calls` timed calls of the jitted multi-step train step.
 """
 
 from __future__ import annotations
@@ -48,8 +48,8 @@ def dataset_path(variant: str) -> str:
 
 
 def write_synthetic_robomimic(path: Path, n_steps: int = 9666, episode_len: int = 150, seed: int = 0) -> None:
-    """A robomimic-layout file for configs/square.py:image: ``n_steps`` steps in episodes of ``episode_len``, random
-    uint8 84x84 views, eef pose, gripper and absolute 7-dim actions (pos, axis-angle below pi, gripper +-1)."""
+    """A robomimic-layout file for configs/square.py:image: ``n_steps`` steps in episodes of ``episode_len``,
+    random uint8 84x84 views, eef pose, gripper and absolute 7-dim actions (pos, axis-angle, gripper +-1)."""
     rng = np.random.default_rng(seed)
     with h5py.File(path, "w") as f:
         for i, start in enumerate(range(0, n_steps, episode_len)):
