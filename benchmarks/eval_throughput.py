@@ -11,7 +11,6 @@ does, measured in the same run on the same machine.
 
 from __future__ import annotations
 
-import datetime
 import json
 import sys
 import time
@@ -24,7 +23,7 @@ import numpy as np  # noqa: E402
 from absl import app, flags  # noqa: E402
 
 from configs import pusht  # noqa: E402
-from dp_jax import normalizer, rollout  # noqa: E402
+from dp_jax import normalizer, rollout, train  # noqa: E402
 from dp_jax.evaluate import make_policy_fn  # noqa: E402
 from dp_jax.policy import DiffusionPolicy  # noqa: E402
 
@@ -81,10 +80,7 @@ def main(argv):
     ref_steps = int(sum(ref["episode_steps"]))
 
     result = {
-        "device": jax.devices()[0].device_kind,
-        "jax_version": jax.__version__,
-        "commit": _COMMIT.value,
-        "date": datetime.date.today().isoformat(),
+        **train.provenance(_COMMIT.value),
         "policy": f"pusht {_VARIANT.value} unet (random weights), {_SAMPLER.value} {_SAMPLER_STEPS.value} steps",
         "episodes": _EPISODES.value,
         "steps": _STEPS.value,

@@ -14,7 +14,6 @@ absolute difference between the two sets of EMA parameters (0.0 when the formats
 from __future__ import annotations
 
 import copy
-import datetime
 import json
 import sys
 from pathlib import Path
@@ -84,10 +83,7 @@ def main(argv):
         "sampler": z["sampler"],
         "num_inference_steps": z["num_inference_steps"],
         "train_wall_s": {k: v["summary"]["train_wall_s"] for k, v in runs.items()},
-        "device": jax.devices()[0].device_kind,
-        "jax_version": jax.__version__,
-        "commit": _COMMIT.value,
-        "date": datetime.date.today().isoformat(),
+        **train.provenance(_COMMIT.value),
     }
     train.write_json_atomic(Path(_RESULT.value), result)
     print(json.dumps({k: v for k, v in result.items() if k != "seeds"}, indent=2))

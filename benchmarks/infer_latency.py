@@ -14,7 +14,6 @@ that batch (actions/s, the evaluation setting).
 
 from __future__ import annotations
 
-import datetime
 import itertools
 import json
 import os
@@ -106,12 +105,9 @@ def summarize(rows: list[dict], platform: str) -> tuple[dict, dict]:
             best[f"{prefix}_{name}_ddim16_dtype"] = r["compute_dtype"]
             best[f"{prefix}_{name}_ddim16_unroll"] = r["unroll"]
     result = {
-        "device": jax.devices()[0].device_kind,
+        **train.provenance(_COMMIT.value),
         "platform": platform,
-        "jax_version": jax.__version__,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "commit": _COMMIT.value,
-        "date": datetime.date.today().isoformat(),
         **best,
         "rows": rows,
     }

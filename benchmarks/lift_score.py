@@ -10,14 +10,12 @@ reused); ``demo_wall_s`` is the generation time recorded in the demos' summary J
 
 from __future__ import annotations
 
-import datetime
 import json
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import jax
 from absl import flags
 from ml_collections import config_flags
 
@@ -61,10 +59,7 @@ def main(argv):
         "batch_size": config.train.batch_size,
         "sampler": config.diffusion.sampler,
         "num_inference_steps": config.diffusion.num_inference_steps,
-        "device": jax.devices()[0].device_kind,
-        "jax_version": jax.__version__,
-        "commit": _COMMIT.value,
-        "date": datetime.date.today().isoformat(),
+        **train.provenance(_COMMIT.value),
     }
     train.write_json_atomic(Path(_RESULT.value), result)
     print(json.dumps(result, indent=2))

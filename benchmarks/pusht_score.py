@@ -11,14 +11,12 @@ checkpoints" protocol, on the same 50 test seeds (so optimistic by selection); `
 
 from __future__ import annotations
 
-import datetime
 import json
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import jax  # noqa: E402
 from absl import flags  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 
@@ -143,10 +141,7 @@ def main(argv):
         "compute_dtype": config.policy.compute_dtype,
         "steps_per_call": config.train.steps_per_call,
         "eval_wall_s": sum(r["eval_wall_s"] for r in evals),
-        "device": jax.devices()[0].device_kind,
-        "jax_version": jax.__version__,
-        "commit": _COMMIT.value,
-        "date": datetime.date.today().isoformat(),
+        **train.provenance(_COMMIT.value),
     }
     train.write_json_atomic(Path(_RESULT.value), result)
     if _MJX_VS_REFERENCE.value:

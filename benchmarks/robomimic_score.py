@@ -12,14 +12,12 @@ seeds from 100000) in robosuite worker processes (``envs.robosuite_setup.robosui
 
 from __future__ import annotations
 
-import datetime
 import json
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import jax
 from absl import flags
 from ml_collections import config_flags
 
@@ -70,10 +68,7 @@ def main(argv):
         "sampler": config.diffusion.sampler,
         "num_inference_steps": config.diffusion.num_inference_steps,
         "compute_dtype": config.policy.compute_dtype,
-        "device": jax.devices()[0].device_kind,
-        "jax_version": jax.__version__,
-        "commit": _COMMIT.value,
-        "date": datetime.date.today().isoformat(),
+        **train.provenance(_COMMIT.value),
     }
     train.write_json_atomic(Path(_RESULT.value), result)
     print(json.dumps({k: v for k, v in result.items() if k != "seeds"}, indent=2))

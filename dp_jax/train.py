@@ -14,6 +14,7 @@ trained in several runs under a job time limit. Writes to DIR:
 
 from __future__ import annotations
 
+import datetime
 import json
 import os
 import sys
@@ -41,6 +42,17 @@ def write_json_atomic(path: Path, obj) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(obj, indent=2))
     os.replace(tmp, path)
+
+
+def provenance(commit: str) -> dict:
+    """What every benchmark result file records of its run: device (the first device's kind), jax_version, the
+    git commit of the code that ran, and today's date."""
+    return {
+        "device": jax.devices()[0].device_kind,
+        "jax_version": jax.__version__,
+        "commit": commit,
+        "date": datetime.date.today().isoformat(),
+    }
 
 
 def previous_runs_wall_s(summary_path: Path, start_step: int) -> float:
