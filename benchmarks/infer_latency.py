@@ -9,11 +9,13 @@ latency does not depend on their values. Two camera sizes: 96x96 views (center c
 (crop 216x288, the paper's real-robot setting). Each is written with ``dp_jax.export.write_artifact`` for this
 machine's platform, loaded with ``dp_jax.runtime.ExportedPolicy`` and timed per call, host to host: uint8 images
 and float32 state in, the (1, Ta, 10) action chunk back on the host. ``--throughput_batch`` also times one call at
-that batch (actions/s, the evaluation setting).
+that batch (actions/s, the evaluation setting). ``--trace`` profiles 3 batch-1 calls per setting and lists the
+GPU kernels that take the most device time (the row's "trace": device ms per call by stream and by kernel).
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import os
@@ -27,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax
 import numpy as np
 from absl import flags
+from trace_summary import trace_summary
 
 from configs import square
 from dp_jax import cli, normalizer, train
@@ -40,6 +43,7 @@ _DTYPES = flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "Compute dtypes (
 _UNROLLS = flags.DEFINE_list("unrolls", ["1"], "Denoising steps per sampler-loop iteration (16: no loop).")
 _SIZES = flags.DEFINE_list("sizes", ["96x96", "240x320"], "Camera image sizes HxW.")
 _THROUGHPUT_BATCH = flags.DEFINE_integer("throughput_batch", 256, "Batch of the throughput call; 0 skips it.")
+_TRACE = flags.DEFINE_bool("trace", False, "Profile 3 batch-1 calls per setting; list the top kernels.")
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
 _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
 _MERGE_INTO = flags.DEFINE_string(
@@ -169,6 +173,12 @@ def main(argv):
                         "mean_ms": float(ms.mean()),
                         "calls": _CALLS.value,
                     }
+                    if _TRACE.value:
+                        obs = random_obs(obs_spec, 1, n_obs, rng)
+                        row["trace"] = trace_summary(functools.partial(exported, obs, np.array([3, 0], np.uint32)), calls=3)
+                        print(f"device ms per call by stream: {row['trace']['lines']}")
+                        for k in row["trace"]["top"][:15]:
+                            print(f"  {k['ms']:7.3f} ms x{k['count']:<4d} {k['name'][:100]}")
                     b = _THROUGHPUT_BATCH.value
                     if b:
                         big = random_obs(obs_spec, b, n_obs, rng)

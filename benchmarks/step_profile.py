@@ -15,13 +15,11 @@ XLA_FLAGS setting to compare launch modes (for example command buffers over whil
 
 from __future__ import annotations
 
-import collections
 import json
 import os
 import re
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -31,6 +29,7 @@ import flax.linen
 import jax
 import jax.numpy as jnp
 from absl import app, flags
+from trace_summary import trace_summary
 from train_throughput import _DTYPES, _OUT, _STEPS_PER_CALL, _VARIANTS, dataset_path
 
 from configs import pusht
@@ -66,36 +65,6 @@ def kernel_count(compiled) -> dict:
         "fusion": len(re.findall(r"= \S+ fusion\(", text)),
         "custom_call": len(re.findall(r"custom-call\(", text)),
         "while": len(re.findall(r" while\(", text)),
-    }
-
-
-def trace_summary(run, calls: int = 2, top: int = 25) -> dict:
-    """Runs run() `calls` times under jax.profiler and sums device-event time per line and per kernel name.
-
-    Returns {"lines": {line: ms}, "top": [{"line", "name", "ms", "count"}]}, times per call (divided by calls).
-    """
-    trace_dir = tempfile.mkdtemp(prefix="dp_jax_trace_")
-    with jax.profiler.trace(trace_dir):
-        for _ in range(calls):
-            jax.block_until_ready(run())
-    (path,) = Path(trace_dir).rglob("*.xplane.pb")
-    lines, kernels = collections.Counter(), collections.Counter()
-    counts = collections.Counter()
-    for plane in jax.profiler.ProfileData.from_file(str(path)).planes:
-        if not plane.name.startswith("/device:"):
-            continue
-        for line in plane.lines:
-            for event in line.events:
-                ms = event.duration_ns / 1e6 / calls
-                lines[line.name] += ms
-                kernels[(line.name, event.name)] += ms
-                counts[(line.name, event.name)] += 1
-    return {
-        "lines": dict(lines.most_common()),
-        "top": [
-            {"line": ln, "name": name, "ms": ms, "count": counts[(ln, name)] // calls}
-            for (ln, name), ms in kernels.most_common(top)
-        ],
     }
 
 
