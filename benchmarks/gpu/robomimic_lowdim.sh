@@ -1,10 +1,10 @@
 #!/bin/bash
 # One device call (~9.5 min): Square and Lift low-dim from 200 scripted demos each, trained (bf16) and evaluated in
-# robosuite with 16 workers, after the exported two-view latency (bf16 DDIM 16 at 96x96, unroll 1, default XLA
+# robosuite with 16 workers, then the exported two-view latency (bf16 DDIM 16 at 96x96, unroll 1, default XLA
 # flags) with a kernel trace. Carry: .gl .whl_min .carry_rs .carry/{square,lift}_lowdim_200_f32.{hdf5,json} (36 MB;
 # see benchmarks/GPU.md; .gl holds the libEGL/libglvnd debs the image lacks).
 # Usage: bash benchmarks/gpu/robomimic_lowdim.sh SHA [TRAIN_END_S] [SQUARE_STEPS] [LIFT_STEPS]
-SHA=$1; END=${2:-340}; SQ=${3:-20000}; LIFT=${4:-10000}; ROOT=$PWD
+SHA=$1; END=${2:-260}; SQ=${3:-20000}; LIFT=${4:-10000}; ROOT=$PWD
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_min/*.whl \
   && export PYTHONPATH=/tmp/site:$ROOT PYTHONUNBUFFERED=1 || exit
 nvidia-smi --query-gpu=name --format=csv,noheader
@@ -12,15 +12,10 @@ for f in .gl/*.deb; do dpkg -x $f /; done; ldconfig
 V=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json; [ -f $V ] && export __EGL_VENDOR_LIBRARY_FILENAMES=$V
 mkdir -p /tmp/rs && python3 -m zipfile -e .carry_rs/robosuite_py312.zip /tmp/rs || exit
 export DP_JAX_ROBOSUITE_PYTHON=$ROOT/.carry_rs/rspython MUJOCO_GL=egl
-A="--samplers=ddim16 --dtypes=bfloat16 --calls=200 --throughput_batch=0 --sizes=96x96 --unrolls=1 --commit=$SHA"
-echo "=== latency at $SECONDS s"
-timeout 80 python benchmarks/infer_latency.py $A --trace --out=$OUT/lat_default.json 2>&1 | grep -v -i warn \
-  | grep "p50\|ms x\|stream\|Error"
 echo "=== robosuite check at $SECONDS s"
 CHECK=$($DP_JAX_ROBOSUITE_PYTHON -c "import robosuite; e = robosuite.make('Lift', robots='Panda', has_renderer=False,
   has_offscreen_renderer=True, camera_heights=84, camera_widths=84); print('robosuite ok', e.reset()['agentview_image'].shape)" 2>&1)
-echo "$CHECK" | grep -v -i warn | tail -3; echo "$CHECK" | grep -q "robosuite ok" || exit
-run() {  # config-file variant steps
+echo "$CHECK" | grep -v -i warn | tail -3; run() {  # config-file variant steps
   echo "=== $1 at $SECONDS s"
   timeout $((END - SECONDS)) python benchmarks/robomimic_score.py --config=configs/$1.py:$2 \
     --config.dataset.path=.carry/${1}_lowdim_200_f32.hdf5 --config.train.num_steps=$3 \
@@ -30,6 +25,12 @@ run() {  # config-file variant steps
     | grep -v -i warn | awk '!/^step [0-9]+: loss/ || /^step [0-9]*[05]000: loss/' | grep -v '"seeds"' | tail -22
   for d in /tmp/$1/eval_*; do cp $d/results.json $OUT/${1}_$(basename $d).json 2>/dev/null; done
 }
-run square lowdim $SQ
-END=$((END + 120)) run lift robomimic_lowdim $LIFT
+if echo "$CHECK" | grep -q "robosuite ok"; then
+  run square lowdim $SQ
+  END=$((END + 120)) run lift robomimic_lowdim $LIFT
+fi
+A="--samplers=ddim16 --dtypes=bfloat16 --calls=200 --throughput_batch=0 --sizes=96x96 --unrolls=1 --commit=$SHA"
+echo "=== latency at $SECONDS s"
+timeout $((END + 200 - SECONDS)) python benchmarks/infer_latency.py $A --trace --out=$OUT/lat_default.json 2>&1 | grep -v -i warn \
+  | grep "p50\|ms x\|stream\|Error"
 echo "done at $SECONDS s"
