@@ -1,12 +1,14 @@
 #!/bin/bash
 # Square image (two 84x84 views) end to end on the GPU machine: 200 scripted demos rendered there (EGL, 14 worker
-# processes), trained (bf16) and evaluated in robosuite. Carry: .whl_min .carry_rs (22 MB). With LIMIT_S > 0 training
+# processes), trained (bf16) and evaluated in robosuite. Carry: .gl .whl_min .carry_rs (26 MB; .gl: the libEGL debs). With LIMIT_S > 0 training
 # checkpoints and stops after LIMIT_S s; the same command issued within the machine's idle window resumes it (/tmp
 # survives while the machine is warm). Usage: bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
 SHA=$1; STEPS=${2:-30000}; LIMIT=${3:-0}; ROOT=$PWD
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_min/*.whl \
   && export PYTHONPATH=/tmp/site:$ROOT PYTHONUNBUFFERED=1 || exit
 nvidia-smi --query-gpu=name --format=csv,noheader
+for f in .gl/*.deb; do dpkg -x $f /; done; ldconfig
+V=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json; [ -f $V ] && export __EGL_VENDOR_LIBRARY_FILENAMES=$V
 [ -d /tmp/rs/robosuite ] || { mkdir -p /tmp/rs && python3 -m zipfile -e .carry_rs/robosuite_py312.zip /tmp/rs; }
 export DP_JAX_ROBOSUITE_PYTHON=$ROOT/.carry_rs/rspython MUJOCO_GL=egl
 [ -f /tmp/sqimg/demos.hdf5 ] || python tools/make_demos.py --task=square --n=200 --images --workers=14 --seed=1000 \
