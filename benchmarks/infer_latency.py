@@ -175,8 +175,12 @@ def main(argv):
                     }
                     if _TRACE.value:
                         obs = random_obs(obs_spec, 1, n_obs, rng)
-                        row["trace"] = trace_summary(functools.partial(exported, obs, np.array([3, 0], np.uint32)), calls=3)
-                        print(f"device ms per call by stream: {row['trace']['lines']}")
+                        row["trace"] = trace_summary(
+                            functools.partial(exported, obs, np.array([3, 0], np.uint32)), calls=3
+                        )
+                        print(
+                            f"device ms per call by stream: {row['trace']['lines']}, kernels: {row['trace']['events']}"
+                        )
                         for k in row["trace"]["top"][:15]:
                             print(f"  {k['ms']:7.3f} ms x{k['count']:<4d} {k['name'][:100]}")
                     b = _THROUGHPUT_BATCH.value

@@ -1,7 +1,7 @@
 #!/bin/bash
 # One device call (~9.5 min): Square and Lift low-dim from 200 scripted demos each, trained (bf16) and evaluated in
-# robosuite with 16 workers, then the exported two-view latency (bf16 DDIM 16 at 96x96, unroll 1, default XLA
-# flags) with a kernel trace. Carry: .gl .whl_min .carry_rs .carry/{square,lift}_lowdim_200_f32.{hdf5,json} (36 MB;
+# robosuite with 16 workers, then the exported two-view latency (bf16 DDIM 16 at 96x96, unroll 1) with a kernel
+# trace, with XLA's default GEMMs and with cuBLAS for all of them. Carry: .gl .whl_min .carry_rs .carry/{square,lift}_lowdim_200_f32.{hdf5,json} (36 MB;
 # see benchmarks/GPU.md; .gl holds the libEGL/libglvnd debs the image lacks).
 # Usage: bash benchmarks/gpu/robomimic_lowdim.sh SHA [TRAIN_END_S] [SQUARE_STEPS] [LIFT_STEPS]
 SHA=$1; END=${2:-260}; SQ=${3:-20000}; LIFT=${4:-10000}; ROOT=$PWD
@@ -23,14 +23,16 @@ echo "$CHECK" | grep -v -i warn | tail -3; run() {  # config-file variant steps
     --config.policy.compute_dtype=bfloat16 --config.eval.robosuite.n_workers=16 \
     --workdir=/tmp/$1 --result=$OUT/${1}_lowdim_cnn.json --commit=$SHA 2>&1 \
     | grep -v -i warn | awk '!/^step [0-9]+: loss/ || /^step [0-9]*[05]000: loss/' | grep -v '"seeds"' | tail -22
-  for d in /tmp/$1/eval_*; do cp $d/results.json $OUT/${1}_$(basename $d).json 2>/dev/null; done
+  [ -f $OUT/${1}_lowdim_cnn.json ] || for d in /tmp/$1/eval_*; do cp $d/results.json $OUT/${1}_$(basename $d).json; done
 }
 if echo "$CHECK" | grep -q "robosuite ok"; then
   run square lowdim $SQ
   END=$((END + 120)) run lift robomimic_lowdim $LIFT
 fi
-A="--samplers=ddim16 --dtypes=bfloat16 --calls=200 --throughput_batch=0 --sizes=96x96 --unrolls=1 --commit=$SHA"
-echo "=== latency at $SECONDS s"
-timeout $((END + 200 - SECONDS)) python benchmarks/infer_latency.py $A --trace --out=$OUT/lat_default.json 2>&1 | grep -v -i warn \
-  | grep "p50\|ms x\|stream\|Error"
+A="--samplers=ddim16 --dtypes=bfloat16 --calls=200 --throughput_batch=0 --sizes=96x96 --unrolls=1 --trace --commit=$SHA"
+for FLAGS in "" "--xla_gpu_enable_triton_gemm=false"; do  # XLA's Triton GEMMs, then cuBLAS for every GEMM
+  echo "=== latency at $SECONDS s, XLA_FLAGS=$FLAGS"
+  XLA_FLAGS=$FLAGS timeout 75 python benchmarks/infer_latency.py $A --out=$OUT/lat${FLAGS:+_cublas}.json 2>&1 \
+    | grep -v -i warn | grep "p50\|ms x\|stream\|Error"
+done
 echo "done at $SECONDS s"
