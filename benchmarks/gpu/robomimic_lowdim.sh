@@ -1,7 +1,7 @@
 #!/bin/bash
 # One device call (~9.5 min): Square and Lift low-dim from 200 scripted demos each, trained (bf16) and evaluated in
 # robosuite with 16 workers, then the exported two-view latency (bf16 DDIM 16 at 96x96, unroll 1) with a kernel
-# trace, with XLA's default GEMMs and with cuBLAS for all of them. Carry: .gl .whl_min .carry_rs .carry/{square,lift}_lowdim_200_f32.{hdf5,json} (36 MB;
+# trace, with XLA's default GEMMs and with cuBLAS for all of them, and from the patched tree in .ab if there is one. Carry: .gl .whl_min .carry_rs .carry/{square,lift}_lowdim_200_f32.{hdf5,json} (36 MB;
 # see benchmarks/GPU.md; .gl holds the libEGL/libglvnd debs the image lacks).
 # Usage: bash benchmarks/gpu/robomimic_lowdim.sh SHA [TRAIN_END_S] [SQUARE_STEPS] [LIFT_STEPS]
 SHA=$1; END=${2:-260}; SQ=${3:-20000}; LIFT=${4:-10000}; ROOT=$PWD
@@ -35,4 +35,9 @@ for FLAGS in "" "--xla_gpu_enable_triton_gemm=false"; do  # XLA's Triton GEMMs, 
   XLA_FLAGS=$FLAGS timeout 75 python benchmarks/infer_latency.py $A --out=$OUT/lat${FLAGS:+_cublas}.json 2>&1 \
     | grep -v -i warn | grep "p50\|ms x\|stream\|Error"
 done
+if [ -d .ab ]; then  # A/B: the same latency run from a patched copy of the tree (benchmarks/GPU.md says how to make it)
+  echo "=== latency of .ab at $SECONDS s"
+  timeout 75 python .ab/benchmarks/infer_latency.py $A --out=$OUT/lat_ab.json 2>&1 | grep -v -i warn \
+    | grep "p50\|ms x\|stream\|Error"
+fi
 echo "done at $SECONDS s"
