@@ -33,13 +33,14 @@ from trace_summary import trace_summary
 from train_throughput import _DTYPES, _OUT, _STEPS_PER_CALL, _VARIANTS, dataset_path
 
 from configs import pusht
-from dp_jax import datasets, training
+from dp_jax import datasets, train, training
 from dp_jax.models import unet1d
 from dp_jax.policy import DiffusionPolicy
 
 _PARTS = flags.DEFINE_list("parts", ["scan", "single", "grad", "update"], "What to time.")
 _REPEATS = flags.DEFINE_integer("repeats", 5, "Timed repeats (median is reported).")
 _TRACE = flags.DEFINE_bool("trace", False, "Profile two calls of each part and summarize GPU kernel time by name.")
+_COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
 _CONV = flags.DEFINE_enum("conv", "matmul", ["xla", "matmul"], "U-Net Conv1d as im2col matmul or XLA convolution.")
 
 
@@ -175,8 +176,7 @@ def main(argv):
         unet1d.Conv1d = XlaConv1d
     rows = [profile(v, d) for v in _VARIANTS.value for d in _DTYPES.value]
     result = {
-        "device": jax.devices()[0].device_kind,
-        "jax_version": jax.__version__,
+        **train.provenance(_COMMIT.value),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "rows": rows,
     }
