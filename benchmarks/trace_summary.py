@@ -15,13 +15,14 @@ def trace_summary(run, calls: int = 2, top: int = 25) -> dict:
     Returns {"lines": {line: ms}, "events": {line: kernels}, "top": [{"line", "name", "ms", "count"}]}, all per call
     (divided by calls); busy ms well under the call's wall-clock time means the device waits on launches.
     """
-    trace_dir = tempfile.mkdtemp(prefix="dp_jax_trace_")
-    with jax.profiler.trace(trace_dir):
-        for _ in range(calls):
-            jax.block_until_ready(run())
-    (path,) = Path(trace_dir).rglob("*.xplane.pb")
+    with tempfile.TemporaryDirectory(prefix="dp_jax_trace_") as trace_dir:
+        with jax.profiler.trace(trace_dir):
+            for _ in range(calls):
+                jax.block_until_ready(run())
+        (path,) = Path(trace_dir).rglob("*.xplane.pb")
+        planes = jax.profiler.ProfileData.from_file(str(path)).planes
     lines, events, kernels, counts = (collections.Counter() for _ in range(4))
-    for plane in jax.profiler.ProfileData.from_file(str(path)).planes:
+    for plane in planes:
         if not plane.name.startswith("/device:"):
             continue
         for line in plane.lines:
