@@ -20,9 +20,9 @@ def trace_summary(run, calls: int = 2, top: int = 25) -> dict:
             for _ in range(calls):
                 jax.block_until_ready(run())
         (path,) = Path(trace_dir).rglob("*.xplane.pb")
-        planes = jax.profiler.ProfileData.from_file(str(path)).planes
+        profile = jax.profiler.ProfileData.from_file(str(path))  # read into memory
     lines, events, kernels, counts = (collections.Counter() for _ in range(4))
-    for plane in planes:
+    for plane in profile.planes:
         if not plane.name.startswith("/device:"):
             continue
         for line in plane.lines:
