@@ -101,6 +101,23 @@ def resolve_env(config: ml_collections.ConfigDict, env: str | None) -> str:
     return env
 
 
+def check_env(config: ml_collections.ConfigDict, env: str) -> None:
+    """Fails now, with the worker's one-line error, if the robosuite evaluation could not start: one worker makes
+    the first test init's env as the evaluation would (cameras, the video camera) and closes. Other simulators
+    run in this process and need no check."""
+    if env == "robosuite":
+        from envs import robosuite_eval
+
+        video_episodes = 1 if config.eval.video_episodes and _can_write_video() else 0
+        robosuite_eval.check_worker(
+            robosuite_spec(config, video_episodes), config.eval.first_seed, config.eval.robosuite.python or None
+        )
+
+
+def _can_write_video() -> bool:
+    return importlib.util.find_spec("imageio_ffmpeg") is not None
+
+
 def evaluate_policy(
     policy: DiffusionPolicy,
     params,
@@ -127,7 +144,7 @@ def evaluate_policy(
     video_episodes = config.eval.video_episodes if video_episodes is None else min(video_episodes, num_episodes)
     seeds = list(range(config.eval.first_seed, config.eval.first_seed + num_episodes))
     kwargs = {k: v for k, v in (("sampler", sampler), ("num_inference_steps", steps)) if v}
-    if video_episodes and importlib.util.find_spec("imageio_ffmpeg") is None:
+    if video_episodes and not _can_write_video():
         print(
             "rollout video skipped: imageio-ffmpeg is not installed (pip install 'dp-jax[sim]')", file=sys.stderr
         )
@@ -172,14 +189,12 @@ def evaluate_policy(
     return result
 
 
-def _evaluate_in_robosuite(policy, params, config, seeds, seed, video_episodes, video_path, **sampler_kwargs):
-    """robomimic protocol in robosuite worker processes (absolute OSC pose control, the data's cameras and size)."""
-    from dp_jax.data import robomimic
+def robosuite_spec(config: ml_collections.ConfigDict, video_episodes: int) -> dict:
+    """The robosuite worker's env spec (envs/robosuite_worker.py) for config: the data's cameras and image size."""
     from envs import robosuite_eval
 
     r = config.eval.robosuite
-    obs_keys = tuple(config.policy.image_keys) + tuple(config.policy.lowdim_keys)
-    spec = {
+    return {
         "env_name": r.env_name,
         "robots": list(r.robots),
         "camera_names": robosuite_eval.camera_names(config.policy.image_keys),
@@ -188,6 +203,16 @@ def _evaluate_in_robosuite(policy, params, config, seeds, seed, video_episodes, 
         "video_camera": "agentview" if video_episodes else None,
         "video_size": 256,
     }
+
+
+def _evaluate_in_robosuite(policy, params, config, seeds, seed, video_episodes, video_path, **sampler_kwargs):
+    """robomimic protocol in robosuite worker processes (absolute OSC pose control, the data's cameras and size)."""
+    from dp_jax.data import robomimic
+    from envs import robosuite_eval
+
+    r = config.eval.robosuite
+    obs_keys = tuple(config.policy.image_keys) + tuple(config.policy.lowdim_keys)
+    spec = robosuite_spec(config, video_episodes)
     n_workers = min(r.n_workers, len(seeds))
     policy_fn = make_policy_fn(policy, params, n_workers, jax.random.PRNGKey(seed), **sampler_kwargs)
     to_env = robomimic.rot6d_to_abs_actions if config.dataset.abs_action else np.asarray

@@ -83,11 +83,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
     if config.eval.every_steps or config.eval.at_end:
         from dp_jax import evaluate  # checked before training, not after it
 
-        for env in config.eval.get("envs") or ():
+        for env in config.eval.get("envs") or (None,):
             try:
-                evaluate.resolve_env(config, env)
+                env = evaluate.resolve_env(config, env)
             except ValueError as e:
                 raise ValueError(f"config.eval.envs: {e}") from None
+            evaluate.check_env(config, env)
     policy = DiffusionPolicy.from_config(config, data.stats, data.action_dim)
     optimizer = training.make_optimizer(config)
     example_obs = data.example_obs  # (1, To, ...)

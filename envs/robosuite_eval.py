@@ -88,6 +88,17 @@ class Worker:
         self.log.close()
 
 
+def check_worker(spec: dict, seed: int, python: str | None = None) -> None:
+    """Starts one worker and makes ``spec``'s env from ``seed`` (rendering its cameras, if any); WorkerError (one
+    line) if robosuite, MuJoCo 3.3 or offscreen rendering is missing from the worker's interpreter."""
+    worker = Worker(python)
+    try:
+        worker.send("make", spec, seed)
+        worker.receive()
+    finally:
+        worker.close()
+
+
 def _policy_obs(raw: dict, obs_keys: Sequence[str]) -> dict:
     """A robosuite observation -> the policy's keys (images uint8, low-dim float32)."""
     out = {}

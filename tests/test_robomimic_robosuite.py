@@ -83,3 +83,22 @@ def test_worker_without_robosuite_fails_in_one_line(tmp_path):
     worker.close()
     msg = str(err.value)
     assert "\n" not in msg and python in msg and "robosuite" in msg
+
+
+@pytest.mark.skipif(has_robosuite(sys.executable), reason="this interpreter has robosuite")
+def test_training_checks_the_robosuite_worker_before_its_first_step(tmp_path):
+    """A run whose periodic evaluation could not start fails before training, not at its first evaluation."""
+    from dp_jax import train
+    from envs import robosuite_eval
+    from tests.test_robomimic import write_robomimic
+
+    config = robomimic_config.make_config("square", "smoke")
+    config.dataset.path = str(tmp_path / "low_dim_abs.hdf5")
+    write_robomimic(tmp_path / "low_dim_abs.hdf5")
+    config.eval.every_steps = 5
+    config.eval.robosuite.python = sys.executable  # no robosuite in this venv
+    with pytest.raises(robosuite_eval.WorkerError) as err:
+        train.train_and_evaluate(config, tmp_path / "run")
+    msg = str(err.value)
+    assert "\n" not in msg and sys.executable in msg and "robosuite" in msg
+    assert not (tmp_path / "run" / "checkpoints").exists()
