@@ -42,6 +42,8 @@ class Worker:
     def __init__(self, python: str | None = None):
         self.python = python or robosuite_python()
         env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # one core per worker: many
+            env.setdefault(var, "1")  # workers each running a BLAS thread pool per core oversubscribe the CPU
         self.log = tempfile.TemporaryFile()  # noqa: SIM115 (the worker's stderr, closed in close())
         self.proc = subprocess.Popen(
             [self.python, "-m", "envs.robosuite_worker"],
