@@ -63,10 +63,13 @@ class PolicyNet(nn.Module):
         cond = jnp.concatenate(features, axis=-1)
         return cond.reshape(cond.shape[0], -1) if self.flat_condition else cond
 
-    def denoise(self, x: jax.Array, t: jax.Array, cond: jax.Array, train: bool = False) -> jax.Array:
-        """Noisy actions x (B, Tp, Da), steps t (B,), condition -> predicted noise (B, Tp, Da) in float32."""
+    def denoise(
+        self, x: jax.Array, t: jax.Array, cond: jax.Array, train: bool = False, films: dict | None = None
+    ) -> jax.Array:
+        """Noisy actions x (B, Tp, Da), steps t (B,), condition -> predicted noise (B, Tp, Da) in float32.
+        films: the U-Net's precomputed FiLM for these steps (``ConditionalUnet1D.films``), or None."""
         if self.flat_condition:
-            eps = self.denoiser(x, t, cond)
+            eps = self.denoiser(x, t, cond, films=films)
         else:
             eps = self.denoiser(x, t, cond, train=train)
         return eps.astype(jnp.float32)
@@ -203,15 +206,22 @@ class DiffusionPolicy:
     ) -> dict:
         """Samples an action sequence for raw observations {key: (B, To, ...)}. Pure; jit- and vmap-able.
 
-        The observation features are computed once; only the denoiser runs inside the sampler's scan (``unroll``
+        The observation features are computed once, and for the U-Net so is every step's FiLM conditioning (one
+        batched pass over all N steps); only the rest of the denoiser runs inside the sampler's scan (``unroll``
         denoising steps per iteration, see :func:`dp_jax.diffusion.sample`).
         """
         obs = self.normalize_obs({k: obs[k] for k in self.obs_keys})
         cond = self.net.apply({"params": params}, obs, method=PolicyNet.encode)
         b = cond.shape[0]
+        n = num_inference_steps or self.num_inference_steps
+        films = None
+        if self.net.flat_condition:
+            steps = jnp.asarray(diffusion.inference_timesteps(self.schedule.num_train_steps, n), jnp.int32)
+            flat = self.net.denoiser.films(params["denoiser"], jnp.repeat(steps, b), jnp.tile(cond, (n, 1)))
+            films = {name: f.reshape(n, b, -1) for name, f in flat.items()}  # (N, B, 2C), step-major
 
-        def denoise_fn(x, t):
-            return self.net.apply({"params": params}, x, t, cond, method=PolicyNet.denoise)
+        def denoise_fn(x, t, step_films=None):
+            return self.net.apply({"params": params}, x, t, cond, films=step_films, method=PolicyNet.denoise)
 
         sample = diffusion.sample(
             denoise_fn,
@@ -219,9 +229,10 @@ class DiffusionPolicy:
             (b, self.horizon, self.action_dim),
             rng,
             method=sampler or self.sampler,
-            num_inference_steps=num_inference_steps or self.num_inference_steps,
+            num_inference_steps=n,
             clip_sample=self.clip_sample,
             unroll=unroll,
+            step_inputs=films,
         )
         action_pred = normalizer.unnormalize(sample, self.stats["action"])
         start = self.n_obs_steps - 1

@@ -137,6 +137,20 @@ def test_unet_conditioning_changes_output(small_unet):
     assert not np.allclose(base, apply(params, sample, t + 40, cond), atol=1e-4)
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_unet_precomputed_films_give_the_same_output(small_unet, dtype):
+    model, params, sample, cond, _ = small_unet
+    model = model.clone(dtype=dtype)
+    t = jnp.array([3, 90])
+    films = model.films(params["params"], t, cond)
+    assert sorted(films) == sorted(name for name, _ in model.residual_blocks())
+    assert {name: f.shape for name, f in films.items()} == {n: (2, 2 * c) for n, c in model.residual_blocks()}
+    direct = model.apply(params, sample, t, cond)
+    # With films the step and the condition are not read at all.
+    hoisted = model.apply(params, sample, jnp.zeros_like(t), jnp.zeros_like(cond), films=films)
+    np.testing.assert_array_equal(np.asarray(hoisted, np.float32), np.asarray(direct, np.float32))
+
+
 def test_unet_bf16_compute_keeps_f32_params():
     model = ConditionalUnet1D(down_dims=(16, 32), kernel_size=3, diffusion_step_embed_dim=16, dtype=jnp.bfloat16)
     args = jnp.ones((1, 4, 2)), jnp.ones((1,)), jnp.ones((1, 3))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from configs import pusht
-from dp_jax import normalizer, training
+from dp_jax import diffusion, normalizer, training
 from dp_jax.policy import DiffusionPolicy
 
 TO, TA, TP = 2, 8, 16
@@ -48,6 +48,25 @@ def test_predict_action_slice_units_and_purity(backbone):
     batched = jax.vmap(lambda k: policy.predict_action(params, obs, k)["action"])(keys)
     for i in range(2):
         np.testing.assert_allclose(batched[i], predict(params, obs, keys[i])["action"], atol=1e-3)  # pixels
+
+
+def test_unet_sampling_with_films_hoisted_out_of_the_loop_matches_the_plain_loop():
+    """predict_action computes every step's FiLM before the sampler loop; the plain per-step denoiser call (films
+    computed inside the loop from t and the condition) must give the same actions."""
+    policy, params, _ = _keypoint_policy("unet")
+    obs = {"obs": jax.random.uniform(jax.random.PRNGKey(1), (3, TO, 20), maxval=512.0)}
+    key = jax.random.PRNGKey(2)
+    for sampler, steps in (("ddim", 4), ("ddpm", 100)):
+        got = jax.jit(lambda p, o, k: policy.predict_action(p, o, k, sampler, steps))(params, obs, key)
+
+        def plain(p, o, k):
+            cond = policy.net.apply({"params": p}, policy.normalize_obs(o), method=type(policy.net).encode)
+            denoise = lambda x, t: policy.net.apply({"params": p}, x, t, cond, method=type(policy.net).denoise)  # noqa: E731
+            shape = (3, policy.horizon, policy.action_dim)
+            x0 = diffusion.sample(denoise, policy.schedule, shape, k, method=sampler, num_inference_steps=steps)
+            return normalizer.unnormalize(x0, policy.stats["action"])
+
+        np.testing.assert_allclose(got["action_pred"], jax.jit(plain)(params, obs, key), atol=1e-3)  # pixels
 
 
 def test_transformer_gets_condition_tokens_and_unet_a_flat_condition():

@@ -126,6 +126,15 @@ class Conv1dBlock(nn.Module):
         return jax.nn.mish(x)
 
 
+def film_dense(features: int, dtype: Dtype) -> nn.Dense:
+    """The FiLM projection of a residual block with ``features`` channels: mish(cond) -> (scale, bias)."""
+    return nn.Dense(2 * features, dtype=dtype, kernel_init=torch_kernel_init, name="cond_encoder")
+
+
+def step_dense(features: int, dtype: Dtype, name: str) -> nn.Dense:
+    return nn.Dense(features, dtype=dtype, kernel_init=torch_kernel_init, name=name)
+
+
 class ConditionalResidualBlock1D(nn.Module):
     """Two Conv1dBlocks with FiLM conditioning in between, plus a residual path.
 
@@ -140,11 +149,11 @@ class ConditionalResidualBlock1D(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jax.Array, cond: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, cond: jax.Array | None, film: jax.Array | None = None) -> jax.Array:
+        """film: (B, 2 * features) precomputed ``cond_encoder(mish(cond))`` (then cond is not read), or None."""
         h = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype, name="block0")(x)
-        film = nn.Dense(2 * self.features, dtype=self.dtype, kernel_init=torch_kernel_init, name="cond_encoder")(
-            jax.nn.mish(cond)
-        )
+        if film is None:
+            film = film_dense(self.features, self.dtype)(jax.nn.mish(cond))
         scale, bias = jnp.split(film[:, None, :], 2, axis=-1)
         h = scale * h + bias
         h = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype, name="block1")(h)
@@ -174,13 +183,54 @@ class ConditionalUnet1D(nn.Module):
     diffusion_step_embed_dim: int = 256
     dtype: Dtype = jnp.float32
 
+    def residual_blocks(self) -> list[tuple[str, int]]:
+        """(name, channels) of every residual block, in call order."""
+        dims = tuple(self.down_dims)
+        blocks = [(f"down{i}_res{j}", d) for i, d in enumerate(dims) for j in (0, 1)]
+        blocks += [("mid_res0", dims[-1]), ("mid_res1", dims[-1])]
+        return blocks + [(f"up{i}_res{j}", d) for i, d in enumerate(reversed(dims[:-1])) for j in (0, 1)]
+
+    def films(self, params, timestep: jax.Array, global_cond: jax.Array) -> dict[str, jax.Array]:
+        """Every residual block's FiLM from this module's params, for a ``films=`` call.
+
+        The part of the network that depends only on the diffusion step and the observation, so a sampler can
+        compute it for all of its steps in one batched pass before the loop instead of reading these weights
+        (about a quarter of the image U-Net's) once per step. timestep: (B,) or scalar; global_cond: (B, C).
+        Returns {block name: (B, 2 * channels)} in ``dtype``, equal to what ``__call__`` computes.
+        """
+        timestep = jnp.broadcast_to(jnp.asarray(timestep), global_cond.shape[:1])
+
+        def dense(features, layer_params, x):  # parent=None: a free-standing layer, not a submodule of this one
+            return nn.Dense(features, dtype=self.dtype, parent=None).apply({"params": layer_params}, x)
+
+        cond = self._condition(lambda f, name, x: dense(f, params[name], x), timestep, global_cond)
+        cond = jax.nn.mish(cond)
+        return {name: dense(2 * dim, params[name]["cond_encoder"], cond) for name, dim in self.residual_blocks()}
+
+    def _condition(self, dense, timestep: jax.Array, global_cond: jax.Array) -> jax.Array:
+        """concat(step MLP(sinusoidal(t)), global_cond): (B, dsed + C). dense(features, name, x) applies the named
+        Dense layer (as a submodule in ``__call__``, from given params in ``films``)."""
+        dsed = self.diffusion_step_embed_dim
+        step = sinusoidal_embedding(timestep, dsed).astype(self.dtype)
+        step = dense(4 * dsed, "step_dense0", step)
+        step = dense(dsed, "step_dense1", jax.nn.mish(step))
+        return jnp.concatenate([step, global_cond.astype(self.dtype)], axis=-1)
+
     @nn.compact
-    def __call__(self, sample: jax.Array, timestep: jax.Array, global_cond: jax.Array) -> jax.Array:
+    def __call__(
+        self,
+        sample: jax.Array,
+        timestep: jax.Array,
+        global_cond: jax.Array,
+        films: dict[str, jax.Array] | None = None,
+    ) -> jax.Array:
         """
         Args:
           sample: (B, T, Da) noisy actions; T divisible by 2**(len(down_dims)-1).
           timestep: (B,) or scalar diffusion step (int or float).
           global_cond: (B, C) observation features.
+          films: None, or ``films(params, timestep, global_cond)`` computed beforehand; then timestep and
+            global_cond are not read.
         Returns:
           (B, T, Da) prediction (noise or sample), in ``dtype``.
         """
@@ -192,34 +242,32 @@ class ConditionalUnet1D(nn.Module):
                 f"for down_dims={tuple(self.down_dims)}"
             )
 
-        dsed = self.diffusion_step_embed_dim
-        timestep = jnp.broadcast_to(jnp.asarray(timestep), (batch,))
-        step = sinusoidal_embedding(timestep, dsed).astype(self.dtype)
-        step = nn.Dense(4 * dsed, dtype=self.dtype, kernel_init=torch_kernel_init, name="step_dense0")(step)
-        step = nn.Dense(dsed, dtype=self.dtype, kernel_init=torch_kernel_init, name="step_dense1")(
-            jax.nn.mish(step)
-        )
-        cond = jnp.concatenate([step, global_cond.astype(self.dtype)], axis=-1)
+        cond = None
+        if films is None:
+            timestep = jnp.broadcast_to(jnp.asarray(timestep), (batch,))
+            cond = self._condition(lambda f, name, x: step_dense(f, self.dtype, name)(x), timestep, global_cond)
+            films = {}
 
         def res_block(features, name):
-            return ConditionalResidualBlock1D(features, self.kernel_size, self.n_groups, self.dtype, name=name)
+            block = ConditionalResidualBlock1D(features, self.kernel_size, self.n_groups, self.dtype, name=name)
+            return lambda x: block(x, cond, films.get(name))
 
         x = sample.astype(self.dtype)
         skips = []
         for i, dim in enumerate(self.down_dims):
-            x = res_block(dim, f"down{i}_res0")(x, cond)
-            x = res_block(dim, f"down{i}_res1")(x, cond)
+            x = res_block(dim, f"down{i}_res0")(x)
+            x = res_block(dim, f"down{i}_res1")(x)
             skips.append(x)
             if i < n_down:
                 x = Conv1d(dim, 3, stride=2, dtype=self.dtype, name=f"down{i}_downsample")(x)
 
-        x = res_block(self.down_dims[-1], "mid_res0")(x, cond)
-        x = res_block(self.down_dims[-1], "mid_res1")(x, cond)
+        x = res_block(self.down_dims[-1], "mid_res0")(x)
+        x = res_block(self.down_dims[-1], "mid_res1")(x)
 
         for i, dim in enumerate(reversed(self.down_dims[:-1])):
             x = jnp.concatenate([x, skips.pop()], axis=-1)
-            x = res_block(dim, f"up{i}_res0")(x, cond)
-            x = res_block(dim, f"up{i}_res1")(x, cond)
+            x = res_block(dim, f"up{i}_res0")(x)
+            x = res_block(dim, f"up{i}_res1")(x)
             x = ConvTranspose1d(dim, 4, 2, 1, dtype=self.dtype, name=f"up{i}_upsample")(x)
 
         x = Conv1dBlock(self.down_dims[0], self.kernel_size, self.n_groups, self.dtype, name="final_block")(x)
