@@ -1,22 +1,36 @@
 #!/bin/bash
-# One device call (~3 min): the exported two-view latency (bf16 DDIM 16 at 96x96, unroll 1) with a kernel trace,
-# with XLA's default GEMMs and with cuBLAS for all of them, then from each patched tree .ab/<name>/ there is.
-# Carry: .whl_min .ab (benchmarks/GPU.md says how to make a tree there). At most 8 files come back: 6 trees.
-# Usage: bash benchmarks/gpu/latency_trace.sh SHA
-SHA=$1
+# One device call (~1 min a row, ~7 min in all): the exported two-view latency (bf16 DDIM 16 at 96x96, unroll 1)
+# with a kernel trace, under each XLA flag set below, then from each patched tree .ab/<name>/ there is (default flags).
+# The trace gives device ms and kernels per call: at batch 1 the kernel count sets the latency (benchmarks/GPU.md).
+# Carry: .whl_min (.ab too if present; GPU.md says how to make a tree there). At most 8 files come back.
+# Usage: bash benchmarks/gpu/latency_trace.sh SHA [NAME ...]   (NAMEs: a subset of the flag sets; default all)
+SHA=$1; shift
+[[ $SHA =~ ^[0-9a-f]{7,40}$ ]] || { echo "usage: latency_trace.sh SHA [NAME ...] (got SHA '$SHA')"; exit 2; }
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_min/*.whl \
   && export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 || exit
 nvidia-smi --query-gpu=name --format=csv,noheader
+CMDBUF=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL
+declare -A SETS=(  # name -> XLA_FLAGS; the experimental ones fuse reductions with their elementwise neighbours
+  [default]=""
+  [triton_norm]="--xla_gpu_experimental_enable_triton_softmax_priority_fusion=true"
+  [heroless]="--xla_gpu_experimental_enable_triton_heroless_priority_fusion=true"
+  [block_level]="--xla_gpu_experimental_enable_fusion_block_level_rewriter=true"
+  [all_triton]="--xla_gpu_experimental_all_fusions_with_triton=true"
+  [cmdbuf_unrolled]="$CMDBUF --xla_gpu_command_buffer_unroll_loops=true"
+)
+NAMES=${*:-default triton_norm heroless block_level all_triton cmdbuf_unrolled}
 A="--samplers=ddim16 --dtypes=bfloat16 --calls=200 --throughput_batch=0 --sizes=96x96 --unrolls=1 --trace --commit=$SHA"
-for FLAGS in "" "--xla_gpu_enable_triton_gemm=false"; do  # XLA's Triton GEMMs, then cuBLAS for every GEMM
-  echo "=== latency at $SECONDS s, XLA_FLAGS=$FLAGS"
-  XLA_FLAGS=$FLAGS timeout 75 python benchmarks/infer_latency.py $A --out=$OUT/lat${FLAGS:+_cublas}.json 2>&1 \
-    | grep -v -i warn | grep "p50\|ms x\|stream\|Error"
+row() {  # name script flags: one timed run; its kernels, top 5 kernels and p50 printed, its JSON in $OUT
+  echo "=== $1 at $SECONDS s, XLA_FLAGS=$3"
+  XLA_FLAGS=$3 timeout 90 python $2 $A --out=$OUT/lat_$1.json > /tmp/lat_$1.log 2>&1
+  grep "kernels:\|Error\|nknown" /tmp/lat_$1.log | tail -2; grep "ms x" /tmp/lat_$1.log | head -5
+  grep "unroll .*p50" /tmp/lat_$1.log
+}
+for name in $NAMES; do
+  [ -n "${SETS[$name]+set}" ] || { echo "no flag set '$name' (known: ${!SETS[*]})"; continue; }
+  row $name benchmarks/infer_latency.py "${SETS[$name]}"
 done
-for tree in .ab/*/; do  # A/B: the same run from each patched copy of the tree (benchmarks/GPU.md says how to make one)
-  [ -f $tree/benchmarks/infer_latency.py ] || continue
-  name=$(basename $tree); echo "=== latency of .ab/$name at $SECONDS s"
-  timeout 75 python $tree/benchmarks/infer_latency.py $A --out=$OUT/lat_ab_$name.json 2>&1 | grep -v -i warn \
-    | grep "p50\|ms x\|stream\|Error"
+for tree in .ab/*/; do  # A/B: the same run from each patched copy of the tree
+  [ -f $tree/benchmarks/infer_latency.py ] && row ab_$(basename $tree) $tree/benchmarks/infer_latency.py ""
 done
 echo "done at $SECONDS s"
