@@ -194,8 +194,9 @@ class ConditionalUnet1D(nn.Module):
         """Every residual block's FiLM from this module's params, for a ``films=`` call.
 
         The part of the network that depends only on the diffusion step and the observation, so a sampler can
-        compute it for all of its steps in one batched pass before the loop instead of reading these weights
-        (about a quarter of the image U-Net's) once per step. timestep: (B,) or scalar; global_cond: (B, C).
+        compute it for all of its steps in one batched pass before the loop instead of running these 15 small
+        matrix products (5% of the two-view image U-Net's weights) once per step. timestep: (B,) or scalar;
+        global_cond: (B, C).
         Returns {block name: (B, 2 * channels)} in ``dtype``, equal to what ``__call__`` computes.
         """
         timestep = jnp.broadcast_to(jnp.asarray(timestep), global_cond.shape[:1])
