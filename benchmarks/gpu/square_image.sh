@@ -1,25 +1,29 @@
 #!/bin/bash
 # Square image (two 84x84 views) end to end on the GPU machine: 200 scripted demos rendered there (EGL, 14 worker
-# processes), trained (bf16) and evaluated in robosuite. Carry: .gl .whl_min .carry_rs (26 MB; .gl: the libEGL debs). With LIMIT_S > 0 training
+# processes), trained (bf16) and evaluated once, at the end, in robosuite; the run's whole log is
+# $OUT/square_image.log. Carry: .gl .whl_min .carry_rs (26 MB; .gl: the libEGL debs). With LIMIT_S > 0 training
 # checkpoints and stops after LIMIT_S s; the same command issued within the machine's idle window resumes it (/tmp
 # survives while the machine is warm). Usage: bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
 SHA=$1; STEPS=${2:-30000}; LIMIT=${3:-0}; ROOT=$PWD
+[[ $SHA =~ ^[0-9a-f]{7,40}$ && $STEPS =~ ^[0-9]+$ && $LIMIT =~ ^[0-9]+$ ]] \
+  || { echo "usage: square_image.sh SHA [STEPS] [LIMIT_S] (got: $*)"; exit 2; }
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_min/*.whl \
   && export PYTHONPATH=/tmp/site:$ROOT PYTHONUNBUFFERED=1 || exit
 nvidia-smi --query-gpu=name --format=csv,noheader
 for f in .gl/*.deb; do dpkg -x $f /; done; ldconfig
 V=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json; [ -f $V ] && export __EGL_VENDOR_LIBRARY_FILENAMES=$V
 [ -d /tmp/rs/robosuite ] || { mkdir -p /tmp/rs && python3 -m zipfile -e .carry_rs/robosuite_py312.zip /tmp/rs; }
-export DP_JAX_ROBOSUITE_PYTHON=$ROOT/.carry_rs/rspython MUJOCO_GL=egl
+export DP_JAX_ROBOSUITE_PYTHON=$ROOT/.carry_rs/rspython MUJOCO_GL=egl DP_JAX_PROGRESS=1  # bars in the log
 [ -f /tmp/sqimg/demos.hdf5 ] || python tools/make_demos.py --task=square --n=200 --images --workers=14 --seed=1000 \
   --out=/tmp/sqimg/demos.hdf5 2>&1 | tail -3
 cp /tmp/sqimg/demos.json $OUT/square_image_demos.json
 echo "=== demos done at $SECONDS s"
 timeout $((590 - SECONDS)) python benchmarks/robomimic_score.py --config=configs/square.py:image \
   --config.dataset.path=/tmp/sqimg/demos.hdf5 --config.train.num_steps=$STEPS --config.train.time_limit_s=$LIMIT \
-  --config.eval.every_steps=$((STEPS / 2)) --config.train.checkpoint_every=$((STEPS / 2)) \
+  --config.eval.every_steps=0 --config.train.checkpoint_every=$((STEPS / 2)) \
   --config.policy.compute_dtype=bfloat16 --config.eval.robosuite.n_workers=16 \
-  --workdir=/tmp/sqimg/w --result=$OUT/square_image_cnn.json --commit=$SHA 2>&1 \
-  | grep -v -i warn | awk '!/^step [0-9]+: loss/ || /^step [0-9]*[05]000: loss/' | tail -40
+  --workdir=/tmp/sqimg/w --result=$OUT/square_image_cnn.json --commit=$SHA >> $OUT/square_image.log 2>&1
+tr '\r' '\n' < $OUT/square_image.log | grep -v -i warn | grep -v "^$" | grep -v "^robosuite:\|^train:" | tail -8
+for bar in train robosuite; do tr '\r' '\n' < $OUT/square_image.log | grep "^$bar:" | tail -1; done
 cp /tmp/sqimg/w/train_summary.json $OUT/ 2>/dev/null
 echo "done at $SECONDS s"
