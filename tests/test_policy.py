@@ -50,23 +50,26 @@ def test_predict_action_slice_units_and_purity(backbone):
         np.testing.assert_allclose(batched[i], predict(params, obs, keys[i])["action"], atol=1e-3)  # pixels
 
 
-def test_unet_sampling_with_films_hoisted_out_of_the_loop_matches_the_plain_loop():
+@pytest.mark.parametrize("sampler,steps", [("ddim", 4), ("ddpm", 100)])
+def test_unet_sampling_with_films_hoisted_out_of_the_loop_matches_the_plain_loop(sampler, steps):
     """predict_action computes every step's FiLM before the sampler loop; the plain per-step denoiser call (films
     computed inside the loop from t and the condition) must give the same actions."""
     policy, params, _ = _keypoint_policy("unet")
     obs = {"obs": jax.random.uniform(jax.random.PRNGKey(1), (3, TO, 20), maxval=512.0)}
     key = jax.random.PRNGKey(2)
-    for sampler, steps in (("ddim", 4), ("ddpm", 100)):
-        got = jax.jit(lambda p, o, k: policy.predict_action(p, o, k, sampler, steps))(params, obs, key)
+    got = jax.jit(lambda p, o, k: policy.predict_action(p, o, k, sampler, steps))(params, obs, key)
 
-        def plain(p, o, k):
-            cond = policy.net.apply({"params": p}, policy.normalize_obs(o), method=type(policy.net).encode)
-            denoise = lambda x, t: policy.net.apply({"params": p}, x, t, cond, method=type(policy.net).denoise)  # noqa: E731
-            shape = (3, policy.horizon, policy.action_dim)
-            x0 = diffusion.sample(denoise, policy.schedule, shape, k, method=sampler, num_inference_steps=steps)
-            return normalizer.unnormalize(x0, policy.stats["action"])
+    def plain(p, o, k):
+        cond = policy.net.apply({"params": p}, policy.normalize_obs(o), method=type(policy.net).encode)
 
-        np.testing.assert_allclose(got["action_pred"], jax.jit(plain)(params, obs, key), atol=1e-3)  # pixels
+        def denoise(x, t):
+            return policy.net.apply({"params": p}, x, t, cond, method=type(policy.net).denoise)
+
+        shape = (3, policy.horizon, policy.action_dim)
+        x0 = diffusion.sample(denoise, policy.schedule, shape, k, method=sampler, num_inference_steps=steps)
+        return normalizer.unnormalize(x0, policy.stats["action"])
+
+    np.testing.assert_allclose(got["action_pred"], jax.jit(plain)(params, obs, key), atol=1e-3)  # pixels
 
 
 def test_transformer_gets_condition_tokens_and_unet_a_flat_condition():
