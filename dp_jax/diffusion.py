@@ -204,13 +204,13 @@ def sample(
     num_inference_steps: int | None = None,
     clip_sample: bool = True,
     unroll: int = 1,
-    step_inputs: Any = None,
+    step_inputs_fn: Callable[[jax.Array], Any] | None = None,
 ) -> jax.Array:
     """Draws samples by denoising x_T ~ N(0, I) in one lax.scan over the inference timesteps.
 
     Args:
       denoise_fn: (x_t (B, T, D) float32, t (B,) int32) -> eps (B, T, D); closes over any conditioning. With
-        step_inputs, called as denoise_fn(x_t, t, step_input).
+        step_inputs_fn, called as denoise_fn(x_t, t, step_input).
       schedule: the noise schedule (K train steps).
       shape: (B, T, D), static.
       key: PRNG key for x_T and, for DDPM, the per-step noise.
@@ -219,8 +219,8 @@ def sample(
       clip_sample: clip each predicted x0 to [-1, 1].
       unroll: denoising steps per loop iteration (lax.scan's unroll; N: no loop), static. Same results; a
         trade of compile time against per-iteration overhead at small batch.
-      step_inputs: None, or a pytree of (N, ...) arrays, one row per denoising step in sampling order
-        (``inference_timesteps``); step i's rows go to denoise_fn (inputs computed for all steps before the loop).
+      step_inputs_fn: None, or (N,) int32 timesteps in sampling order -> a pytree of (N, ...) arrays, called once
+        before the loop; step i's rows go to denoise_fn (work that depends only on the step, done in one batch).
 
     Returns:
       (B, T, D) float32 samples x_0.
@@ -237,13 +237,14 @@ def sample(
     def body(x_t, step):
         t, prev_t, step_key, step_input = step
         t_batch = jnp.full((shape[0],), t, jnp.int32)
-        eps = denoise_fn(x_t, t_batch) if step_inputs is None else denoise_fn(x_t, t_batch, step_input)
+        eps = denoise_fn(x_t, t_batch) if step_inputs_fn is None else denoise_fn(x_t, t_batch, step_input)
         if method == "ddpm":
             x_prev = ddpm_step(schedule, eps, t, prev_t, x_t, step_key, clip_sample)
         else:
             x_prev = ddim_step(schedule, eps, t, prev_t, x_t, clip_sample)
         return x_prev, None
 
+    step_inputs = None if step_inputs_fn is None else step_inputs_fn(jnp.asarray(timesteps, jnp.int32))
     steps = (jnp.asarray(timesteps), jnp.asarray(prev_timesteps), jax.random.split(steps_key, n), step_inputs)
     x0, _ = jax.lax.scan(body, x_T, steps, unroll=unroll)
     return x0

@@ -213,12 +213,11 @@ class DiffusionPolicy:
         obs = self.normalize_obs({k: obs[k] for k in self.obs_keys})
         cond = self.net.apply({"params": params}, obs, method=PolicyNet.encode)
         b = cond.shape[0]
-        n = num_inference_steps or self.num_inference_steps
-        films = None
-        if self.net.flat_condition:
-            steps = jnp.asarray(diffusion.inference_timesteps(self.schedule.num_train_steps, n), jnp.int32)
+
+        def all_films(steps):  # (N,) timesteps -> every step's U-Net FiLM in one pass, {block: (N, B, 2C)}
+            n = steps.shape[0]
             flat = self.net.denoiser.films(params["denoiser"], jnp.repeat(steps, b), jnp.tile(cond, (n, 1)))
-            films = {name: f.reshape(n, b, -1) for name, f in flat.items()}  # (N, B, 2C), step-major
+            return {name: f.reshape(n, b, -1) for name, f in flat.items()}
 
         def denoise_fn(x, t, step_films=None):
             return self.net.apply({"params": params}, x, t, cond, films=step_films, method=PolicyNet.denoise)
@@ -229,10 +228,10 @@ class DiffusionPolicy:
             (b, self.horizon, self.action_dim),
             rng,
             method=sampler or self.sampler,
-            num_inference_steps=n,
+            num_inference_steps=num_inference_steps or self.num_inference_steps,
             clip_sample=self.clip_sample,
             unroll=unroll,
-            step_inputs=films,
+            step_inputs_fn=all_films if self.net.flat_condition else None,
         )
         action_pred = normalizer.unnormalize(sample, self.stats["action"])
         start = self.n_obs_steps - 1

@@ -126,15 +126,6 @@ class Conv1dBlock(nn.Module):
         return jax.nn.mish(x)
 
 
-def film_dense(features: int, dtype: Dtype) -> nn.Dense:
-    """The FiLM projection of a residual block with ``features`` channels: mish(cond) -> (scale, bias)."""
-    return nn.Dense(2 * features, dtype=dtype, kernel_init=torch_kernel_init, name="cond_encoder")
-
-
-def step_dense(features: int, dtype: Dtype, name: str) -> nn.Dense:
-    return nn.Dense(features, dtype=dtype, kernel_init=torch_kernel_init, name=name)
-
-
 class ConditionalResidualBlock1D(nn.Module):
     """Two Conv1dBlocks with FiLM conditioning in between, plus a residual path.
 
@@ -153,7 +144,9 @@ class ConditionalResidualBlock1D(nn.Module):
         """film: (B, 2 * features) precomputed ``cond_encoder(mish(cond))`` (then cond is not read), or None."""
         h = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype, name="block0")(x)
         if film is None:
-            film = film_dense(self.features, self.dtype)(jax.nn.mish(cond))
+            film = nn.Dense(
+                2 * self.features, dtype=self.dtype, kernel_init=torch_kernel_init, name="cond_encoder"
+            )(jax.nn.mish(cond))
         scale, bias = jnp.split(film[:, None, :], 2, axis=-1)
         h = scale * h + bias
         h = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype, name="block1")(h)
@@ -246,7 +239,11 @@ class ConditionalUnet1D(nn.Module):
         cond = None
         if films is None:
             timestep = jnp.broadcast_to(jnp.asarray(timestep), (batch,))
-            cond = self._condition(lambda f, name, x: step_dense(f, self.dtype, name)(x), timestep, global_cond)
+
+            def dense(features, name, x):  # the named Dense layer, a submodule of this one
+                return nn.Dense(features, dtype=self.dtype, kernel_init=torch_kernel_init, name=name)(x)
+
+            cond = self._condition(dense, timestep, global_cond)
             films = {}
 
         def res_block(features, name):
