@@ -16,6 +16,7 @@ V=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json; [ -f $V ] && export
 mkdir -p /tmp/rs && python3 -m zipfile -e .carry_rs/robosuite_py312.zip /tmp/rs || exit
 export DP_JAX_ROBOSUITE_PYTHON=$ROOT/.carry_rs/rspython MUJOCO_GL=egl DP_JAX_PROGRESS=1  # episode bar in the log
 run() {  # config-file variant steps timeout_s; the whole log (tqdm bars with their elapsed times) is $OUT/<task>.log
+  [ $4 -ge 60 ] || { echo "=== $1 skipped: $4 s left before END_S"; return; }  # (timeout 0 would mean no limit)
   echo "=== $1 at $SECONDS s, $3 steps, $4 s at most"
   timeout $4 python benchmarks/robomimic_score.py --config=configs/$1.py:$2 \
     --config.dataset.path=.carry/${1}_lowdim_200_f32.hdf5 --config.train.num_steps=$3 \
