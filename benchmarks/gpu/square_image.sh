@@ -2,7 +2,7 @@
 # Square image (two 84x84 views) end to end on the GPU machine: 200 scripted demos rendered there (EGL, 14 worker
 # processes), trained (bf16) and evaluated once, at the end, in robosuite; the run's whole log is
 # $OUT/square_image.log. Carry: .gl .whl_min .carry_rs (26 MB; .gl: the libEGL debs). With LIMIT_S > 0 training
-# checkpoints and stops after LIMIT_S s; the same command issued within the machine's idle window resumes it (/tmp
+# checkpoints and stops after LIMIT_S s (less if the demos leave less of the call's 590 s); the same command issued within the machine's idle window resumes it (/tmp
 # survives while the machine is warm). Usage: bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
 SHA=$1; STEPS=${2:-30000}; LIMIT=${3:-0}; ROOT=$PWD
 [[ $SHA =~ ^[0-9a-f]{7,40}$ && $STEPS =~ ^[0-9]+$ && $LIMIT =~ ^[0-9]+$ ]] \
@@ -18,6 +18,8 @@ export DP_JAX_ROBOSUITE_PYTHON=$ROOT/.carry_rs/rspython MUJOCO_GL=egl DP_JAX_PRO
   --out=/tmp/sqimg/demos.hdf5 2>&1 | tail -3
 cp /tmp/sqimg/demos.json $OUT/square_image_demos.json
 echo "=== demos done at $SECONDS s"
+# Training must checkpoint (~15 s for 4 GB) before the call's 590 s timeout, however long the demos took.
+[ $LIMIT -gt 0 ] && LIMIT=$(( LIMIT < 555 - SECONDS ? LIMIT : 555 - SECONDS ))
 timeout $((590 - SECONDS)) python benchmarks/robomimic_score.py --config=configs/square.py:image \
   --config.dataset.path=/tmp/sqimg/demos.hdf5 --config.train.num_steps=$STEPS --config.train.time_limit_s=$LIMIT \
   --config.eval.every_steps=0 --config.train.checkpoint_every=$((STEPS / 2)) \
