@@ -2,8 +2,9 @@
 # Square image (two 84x84 views) end to end on the GPU machine: 200 scripted demos rendered there (EGL, 14 worker
 # processes), trained (bf16) and evaluated once, at the end, in robosuite; the run's whole log is
 # $OUT/square_image.log. Carry: .gl .whl_min .carry_rs (26 MB; .gl: the libEGL debs). With LIMIT_S > 0 training
-# checkpoints and stops after LIMIT_S s (less if the demos leave less of the call's 590 s); the same command issued within the machine's idle window resumes it (/tmp
-# survives while the machine is warm). Usage: bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
+# checkpoints and stops after LIMIT_S s (less if the demos leave less of the call's 590 s); the same command issued
+# within the machine's idle window resumes it (/tmp survives while the machine is warm).
+# Usage: bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
 SHA=$1; STEPS=${2:-30000}; LIMIT=${3:-0}; ROOT=$PWD
 [[ $SHA =~ ^[0-9a-f]{7,40}$ && $STEPS =~ ^[0-9]+$ && $LIMIT =~ ^[0-9]+$ ]] \
   || { echo "usage: square_image.sh SHA [STEPS] [LIMIT_S] (got: $*)"; exit 2; }
