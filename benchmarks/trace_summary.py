@@ -97,6 +97,7 @@ def count_kernels(hlo: str) -> dict:
             continue
         seen.add(comp)
         for line in bodies.get(comp, []):
+            line = re.sub(r"/\*.*?\*/", "", line)  # tuple types carry /*index=5*/ comments
             op = re.search(r"= (?:\([^=]*\)|\S+) ([a-z][\w\-]*)\(", line)
             if not op:
                 continue

@@ -16,7 +16,8 @@ observations in their own units (pixels for Push-T). Normalization happens insid
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -25,6 +26,7 @@ import ml_collections
 import numpy as np
 
 from dp_jax import diffusion, normalizer
+from dp_jax.models import unet1d_pallas
 from dp_jax.models.transformer import TransformerDenoiser
 from dp_jax.models.unet1d import ConditionalUnet1D
 from dp_jax.models.vision import ResNet18Encoder, center_crop, random_crop
@@ -95,7 +97,7 @@ class DiffusionPolicy:
     clip_sample: bool
 
     @classmethod
-    def from_config(cls, config: ml_collections.ConfigDict, stats, action_dim: int) -> "DiffusionPolicy":
+    def from_config(cls, config: ml_collections.ConfigDict, stats, action_dim: int) -> DiffusionPolicy:
         p = config.policy
         dtype = DTYPES[p.compute_dtype]
         if p.backbone == "unet":
@@ -203,12 +205,14 @@ class DiffusionPolicy:
         sampler: str | None = None,
         num_inference_steps: int | None = None,
         unroll: int = 1,
+        fused_denoiser: bool = False,
     ) -> dict:
         """Samples an action sequence for raw observations {key: (B, To, ...)}. Pure; jit- and vmap-able.
 
         The observation features are computed once, and for the U-Net so is every step's FiLM conditioning (one
         batched pass over all N steps); only the rest of the denoiser runs inside the sampler's scan (``unroll``
-        denoising steps per iteration, see :func:`dp_jax.diffusion.sample`).
+        denoising steps per iteration, see :func:`dp_jax.diffusion.sample`). ``fused_denoiser``: run the U-Net's
+        steps as :mod:`dp_jax.models.unet1d_pallas`'s Triton kernels, one per convolution (CUDA, batch 1 only).
         """
         obs = self.normalize_obs({k: obs[k] for k in self.obs_keys})
         cond = self.net.apply({"params": params}, obs, method=PolicyNet.encode)
@@ -222,6 +226,23 @@ class DiffusionPolicy:
         def denoise_fn(x, t, step_films=None):
             return self.net.apply({"params": params}, x, t, cond, films=step_films, method=PolicyNet.denoise)
 
+        step_inputs_fn = all_films if self.net.flat_condition else None
+        if fused_denoiser:
+            if not self.net.flat_condition or b != 1:
+                raise ValueError(f"fused_denoiser needs the U-Net at batch 1 (got batch {b})")
+            unet = self.net.denoiser
+            unet_params = unet1d_pallas.prepare(params["denoiser"], self.action_dim)  # once, outside the loop
+
+            def step_inputs_fn(steps):  # (N, 1, F): one FiLM array per step
+                return unet1d_pallas.pack_films(all_films(steps), unet.down_dims)
+
+            def denoise_fn(x, t, step_films):
+                del t  # every block's FiLM already holds the step
+                eps = unet1d_pallas.denoise(
+                    unet_params, x, step_films, down_dims=unet.down_dims, n_groups=unet.n_groups, dtype=unet.dtype
+                )
+                return eps.astype(jnp.float32)
+
         sample = diffusion.sample(
             denoise_fn,
             self.schedule,
@@ -231,7 +252,7 @@ class DiffusionPolicy:
             num_inference_steps=num_inference_steps or self.num_inference_steps,
             clip_sample=self.clip_sample,
             unroll=unroll,
-            step_inputs_fn=all_films if self.net.flat_condition else None,
+            step_inputs_fn=step_inputs_fn,
         )
         action_pred = normalizer.unnormalize(sample, self.stats["action"])
         start = self.n_obs_steps - 1
