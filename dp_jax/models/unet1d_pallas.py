@@ -33,7 +33,9 @@ from dp_jax.models.unet1d import ConditionalUnet1D
 
 ROWS = 16  # stored rows of every activation (the tensor cores' smallest matrix height)
 TILE_N = 16  # output channels per program
-MAX_CHUNK = 64  # input channels per step of a kernel's loop (at most; it must divide every GroupNorm group)
+MAX_CHUNK = (
+    64  # input channels per step of a kernel's loop, at most (a power of 2; every source's width is a multiple)
+)
 EPS = 1e-5  # torch.nn.GroupNorm's epsilon, as in ConditionalUnet1D
 
 
@@ -92,6 +94,13 @@ def _shift_matrix(j: int, t_in: int, t_out: int, stride: int, pad: int, transpos
     return jnp.where(hit & (t < t_out) & (r < t_in), 1.0, 0.0).astype(jnp.float32)
 
 
+def _group_mask(start, chunk: int, group_size: int, n_groups: int):
+    """(n_groups, chunk) bool: which group each of the channels start .. start + chunk - 1 belongs to."""
+    group = jax.lax.broadcasted_iota(jnp.int32, (n_groups, chunk), 0)
+    column = start + jax.lax.broadcasted_iota(jnp.int32, (n_groups, chunk), 1)
+    return column // group_size == group
+
+
 def _conv_kernel(*refs, kinds, chunk, taps, stride, pad, transposed, t_in, t_out, n_groups, write_input, dtype):
     refs = list(refs)
     sources = []
@@ -106,7 +115,6 @@ def _conv_kernel(*refs, kinds, chunk, taps, stride, pad, transposed, t_in, t_out
 
     program = pl.program_id(0)
     rows_valid = (jnp.arange(ROWS) < t_in)[:, None]
-    groups = jnp.arange(n_groups)
     precision = jax.lax.Precision.HIGHEST if dtype == jnp.float32 else None
     partial = [jnp.zeros((ROWS, TILE_N), jnp.float32) for _ in range(taps)]  # x @ W_j, before the shift
     offset = 0
@@ -116,8 +124,12 @@ def _conv_kernel(*refs, kinds, chunk, taps, stride, pad, transposed, t_in, t_out
 
             def stats_step(i, sums, x_ref=x_ref, group_size=group_size):
                 x = jnp.where(rows_valid, x_ref[:, pl.ds(i * chunk, chunk)].astype(jnp.float32), 0.0)
-                hit = groups == (i * chunk) // group_size
-                return sums[0] + jnp.where(hit, jnp.sum(x), 0.0), sums[1] + jnp.where(hit, jnp.sum(x * x), 0.0)
+                hit = _group_mask(i * chunk, chunk, group_size, n_groups)  # a chunk may span several groups
+                col_sum, col_sq = jnp.sum(x, axis=0)[None], jnp.sum(x * x, axis=0)[None]
+                return (
+                    sums[0] + jnp.sum(jnp.where(hit, col_sum, 0.0), axis=1),
+                    sums[1] + jnp.sum(jnp.where(hit, col_sq, 0.0), axis=1),
+                )
 
             zeros = jnp.zeros((n_groups,), jnp.float32)
             total, total_sq = jax.lax.fori_loop(0, channels // chunk, stats_step, (zeros, zeros))
@@ -133,12 +145,10 @@ def _conv_kernel(*refs, kinds, chunk, taps, stride, pad, transposed, t_in, t_out
             cols = pl.ds(i * chunk, chunk)
             x = x_ref[:, cols].astype(jnp.float32)
             if gamma_ref is not None:
-                hit = groups == (i * chunk) // (channels // n_groups)
-                m = jnp.sum(jnp.where(hit, mean, 0.0))
-                s = jnp.sum(jnp.where(hit, rstd, 0.0))
-                x = (x - m) * s * gamma_ref[cols].astype(jnp.float32)[None] + beta_ref[cols].astype(jnp.float32)[
-                    None
-                ]
+                hit = _group_mask(i * chunk, chunk, channels // n_groups, n_groups)
+                m = jnp.sum(jnp.where(hit, mean[:, None], 0.0), axis=0)  # each column's group statistics
+                s = jnp.sum(jnp.where(hit, rstd[:, None], 0.0), axis=0) * gamma_ref[cols].astype(jnp.float32)
+                x = (x - m[None]) * s[None] + beta_ref[cols].astype(jnp.float32)[None]
                 x = _mish(x)
                 if film_ref is not None:
                     scale = film_ref[pl.ds(film_offset + i * chunk, chunk)].astype(jnp.float32)
@@ -184,12 +194,17 @@ def conv(
     write_input: bool = False,
     dtype=jnp.bfloat16,
     interpret: bool = False,
+    max_chunk: int = MAX_CHUNK,
+    num_warps: int = 4,
+    num_stages: int = 2,
 ):
     """One convolution (``Conv1d`` with padding k // 2, or ``ConvTranspose1d(k, 2, 1)``) of the concatenated sources.
 
     kernel: (k, sum of source channels, C_out) with C_out a multiple of TILE_N; bias: (C_out,). t_in: valid rows
     of the input. Returns y: (ROWS, C_out) in ``dtype`` (valid rows: t_out), and with ``write_input`` also the
-    input as built by the prologue, (ROWS, sum of channels) (written by program 0).
+    input as built by the prologue, (ROWS, sum of channels) (written by program 0). max_chunk, num_warps and
+    num_stages tune the kernel (input channels per loop step; Triton's warps per program and software-pipelining
+    stages).
     """
     taps, c_in, c_out = kernel.shape
     if sum(s.channels for s in sources) != c_in or c_out % TILE_N:
@@ -200,9 +215,9 @@ def conv(
         pad, t_out = taps // 2, (t_in + 2 * (taps // 2) - taps) // stride + 1
     if max(t_in, t_out) > ROWS:
         raise ValueError(f"sequence length {max(t_in, t_out)} exceeds ROWS={ROWS}")
-    chunk = MAX_CHUNK
+    chunk = max_chunk
     for s in sources:
-        chunk = math.gcd(chunk, s.channels // n_groups if s.norm else s.channels)
+        chunk = math.gcd(chunk, s.channels)
     body = functools.partial(
         _conv_kernel,
         kinds=tuple(s.kinds() for s in sources),
@@ -229,7 +244,7 @@ def conv(
         grid=(c_out // TILE_N,),
         in_specs=[pl.BlockSpec(a.shape, lambda n, nd=a.ndim: (0,) * nd) for a in inputs],
         out_specs=out_specs,
-        compiler_params=plt.CompilerParams(num_warps=4, num_stages=2),
+        compiler_params=plt.CompilerParams(num_warps=num_warps, num_stages=num_stages),
         interpret=interpret,
     )(*inputs)
     return (outs[0], t_out, outs[1]) if write_input else (outs[0], t_out)
@@ -270,15 +285,16 @@ def denoise(
     n_groups: int = 8,
     dtype=jnp.bfloat16,
     interpret: bool = False,
+    **tuning,
 ) -> jax.Array:
     """ConditionalUnet1D's forward pass for one sample, from its params and every block's precomputed FiLM.
 
     params: ``prepare(params["denoiser"], Da)`` of a policy's params (any float dtype: the kernels cast what they
     load); sample: (1, T, Da) with T <= ROWS; films: (1, F), ``pack_films`` of what ``ConditionalUnet1D.films``
-    returns. Returns (1, T, Da) in ``dtype``.
+    returns. tuning: ``conv``'s max_chunk, num_warps, num_stages for every kernel. Returns (1, T, Da) in ``dtype``.
     """
     _, horizon, action_dim = sample.shape
-    run = functools.partial(conv, n_groups=n_groups, dtype=dtype, interpret=interpret)
+    run = functools.partial(conv, n_groups=n_groups, dtype=dtype, interpret=interpret, **tuning)
     film_offsets, offset = {}, 0
     for name, dim in ConditionalUnet1D(down_dims).residual_blocks():
         film_offsets[name], offset = offset, offset + 2 * dim
