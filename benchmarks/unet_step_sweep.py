@@ -1,8 +1,8 @@
 r"""The two-view U-Net's batch-1 denoising step: XLA against the Triton kernels of dp_jax.models.unet1d_pallas,
 over a grid of kernel settings, on one GPU.
 
-  python benchmarks/unet_step_sweep.py [--chunks=64,128,256] [--warps=4,8] [--stages=2,3] [--calls=50] \
-      [--out=sweep.json] [--commit=SHA]
+  python benchmarks/unet_step_sweep.py [--chunks=64,128,256] [--warps=4,8] [--stages=2,3] [--programs=128,512] \
+      [--calls=50] [--out=sweep.json] [--commit=SHA]
 
 Each row times one jitted call of 16 denoising steps in a ``lax.scan`` (as the exported sampler runs them, without
 the DDIM arithmetic) with random weights in bf16 and every block's FiLM precomputed, and reports ms per step
@@ -33,6 +33,9 @@ from dp_jax.models.unet1d import ConditionalUnet1D
 _CHUNKS = flags.DEFINE_list("chunks", ["64", "128", "256"], "max_chunk values (input channels per loop step).")
 _WARPS = flags.DEFINE_list("warps", ["4", "8"], "Triton warps per program.")
 _STAGES = flags.DEFINE_list("stages", ["2", "3"], "Triton software-pipelining stages.")
+_PROGRAMS = flags.DEFINE_list(
+    "programs", ["128", "512"], "target_programs values (split-K until about this many)."
+)
 _CALLS = flags.DEFINE_integer("calls", 50, "Timed calls per row (after 3 warm-up calls).")
 _OUT = flags.DEFINE_string("out", None, "JSON output path (rewritten after every row).")
 _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
@@ -108,11 +111,11 @@ def main(argv):
     add({"denoiser": "xla", "ms_per_step": time_call(xla, params, films, x) / STEPS})
     prepared = unet1d_pallas.prepare(params, ACTION_DIM)
     packed = unet1d_pallas.pack_films(films, net.down_dims)
-    grid = itertools.product(map(int, _CHUNKS.value), map(int, _WARPS.value), map(int, _STAGES.value))
-    for chunk, warps, stages in grid:
+    grid = itertools.product(*(map(int, f.value) for f in (_CHUNKS, _WARPS, _STAGES, _PROGRAMS)))
+    for chunk, warps, stages, programs in grid:
         fused = functools.partial(
             unet1d_pallas.denoise, down_dims=net.down_dims, n_groups=net.n_groups, dtype=jnp.bfloat16,
-            max_chunk=chunk, num_warps=warps, num_stages=stages, interpret=_INTERPRET.value,
+            max_chunk=chunk, num_warps=warps, num_stages=stages, target_programs=programs, interpret=_INTERPRET.value,
         )  # fmt: skip
         fn = jax.jit(lambda p, f, x, fused=fused: scan_steps(lambda x, f: fused(p, x, f), f, x))
         try:

@@ -32,26 +32,28 @@ def test_pallas_denoise_equals_flax_unet(horizon=16):
 
 
 def test_conv_kernel_transposed_and_its_input_copy():
-    """A transposed conv doubles 5 valid rows to 10 and leaves the padding rows zero; write_input returns the
-    prologue's input (here Mish(GroupNorm(x)) + r) exactly as the kernel multiplied it."""
+    """A transposed conv doubles 5 valid rows to 10 and leaves the padding rows zero, split over the input's 4
+    GroupNorm groups (each program computes its group's statistics alone); write_input returns the prologue's
+    input (here Mish(GroupNorm(x)) + the sum of r's two partial sums) exactly as the kernels multiplied it."""
     k = jax.random.split(jax.random.PRNGKey(1), 6)
     c, c_out = 32, 16
-    x = jnp.zeros((unet1d_pallas.ROWS, c)).at[:5].set(jax.random.normal(k[0], (5, c)))
-    r = jnp.zeros((unet1d_pallas.ROWS, c)).at[:5].set(jax.random.normal(k[1], (5, c)))
+    x = jnp.zeros((1, unet1d_pallas.ROWS, c)).at[0, :5].set(jax.random.normal(k[0], (5, c)))
+    r = jnp.zeros((2, unet1d_pallas.ROWS, c)).at[:, :5].set(jax.random.normal(k[1], (2, 5, c)))  # 2 partial sums
     gamma, beta = jax.random.normal(k[2], (c,)), jax.random.normal(k[3], (c,))
     w, b = 0.1 * jax.random.normal(k[4], (4, c, c_out)), jax.random.normal(k[5], (c_out,))
     source = unet1d_pallas.Source(x, gamma, beta, residual=r)
     y, t_out, built = unet1d_pallas.conv(
         [source], w, b, t_in=5, stride=2, transposed=True, n_groups=4, write_input=True, dtype=jnp.float32,
-        interpret=True,
+        interpret=True, max_chunk=8, target_programs=8,
     )  # fmt: skip
-    groups = x[:5].reshape(5, 4, c // 4)
+    groups = x[0, :5].reshape(5, 4, c // 4)
     mean, var = groups.mean(axis=(0, 2), keepdims=True), groups.var(axis=(0, 2), keepdims=True)
     h = ((groups - mean) / jnp.sqrt(var + 1e-5)).reshape(5, c) * gamma + beta
-    h = h * jnp.tanh(jax.nn.softplus(h)) + r[:5]
-    np.testing.assert_allclose(np.asarray(built[:5]), np.asarray(h), atol=1e-5)
-    assert not np.asarray(built[5:]).any()
+    h = h * jnp.tanh(jax.nn.softplus(h)) + r[0, :5] + r[1, :5]
+    np.testing.assert_allclose(np.asarray(built[0, :5]), np.asarray(h), atol=1e-5)
+    assert not np.asarray(built[0, 5:]).any()
     want = ConvTranspose1d(c_out).apply({"params": {"kernel": w, "bias": b}}, h[None])[0]
-    assert t_out == 10
+    assert t_out == 10 and y.shape[0] == 4  # one tile of 16 channels x 4 splits (a GroupNorm group each)
+    y = y.sum(axis=0)  # the partial sums of the split-K programs
     np.testing.assert_allclose(np.asarray(y[:10]), np.asarray(want), atol=1e-4)
     assert not np.asarray(y[10:]).any()

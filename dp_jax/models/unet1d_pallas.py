@@ -5,11 +5,13 @@ per step for the two-view image U-Net (a split-K GEMM, its partial-sum reduction
 the normalize + Mish + FiLM fusion for every convolution; benchmarks/NOTES.md), each a few microseconds. Here each
 convolution is one kernel whose *prologue* builds its input: every program reads the whole (tiny) pre-norm input
 (at most 16 x 4096 values), computes the GroupNorm statistics itself, and applies normalization, Mish, FiLM and the
-residual add on the fly before its slice of the matrix product. Each program owns ``TILE_N`` output channels, so
-the weights (the only large operand) are read once, spread over all programs.
+residual add on the fly before its slice of the matrix product. Each program owns ``TILE_N`` output channels and
+a range of whole GroupNorm groups of the input channels (split-K), so the weights (the only large operand) are read
+once, spread over ~256 programs, and each program builds only its part of the input.
 
-Every activation is stored as a (ROWS, C) array: the horizon padded to ROWS rows (rows past the valid length are
-zero), so every matrix product has the 16 rows the GPU's tensor cores need. A convolution's taps are applied
+Every activation is stored as a (P, ROWS, C) array: the P partial sums of the split-K programs (their consumers add
+them up while loading), the horizon padded to ROWS rows (rows past the valid length are zero), so every matrix
+product has the 16 rows the GPU's tensor cores need. A convolution's taps are applied
 after the product: y = sum_j S_j @ (x @ W_j), where S_j is the 0/1 matrix that shifts (and, for the stride-2 and
 transposed convolutions, subsamples or spreads) rows, so no shifted copy of the input is ever made.
 
@@ -41,11 +43,12 @@ EPS = 1e-5  # torch.nn.GroupNorm's epsilon, as in ConditionalUnet1D
 
 @dataclasses.dataclass(frozen=True)
 class Source:
-    """One input of a convolution kernel: a stored (ROWS, C) array x, used as is (``norm=False``) or as
+    """One input of a convolution kernel: a stored (P, ROWS, C) array x of P partial sums (``conv`` outputs), used
+    (summed over P) as is (``norm=False``) or as
 
     h = Mish(GroupNorm(x) * gamma + beta), then h * scale + shift when ``film`` is given (scale and shift are
     ``film[film_offset:][:C]`` and the C values after them: every block's FiLM lives in one array, so that no
-    slice of it needs a kernel of its own), then h + r when ``residual`` (r: a stored (ROWS, C) array). Several
+    slice of it needs a kernel of its own), then h + r when ``residual`` (r: a stored (P', ROWS, C) array). Several
     sources are concatenated along channels, in order.
     """
 
@@ -101,7 +104,13 @@ def _group_mask(start, chunk: int, group_size: int, n_groups: int):
     return column // group_size == group
 
 
-def _conv_kernel(*refs, kinds, chunk, taps, stride, pad, transposed, t_in, t_out, n_groups, write_input, dtype):
+def _load(ref, cols):
+    """The sum of a stored activation's partial sums, (P, ROWS, C) -> (ROWS, len(cols)) float32."""
+    return sum(ref[p, :, cols].astype(jnp.float32) for p in range(ref.shape[0]))
+
+
+def _conv_kernel(*refs, kinds, splits, chunk, taps, stride, pad, transposed, t_in, t_out, n_groups, write_input,
+                 dtype):  # fmt: skip
     refs = list(refs)
     sources = []
     for channels, norm, film_offset, residual in kinds:
@@ -113,73 +122,78 @@ def _conv_kernel(*refs, kinds, chunk, taps, stride, pad, transposed, t_in, t_out
     w_ref, b_ref, y_ref = refs[:3]
     input_ref = refs[3] if write_input else None
 
-    program = pl.program_id(0)
+    tile, split = pl.program_id(0), pl.program_id(1)
     rows_valid = (jnp.arange(ROWS) < t_in)[:, None]
     precision = jax.lax.Precision.HIGHEST if dtype == jnp.float32 else None
-    partial = [jnp.zeros((ROWS, TILE_N), jnp.float32) for _ in range(taps)]  # x @ W_j, before the shift
-    offset = 0
-    for channels, x_ref, gamma_ref, beta_ref, film_ref, film_offset, res_ref in sources:
-        if gamma_ref is not None:
-            group_size = channels // n_groups
+    offset = first_split = 0  # the source's first kernel row and first split
+    for (channels, x_ref, gamma_ref, beta_ref, film_ref, film_offset, res_ref), n_splits in zip(sources, splits):
+        span = channels // n_splits  # input channels per split of this source (whole GroupNorm groups)
 
-            def stats_step(i, sums, x_ref=x_ref, group_size=group_size):
-                x = jnp.where(rows_valid, x_ref[:, pl.ds(i * chunk, chunk)].astype(jnp.float32), 0.0)
-                hit = _group_mask(i * chunk, chunk, group_size, n_groups)  # a chunk may span several groups
-                col_sum, col_sq = jnp.sum(x, axis=0)[None], jnp.sum(x * x, axis=0)[None]
-                return (
-                    sums[0] + jnp.sum(jnp.where(hit, col_sum, 0.0), axis=1),
-                    sums[1] + jnp.sum(jnp.where(hit, col_sq, 0.0), axis=1),
-                )
-
-            zeros = jnp.zeros((n_groups,), jnp.float32)
-            total, total_sq = jax.lax.fori_loop(0, channels // chunk, stats_step, (zeros, zeros))
-            count = float(t_in * group_size)
-            mean = total / count
-            rstd = jax.lax.rsqrt(jnp.maximum(total_sq / count - mean * mean, 0.0) + EPS)
-        else:
+        @pl.when((split >= first_split) & (split < first_split + n_splits))
+        def _(channels=channels, x_ref=x_ref, gamma_ref=gamma_ref, beta_ref=beta_ref, film_ref=film_ref,
+              film_offset=film_offset, res_ref=res_ref, offset=offset, first_split=first_split, span=span):  # fmt: skip
+            start = (split - first_split) * span  # this program's first input channel of the source
             mean = rstd = None
+            if gamma_ref is not None:  # statistics of the groups within [start, start + span)
+                group_size = channels // n_groups
 
-        def step(i, partial, channels=channels, x_ref=x_ref, gamma_ref=gamma_ref, beta_ref=beta_ref,
-                 film_ref=film_ref, film_offset=film_offset, res_ref=res_ref, offset=offset, mean=mean,
-                 rstd=rstd):  # fmt: skip
-            cols = pl.ds(i * chunk, chunk)
-            x = x_ref[:, cols].astype(jnp.float32)
-            if gamma_ref is not None:
-                hit = _group_mask(i * chunk, chunk, channels // n_groups, n_groups)
-                m = jnp.sum(jnp.where(hit, mean[:, None], 0.0), axis=0)  # each column's group statistics
-                s = jnp.sum(jnp.where(hit, rstd[:, None], 0.0), axis=0) * gamma_ref[cols].astype(jnp.float32)
-                x = (x - m[None]) * s[None] + beta_ref[cols].astype(jnp.float32)[None]
-                x = _mish(x)
-                if film_ref is not None:
-                    scale = film_ref[pl.ds(film_offset + i * chunk, chunk)].astype(jnp.float32)
-                    shift = film_ref[pl.ds(film_offset + channels + i * chunk, chunk)].astype(jnp.float32)
-                    x = x * scale[None] + shift[None]
-                if res_ref is not None:
-                    x = x + res_ref[:, cols].astype(jnp.float32)
-            x = jnp.where(rows_valid, x, 0.0).astype(dtype)
-            if input_ref is not None:
+                def stats_step(i, sums):
+                    c = start + i * chunk
+                    x = jnp.where(rows_valid, _load(x_ref, pl.ds(c, chunk)), 0.0)
+                    hit = _group_mask(c, chunk, group_size, n_groups)  # a chunk may span several groups
+                    col_sum, col_sq = jnp.sum(x, axis=0)[None], jnp.sum(x * x, axis=0)[None]
+                    return (
+                        sums[0] + jnp.sum(jnp.where(hit, col_sum, 0.0), axis=1),
+                        sums[1] + jnp.sum(jnp.where(hit, col_sq, 0.0), axis=1),
+                    )
 
-                @pl.when(program == 0)
-                def _():
-                    input_ref[:, pl.ds(offset + i * chunk, chunk)] = x.astype(input_ref.dtype)
+                zeros = jnp.zeros((n_groups,), jnp.float32)
+                total, total_sq = jax.lax.fori_loop(0, span // chunk, stats_step, (zeros, zeros))
+                count = float(t_in * group_size)
+                mean = total / count
+                rstd = jax.lax.rsqrt(jnp.maximum(total_sq / count - mean * mean, 0.0) + EPS)
 
-            w_rows = pl.ds(offset + i * chunk, chunk)
-            w_cols = pl.ds(program * TILE_N, TILE_N)
-            return [
-                p + plt.dot(x, w_ref[j, w_rows, w_cols].astype(dtype), precision=precision)
-                for j, p in enumerate(partial)
-            ]
+            def step(i, partial):
+                c = start + i * chunk
+                cols = pl.ds(c, chunk)
+                x = _load(x_ref, cols)
+                if gamma_ref is not None:
+                    hit = _group_mask(c, chunk, channels // n_groups, n_groups)
+                    m = jnp.sum(jnp.where(hit, mean[:, None], 0.0), axis=0)  # each column's group statistics
+                    s = jnp.sum(jnp.where(hit, rstd[:, None], 0.0), axis=0) * gamma_ref[cols].astype(jnp.float32)
+                    x = _mish((x - m[None]) * s[None] + beta_ref[cols].astype(jnp.float32)[None])
+                    if film_ref is not None:
+                        scale = film_ref[pl.ds(film_offset + c, chunk)].astype(jnp.float32)
+                        shift = film_ref[pl.ds(film_offset + channels + c, chunk)].astype(jnp.float32)
+                        x = x * scale[None] + shift[None]
+                    if res_ref is not None:
+                        x = x + _load(res_ref, cols)
+                x = jnp.where(rows_valid, x, 0.0).astype(dtype)
+                if input_ref is not None:
 
-        partial = jax.lax.fori_loop(0, channels // chunk, step, partial)
+                    @pl.when(tile == 0)
+                    def _():
+                        input_ref[0, :, pl.ds(offset + c, chunk)] = x.astype(input_ref.dtype)
+
+                w_rows, w_cols = pl.ds(offset + c, chunk), pl.ds(tile * TILE_N, TILE_N)
+                return [
+                    p + plt.dot(x, w_ref[j, w_rows, w_cols].astype(dtype), precision=precision)
+                    for j, p in enumerate(partial)
+                ]
+
+            partial = [jnp.zeros((ROWS, TILE_N), jnp.float32) for _ in range(taps)]  # x @ W_j, before the shift
+            partial = jax.lax.fori_loop(0, span // chunk, step, partial)
+            y = jnp.zeros((ROWS, TILE_N), jnp.float32)
+            for j, p in enumerate(partial):
+                tap = taps - 1 - j if transposed else j  # the transposed conv correlates with the flipped kernel
+                shift = _shift_matrix(tap, t_in, t_out, stride, pad, transposed)
+                y = y + plt.dot(shift, p, precision=jax.lax.Precision.HIGHEST)
+            bias = b_ref[pl.ds(tile * TILE_N, TILE_N)].astype(jnp.float32)
+            y = y + jnp.where(split == 0, bias, 0.0)[None]  # the bias once, in the first partial sum
+            y_ref[0] = jnp.where((jnp.arange(ROWS) < t_out)[:, None], y, 0.0).astype(y_ref.dtype)
+
         offset += channels
-
-    y = jnp.zeros((ROWS, TILE_N), jnp.float32)
-    for j, p in enumerate(partial):
-        tap = taps - 1 - j if transposed else j  # the transposed convolution correlates with the flipped kernel
-        shift = _shift_matrix(tap, t_in, t_out, stride, pad, transposed)
-        y = y + plt.dot(shift, p, precision=jax.lax.Precision.HIGHEST)
-    y = y + b_ref[pl.ds(program * TILE_N, TILE_N)].astype(jnp.float32)[None]
-    y_ref[...] = jnp.where((jnp.arange(ROWS) < t_out)[:, None], y, 0.0).astype(y_ref.dtype)
+        first_split += n_splits
 
 
 def conv(
@@ -197,14 +211,16 @@ def conv(
     max_chunk: int = MAX_CHUNK,
     num_warps: int = 4,
     num_stages: int = 2,
+    target_programs: int = 256,
 ):
     """One convolution (``Conv1d`` with padding k // 2, or ``ConvTranspose1d(k, 2, 1)``) of the concatenated sources.
 
     kernel: (k, sum of source channels, C_out) with C_out a multiple of TILE_N; bias: (C_out,). t_in: valid rows
-    of the input. Returns y: (ROWS, C_out) in ``dtype`` (valid rows: t_out), and with ``write_input`` also the
-    input as built by the prologue, (ROWS, sum of channels) (written by program 0). max_chunk, num_warps and
-    num_stages tune the kernel (input channels per loop step; Triton's warps per program and software-pipelining
-    stages).
+    of the input. The input channels are split over programs (split-K, whole GroupNorm groups per split) until
+    about ``target_programs`` run, so y comes as partial sums: (P, ROWS, C_out) in ``dtype`` whose sum over P is
+    the output (valid rows: t_out); consumers (a Source) add them up as they load. With ``write_input`` also the
+    input as built by the prologue, (1, ROWS, sum of channels). max_chunk, num_warps and num_stages tune the loop
+    (input channels per step; Triton's warps per program and software-pipelining stages).
     """
     taps, c_in, c_out = kernel.shape
     if sum(s.channels for s in sources) != c_in or c_out % TILE_N:
@@ -218,9 +234,18 @@ def conv(
     chunk = max_chunk
     for s in sources:
         chunk = math.gcd(chunk, s.channels)
+    n_tiles = c_out // TILE_N
+    wanted = max(1, target_programs // (n_tiles * len(sources)))  # splits per source
+    splits = []
+    for s in sources:
+        n = 1
+        while 2 * n <= wanted and (s.channels // (2 * n)) % chunk == 0 and (not s.norm or n_groups % (2 * n) == 0):
+            n *= 2
+        splits.append(n)
     body = functools.partial(
         _conv_kernel,
         kinds=tuple(s.kinds() for s in sources),
+        splits=tuple(splits),
         chunk=chunk,
         taps=taps,
         stride=stride,
@@ -232,17 +257,17 @@ def conv(
         write_input=write_input,
         dtype=dtype,
     )
-    out_shape = [jax.ShapeDtypeStruct((ROWS, c_out), dtype)]
-    out_specs = [pl.BlockSpec((ROWS, TILE_N), lambda n: (0, n))]
+    out_shape = [jax.ShapeDtypeStruct((sum(splits), ROWS, c_out), dtype)]
+    out_specs = [pl.BlockSpec((1, ROWS, TILE_N), lambda n, k: (k, 0, n))]
     if write_input:
-        out_shape.append(jax.ShapeDtypeStruct((ROWS, c_in), dtype))
-        out_specs.append(pl.BlockSpec((ROWS, c_in), lambda n: (0, 0)))
+        out_shape.append(jax.ShapeDtypeStruct((1, ROWS, c_in), dtype))
+        out_specs.append(pl.BlockSpec((1, ROWS, c_in), lambda n, k: (0, 0, 0)))
     inputs = [a for s in sources for a in s.arrays()] + [kernel, bias]
     outs = pl.pallas_call(
         body,
         out_shape=out_shape,
-        grid=(c_out // TILE_N,),
-        in_specs=[pl.BlockSpec(a.shape, lambda n, nd=a.ndim: (0,) * nd) for a in inputs],
+        grid=(n_tiles, sum(splits)),
+        in_specs=[pl.BlockSpec(a.shape, lambda n, k, nd=a.ndim: (0,) * nd) for a in inputs],
         out_specs=out_specs,
         compiler_params=plt.CompilerParams(num_warps=num_warps, num_stages=num_stages),
         interpret=interpret,
@@ -317,7 +342,7 @@ def denoise(
         y1, _ = run([h], p["block1"]["Conv1d_0"]["kernel"], p["block1"]["Conv1d_0"]["bias"], t_in=t)
         return norm_source(y1, p["block1"]["GroupNorm_0"], residual=residual), block_input
 
-    x = jnp.pad(sample[0].astype(dtype), ((0, ROWS - horizon), (0, -action_dim % TILE_N)))
+    x = jnp.pad(sample.astype(dtype), ((0, 0), (0, ROWS - horizon), (0, -action_dim % TILE_N)))
     sources, t = [Source(x)], horizon
     skips = []
     n_down = len(down_dims) - 1
@@ -348,4 +373,4 @@ def denoise(
     y, _ = run(
         [norm_source(y, f["GroupNorm_0"])], params["final_conv"]["kernel"], params["final_conv"]["bias"], t_in=t
     )
-    return y[None, :horizon, :action_dim]
+    return jnp.sum(y, axis=0, dtype=jnp.float32)[None, :horizon, :action_dim].astype(dtype)
