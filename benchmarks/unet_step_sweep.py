@@ -1,7 +1,7 @@
 r"""The two-view U-Net's batch-1 denoising step: XLA against the Triton kernels of dp_jax.models.unet1d_pallas,
 over a grid of kernel settings, on one GPU.
 
-  python benchmarks/unet_step_sweep.py [--chunks=64,128,256] [--warps=4,8] [--stages=2,3] [--programs=128,512] \
+  python benchmarks/unet_step_sweep.py [--chunks=128,256] [--warps=4,8] [--stages=3] [--programs=128,512] \
       [--calls=50] [--out=sweep.json] [--commit=SHA]
 
 Each row times one jitted call of 16 denoising steps in a ``lax.scan`` (as the exported sampler runs them, without
@@ -30,9 +30,9 @@ from dp_jax import cli, train
 from dp_jax.models import unet1d_pallas
 from dp_jax.models.unet1d import ConditionalUnet1D
 
-_CHUNKS = flags.DEFINE_list("chunks", ["64", "128", "256"], "max_chunk values (input channels per loop step).")
+_CHUNKS = flags.DEFINE_list("chunks", ["128", "256"], "max_chunk values (input channels per loop step).")
 _WARPS = flags.DEFINE_list("warps", ["4", "8"], "Triton warps per program.")
-_STAGES = flags.DEFINE_list("stages", ["2", "3"], "Triton software-pipelining stages.")
+_STAGES = flags.DEFINE_list("stages", ["3"], "Triton software-pipelining stages.")
 _PROGRAMS = flags.DEFINE_list(
     "programs", ["128", "512"], "target_programs values (split-K until about this many)."
 )
