@@ -26,8 +26,8 @@ from dp_jax import checkpoint, cli
 from dp_jax.evaluate import load_policy
 from dp_jax.runtime import MANIFEST, sha256
 
-# What the actions mean and how often the policy runs, per task.
 TRITON_CALL = "__gpu$xla.gpu.triton"  # the custom call of Pallas' Triton kernels (fused_denoiser)
+# What the actions mean and how often the policy runs, per task.
 TASKS = {
     "pusht": {
         "action_meaning": "absolute pusher target (x, y) in pixels of the 512x512 workspace",
