@@ -35,9 +35,7 @@ from dp_jax.models.unet1d import ConditionalUnet1D
 
 ROWS = 16  # stored rows of every activation (the tensor cores' smallest matrix height)
 TILE_N = 16  # output channels per program
-MAX_CHUNK = (
-    64  # input channels per step of a kernel's loop, at most (a power of 2; every source's width is a multiple)
-)
+MAX_CHUNK = 256  # input channels per loop step, at most (a power of 2); fewer, longer steps: benchmarks/NOTES.md
 EPS = 1e-5  # torch.nn.GroupNorm's epsilon, as in ConditionalUnet1D
 
 
