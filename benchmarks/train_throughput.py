@@ -89,7 +89,7 @@ def measure_config(config, calls: int) -> dict:
     n_steps = calls * config.train.steps_per_call
     return {
         "batch_size": config.train.batch_size,
-        "n_params": sum(int(np.prod(shape)) for shape in state.layout.shapes),
+        "n_params": state.layout.n_params,
         "compile_s": compile_s,
         "ms_per_step": 1e3 * wall / n_steps,
         "samples_per_s": n_steps * config.train.batch_size / wall,

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import datetime
 import json
-import math
 import os
 import sys
 import time
@@ -106,7 +105,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
         print(f"resumed from {workdir / 'checkpoints' / str(ckpt.latest_step())}")
     else:
         state = jax.jit(init, out_shardings=shardings)(rng)
-    n_params = sum(math.prod(shape) for shape in state.layout.shapes)
+    n_params = state.layout.n_params
     device_data = training.replicate(data.device_data, mesh)
     train_step = training.make_train_step(policy, optimizer, config, mesh, shardings)
     val_loss = None

@@ -14,6 +14,7 @@ of a few hundred floats (benchmarks/NOTES.md, session 8). The model sees the tre
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -54,10 +55,15 @@ class ParamLayout:
     groups: tuple[tuple[str, tuple[int, ...]], ...]
 
     @property
+    def n_params(self) -> int:
+        """Parameters in the tree (the vectors' padding not counted)."""
+        return sum(math.prod(shape) for shape in self.shapes)
+
+    @property
     def sizes(self) -> tuple[tuple[str, int], ...]:
         """((name, padded vector length), ...) in the order of groups."""
         return tuple(
-            (name, -(-sum(int(np.prod(self.shapes[i])) for i in idx) // FLAT_PAD_MULTIPLE) * FLAT_PAD_MULTIPLE)
+            (name, -(-sum(math.prod(self.shapes[i]) for i in idx) // FLAT_PAD_MULTIPLE) * FLAT_PAD_MULTIPLE)
             for name, idx in self.groups
         )
 
@@ -167,14 +173,19 @@ def create_train_state(
 ) -> TrainState:
     init_rng, state_rng = jax.random.split(rng)
     params = policy.init(init_rng, example_obs)
-    layout = ParamLayout.of(params, decay_mask(policy, params))
+    return train_state_of(params, decay_mask(policy, params), optimizer, state_rng)
+
+
+def train_state_of(params, mask, optimizer: optax.GradientTransformation, rng: jax.Array) -> TrainState:
+    """The step-0 train state of a float32 parameter tree; mask: like params, True where weight decay applies."""
+    layout = ParamLayout.of(params, mask)
     flat = layout.ravel(params)
     return TrainState(
         step=jnp.zeros((), jnp.int32),
         flat_params=flat,
         flat_ema=jax.tree.map(lambda p: jnp.array(p, copy=True), flat),  # own buffers: the state is donated
         opt_state=optimizer.init(flat),
-        rng=jax.random.key_data(state_rng),
+        rng=jax.random.key_data(rng),
         layout=layout,
     )
 

@@ -15,20 +15,6 @@ from dp_jax.policy import DiffusionPolicy
 TO = 2
 
 
-def _state(tree, mask, optimizer):
-    """A train state over `tree`, built the way create_train_state builds one."""
-    layout = training.ParamLayout.of(tree, mask)
-    flat = layout.ravel(tree)
-    return training.TrainState(
-        step=jnp.zeros((), jnp.int32),
-        flat_params=flat,
-        flat_ema=jax.tree.map(jnp.copy, flat),
-        opt_state=optimizer.init(flat),
-        rng=jnp.zeros((2,), jnp.uint32),
-        layout=layout,
-    )
-
-
 def test_layout_round_trips_pads_and_chunks_the_leaves():
     rng = np.random.default_rng(0)
     tree = {f"w{i:03d}": rng.normal(size=(i % 7 + 1, 3)).astype(np.float32) for i in range(150)}
@@ -63,7 +49,7 @@ def test_flat_update_equals_per_leaf_adamw_and_ema(backbone):
     params = jax.tree.map(lambda x: x.astype(np.float32), params)
     mask = weight_decay_mask(params) if backbone == "transformer" else jax.tree.map(lambda _: True, params)
     optimizer = training.make_optimizer(config)
-    state = _state(params, mask, optimizer)
+    state = training.train_state_of(params, mask, optimizer, jax.random.PRNGKey(0))
     # The reference: optax.adamw over the tree with the same mask (the transformer's is the reference code's).
     o = config.optim
     tree_opt = optax.adamw(
