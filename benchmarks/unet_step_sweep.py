@@ -125,11 +125,10 @@ def main(argv):
             ValueError,
         ) as e:  # a setting Triton cannot compile is a row, not a stop
             add({"denoiser": "triton", "max_chunk": chunk, "num_warps": warps, "num_stages": stages,
-                 "error": str(e).splitlines()[0][:200]})  # fmt: skip
+                 "target_programs": programs, "error": str(e).splitlines()[0][:200]})  # fmt: skip
             continue
-        add(
-            {"denoiser": "triton", "max_chunk": chunk, "num_warps": warps, "num_stages": stages, "ms_per_step": ms}
-        )
+        add({"denoiser": "triton", "max_chunk": chunk, "num_warps": warps, "num_stages": stages,
+             "target_programs": programs, "ms_per_step": ms})  # fmt: skip
 
 
 if __name__ == "__main__":
