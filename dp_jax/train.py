@@ -124,8 +124,29 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
     lr_schedule = training.learning_rate_schedule(config)
     t = config.train
     step = start_step = int(state.step)
+    final_eval = bool(config.eval.every_steps or config.eval.at_end)
+
+    def evaluate_at(step, missing_only=False):  # called only when evaluation is configured (`evaluate` imported)
+        for i, (env, out_dir) in enumerate(evaluate.eval_dirs(workdir, step, config)):
+            if missing_only and (out_dir / "results.json").exists():
+                continue
+            result = evaluate.evaluate_policy(
+                policy, state.ema_params, config, out_dir, num_episodes=config.eval.num_episodes, env=env
+            )
+            tag = "eval" if i == 0 else f"eval_{env}"
+            writer.add_scalar(f"{tag}/mean_score", result["mean_score"], step)
+            writer.add_scalar(f"{tag}/success_rate", result["success_rate"], step)
+            print(
+                f"step {step}: mean_score {result['mean_score']:.3f}, success_rate "
+                f"{result['success_rate']:.3f} over {result['n_episodes']} episodes ({result['env']}); "
+                f"results in {out_dir}",
+                flush=True,
+            )
+
     if step >= t.num_steps:
         print(f"{workdir}: already trained to step {step} (config.train.num_steps={t.num_steps})")
+        if final_eval:
+            evaluate_at(step, missing_only=True)  # a run stopped during its final evaluation: this finishes it
     print(
         f"{policy.net.denoiser.__class__.__name__}: {n_params / 1e6:.2f}M parameters; "
         f"{data.n_train_windows} training windows from {data.n_train_episodes} episodes; "
@@ -176,22 +197,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
         if step % t.checkpoint_every == 0 or step >= t.num_steps:
             ckpt.save(step, state, config_json, meta_json)
         periodic = config.eval.every_steps and step % config.eval.every_steps == 0
-        if periodic or (step >= t.num_steps and (config.eval.every_steps or config.eval.at_end)):
-            from dp_jax import evaluate
-
-            for i, (env, out_dir) in enumerate(evaluate.eval_dirs(workdir, step, config)):
-                result = evaluate.evaluate_policy(
-                    policy, state.ema_params, config, out_dir, num_episodes=config.eval.num_episodes, env=env
-                )
-                tag = "eval" if i == 0 else f"eval_{env}"
-                writer.add_scalar(f"{tag}/mean_score", result["mean_score"], step)
-                writer.add_scalar(f"{tag}/success_rate", result["success_rate"], step)
-                print(
-                    f"step {step}: mean_score {result['mean_score']:.3f}, success_rate "
-                    f"{result['success_rate']:.3f} over {result['n_episodes']} episodes ({result['env']}); "
-                    f"results in {out_dir}",
-                    flush=True,
-                )
+        if periodic or (step >= t.num_steps and final_eval):
+            evaluate_at(step)
         paused_s += time.time() - t_pause
         if time_limit_s and step < t.num_steps and time.time() - t_start >= time_limit_s:
             if step % t.checkpoint_every:

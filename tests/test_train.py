@@ -72,6 +72,18 @@ def test_smoke_train_is_killed_resumes_and_evaluates(tmp_path):
     assert summary["train_steps"] == max(60, killed_at[-1])
     assert (workdir / "tb").is_dir() and any((workdir / "tb").iterdir())
 
+    # 2b. A run stopped during its final evaluation: the same command evaluates what is missing, and only that.
+    (workdir / f"eval_{final}" / "results.json").unlink()
+    mjx_written = (workdir / f"eval_{final}_pusht_mjx" / "results.json").stat().st_mtime_ns
+    r = _run(_train_cmd(workdir, "--config.train.num_steps=60", "--config.eval.at_end=true", envs))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (
+        "already trained to step" in r.stdout
+        and f"(pusht_gym); results in {workdir / f'eval_{final}'}" in r.stdout
+    )
+    assert json.loads((workdir / f"eval_{final}" / "results.json").read_text())["n_episodes"] == 2
+    assert (workdir / f"eval_{final}_pusht_mjx" / "results.json").stat().st_mtime_ns == mjx_written
+
     # 3. The evaluation command loads the checkpoint without the config file and rolls out in gym-pusht.
     r = _run([sys.executable, "-m", "dp_jax.evaluate", f"--workdir={workdir}", "--num_episodes=2"])
     assert r.returncode == 0, r.stderr[-2000:]
