@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.robosuite_setup import robosuite_python
+from envs.robosuite_setup import robosuite_python, worker_env
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 # Policy observation key -> robosuite observation key, where they differ (robomimic renamed object-state).
@@ -41,9 +41,6 @@ class Worker:
 
     def __init__(self, python: str | None = None):
         self.python = python or robosuite_python()
-        env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # one core per worker: many
-            env.setdefault(var, "1")  # workers each running a BLAS thread pool per core oversubscribe the CPU
         self.log = tempfile.TemporaryFile()  # noqa: SIM115 (the worker's stderr, closed in close())
         self.proc = subprocess.Popen(
             [self.python, "-m", "envs.robosuite_worker"],
@@ -51,7 +48,7 @@ class Worker:
             stdout=subprocess.PIPE,
             stderr=self.log,
             cwd=REPO_ROOT,
-            env=env,
+            env=worker_env(),
         )
 
     def send(self, *request) -> None:

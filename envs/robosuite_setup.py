@@ -31,6 +31,16 @@ def robosuite_python() -> str:
     return str(venv_python) if venv_python.exists() else sys.executable
 
 
+def worker_env() -> dict[str, str]:
+    """The environment of a robosuite process started from this one: the repository importable, MuJoCo on EGL
+    unless MUJOCO_GL says otherwise, and one BLAS thread unless set (many workers, each running a BLAS pool per
+    core for the controller's linear algebra, oversubscribe the CPU)."""
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        env.setdefault(var, "1")
+    return env
+
+
 def robomimic_requirements() -> list[str]:
     """The ``robomimic`` extra of pyproject.toml (robosuite, MuJoCo 3.3, numpy < 2, h5py, tqdm)."""
     project = tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())["project"]

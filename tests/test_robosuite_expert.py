@@ -86,3 +86,20 @@ def test_make_demos_without_robosuite_fails_in_one_line(tmp_path):
 def test_make_demos_images_only_for_robosuite_tasks(tmp_path):
     run = _make_demos("--task=lift_mjx", "--images", f"--out={tmp_path / 'x.zarr'}")
     assert run.returncode == 2 and "--images" in run.stderr.strip().splitlines()[-1]
+
+
+def test_robosuite_processes_get_one_blas_thread_unless_set(tmp_path):
+    """make_demos starts the expert (and so its worker pool) with the repository importable and one BLAS thread per
+    process, keeping a count the caller set (envs.robosuite_setup.worker_env, shared with the evaluation workers)."""
+    fake = tmp_path / "python"  # stands in for robosuite's interpreter: passes the import check, records its env
+    fake.write_text(f'#!/bin/bash\n[ "$1" = -c ] && exit 0\nenv -0 > {tmp_path / "env"}\n')
+    fake.chmod(0o755)
+    threads = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    env = {k: v for k, v in os.environ.items() if k not in threads}
+    env.update(DP_JAX_ROBOSUITE_PYTHON=str(fake), MKL_NUM_THREADS="3")
+    cmd = [sys.executable, str(REPO_ROOT / "tools" / "make_demos.py"), "--task=square", "--n=1", "--workers=4"]
+    run = subprocess.run([*cmd, f"--out={tmp_path / 'x.hdf5'}"], check=False, env=env, cwd=REPO_ROOT)
+    assert run.returncode == 0
+    seen = dict(item.split("=", 1) for item in (tmp_path / "env").read_text().split("\0") if item)
+    assert [seen[v] for v in threads] == ["1", "1", "3"]
+    assert seen["PYTHONPATH"] == str(REPO_ROOT)

@@ -94,7 +94,7 @@ def run_robosuite_expert(args) -> int:
     """Run envs/robosuite_expert.py under envs.robosuite_setup.robosuite_python(); returns its exit code."""
     import subprocess
 
-    from envs.robosuite_setup import robosuite_python
+    from envs.robosuite_setup import robosuite_python, worker_env
 
     python = robosuite_python()
     check = subprocess.run([python, "-c", "import robosuite, h5py, tqdm"], check=False, capture_output=True)
@@ -107,8 +107,7 @@ def run_robosuite_expert(args) -> int:
     cmd += [f"--seed={args.seed}", f"--max_steps={args.n_steps or 400}", f"--workers={args.workers}"]
     cmd += ["--images"] * args.images + ["--overwrite"] * args.overwrite
     cmd += [f"--max_attempts={args.max_attempts}"] if args.max_attempts is not None else []
-    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-    return subprocess.run(cmd, check=False, cwd=REPO_ROOT, env=env).returncode
+    return subprocess.run(cmd, check=False, cwd=REPO_ROOT, env=worker_env()).returncode
 
 
 def episodes_from_rollout(rollout: dict, post_success_steps: int):
