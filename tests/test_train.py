@@ -28,8 +28,10 @@ def _train_cmd(workdir, *overrides):
     ]
 
 
-def _run(cmd, timeout=300):
-    return subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=timeout)
+def _run(cmd, timeout=300, **env):
+    return subprocess.run(
+        cmd, check=False, cwd=ROOT, env=dict(ENV, **env), capture_output=True, text=True, timeout=timeout
+    )
 
 
 def _finished_steps(workdir: Path) -> list[int]:
@@ -72,11 +74,14 @@ def test_smoke_train_is_killed_resumes_and_evaluates(tmp_path):
     assert summary["train_steps"] == max(60, killed_at[-1])
     assert (workdir / "tb").is_dir() and any((workdir / "tb").iterdir())
 
-    # 2b. A run stopped during its final evaluation: the same command evaluates what is missing, and only that.
+    # 2b. A run stopped during its final evaluation: the same command evaluates what is missing, and only that;
+    #     what it compiles lands in the persistent compilation cache under $XDG_CACHE_HOME.
     (workdir / f"eval_{final}" / "results.json").unlink()
     mjx_written = (workdir / f"eval_{final}_pusht_mjx" / "results.json").stat().st_mtime_ns
-    r = _run(_train_cmd(workdir, "--config.train.num_steps=60", "--config.eval.at_end=true", envs))
+    cmd = _train_cmd(workdir, "--config.train.num_steps=60", "--config.eval.at_end=true", envs)
+    r = _run(cmd, XDG_CACHE_HOME=str(tmp_path / "cache"))
     assert r.returncode == 0, r.stderr[-2000:]
+    assert any((tmp_path / "cache" / "dp_jax" / "xla").iterdir()), "nothing in the compilation cache"
     assert (
         "already trained to step" in r.stdout
         and f"(pusht_gym); results in {workdir / f'eval_{final}'}" in r.stdout
@@ -158,3 +163,22 @@ def test_unknown_eval_env_is_one_line_before_training(tmp_path):
 def test_unknown_config_key_is_an_error_naming_it(tmp_path):
     r = _run(_train_cmd(tmp_path / "run", "--config.train.nmu_steps=3"))
     assert r.returncode != 0 and "nmu_steps" in r.stderr
+
+
+def test_compilation_cache_folder_and_override(monkeypatch, tmp_path):
+    import jax
+
+    from dp_jax import cli
+
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+        monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+        cli.use_compilation_cache()
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "dp_jax" / "xla")
+        jax.config.update("jax_compilation_cache_dir", before)
+        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", "")  # the user's choice (here: no cache) is kept
+        cli.use_compilation_cache()
+        assert jax.config.jax_compilation_cache_dir == before
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
