@@ -46,6 +46,7 @@ class PolicyNet(nn.Module):
     image_keys: tuple[str, ...] = ()
     lowdim_keys: tuple[str, ...] = ()
     dtype: Any = jnp.float32
+    batch_views: bool = False  # views of one shape through one vmapped ResNet call (_encode_views_together)
 
     def setup(self):
         self.encoders = {k: ResNet18Encoder(dtype=self.dtype) for k in self.image_keys}
@@ -56,14 +57,36 @@ class PolicyNet(nn.Module):
 
     def encode(self, obs: Mapping[str, jax.Array]) -> jax.Array:
         """Normalized observations {key: (B, To, ...)} -> condition (B, To*F) or (B, To, F)."""
-        features = []
-        for k in self.image_keys:
-            images = obs[k]
-            b, t = images.shape[:2]
-            features.append(self.encoders[k](images.reshape(b * t, *images.shape[2:])).reshape(b, t, -1))
+        together = (
+            self.batch_views
+            and len(self.image_keys) > 1
+            and len({obs[k].shape for k in self.image_keys}) == 1
+            and not self.is_initializing()  # each encoder makes its own parameters first
+        )
+        if together:
+            features = self._encode_views_together(obs)
+        else:
+            features = []
+            for k in self.image_keys:
+                images = obs[k]
+                b, t = images.shape[:2]
+                features.append(self.encoders[k](images.reshape(b * t, *images.shape[2:])).reshape(b, t, -1))
         features += [obs[k].astype(self.dtype) for k in self.lowdim_keys]
         cond = jnp.concatenate(features, axis=-1)
         return cond.reshape(cond.shape[0], -1) if self.flat_condition else cond
+
+    def _encode_views_together(self, obs: Mapping[str, jax.Array]) -> list[jax.Array]:
+        """Every view {key: (B, To, H, W, 3)} through one ResNet call vmapped over the views, each view with its own
+        encoder's parameters (stacked here): the features of one call per view, [(B, To, F)] in image_keys order,
+        in fewer, larger kernels."""
+        encoders = [self.encoders[k] for k in self.image_keys]
+        stacked = jax.tree.map(lambda *v: jnp.stack(v), *[e.variables for e in encoders])
+        images = jnp.stack([obs[k] for k in self.image_keys])  # (V, B, To, H, W, 3)
+        v, b, t = images.shape[:3]
+        features = jax.vmap(encoders[0].clone(parent=None).apply)(
+            stacked, images.reshape(v, b * t, *images.shape[3:])
+        )
+        return [f.reshape(b, t, -1) for f in features]
 
     def denoise(
         self, x: jax.Array, t: jax.Array, cond: jax.Array, train: bool = False, films: dict | None = None
@@ -126,7 +149,11 @@ class DiffusionPolicy:
                 f"config.policy.backbone: unknown backbone {p.backbone!r} (use 'unet' or 'transformer')"
             )
         net = PolicyNet(
-            denoiser=denoiser, image_keys=tuple(p.image_keys), lowdim_keys=tuple(p.lowdim_keys), dtype=dtype
+            denoiser=denoiser,
+            image_keys=tuple(p.image_keys),
+            lowdim_keys=tuple(p.lowdim_keys),
+            dtype=dtype,
+            batch_views=p.get("batch_views", False),
         )
         d = config.diffusion
         return cls(
