@@ -80,7 +80,7 @@ class PolicyNet(nn.Module):
         encoder's parameters (stacked here): the features of one call per view, [(B, To, F)] in image_keys order,
         in fewer, larger kernels."""
         encoders = [self.encoders[k] for k in self.image_keys]
-        stacked = jax.tree.map(lambda *v: jnp.stack(v), *[e.variables for e in encoders])
+        stacked = jax.tree.map(lambda *v: jnp.stack(v), *[{"params": e.variables["params"]} for e in encoders])
         images = jnp.stack([obs[k] for k in self.image_keys])  # (V, B, To, H, W, 3)
         v, b, t = images.shape[:3]
         features = jax.vmap(encoders[0].clone(parent=None).apply)(
