@@ -133,42 +133,48 @@ def evaluate_robosuite(
     from tqdm import tqdm
 
     workers = [Worker(python) for _ in range(min(n_workers, len(seeds)))]
-    success, lengths, frames = [], [], []
-    bar = tqdm(total=len(seeds), desc="robosuite", unit="episode", disable=not progress)
-    try:
-        for start in range(0, len(seeds), len(workers)):
-            round_seeds = list(seeds[start : start + len(workers)])
-            active = workers[: len(round_seeds)]
-            filmed = [start + i < video_episodes for i in range(len(active))]
-            for w, seed, film in zip(active, round_seeds, filmed):
-                w.send("make", dict(spec, video_camera=spec.get("video_camera") if film else None), seed)
-            history, episode_frames = [], [[] for _ in active]
-            for i, w in enumerate(active):
-                reply = w.receive()
-                history.append([_policy_obs(reply["obs"], obs_keys)] * n_obs_steps)
-                if filmed[i]:
-                    episode_frames[i].append(reply["frame"])
-            done = [False] * len(active)
-            ok = [False] * len(active)
-            steps = [0] * len(active)
-            while not all(done):
-                running = [i for i in range(len(active)) if not done[i]]
-                obs = {k: np.stack([np.stack([o[k] for o in history[i]]) for i in running]) for k in obs_keys}
-                actions = action_to_env(np.asarray(policy_fn(obs))[:, :n_action_steps])
-                for j, i in enumerate(running):
-                    active[i].send("step", actions[j, : max_steps - steps[i]], filmed[i])
-                for i in running:
-                    reply = active[i].receive()
-                    steps[i] += len(reply["obs"])
-                    history[i] = (history[i] + [_policy_obs(o, obs_keys) for o in reply["obs"]])[-n_obs_steps:]
-                    episode_frames[i].extend(reply["frames"])
-                    ok[i] = reply["success"]
-                    done[i] = ok[i] or steps[i] >= max_steps
-                    if done[i]:
-                        bar.update(1)
-            success.extend(ok)
-            lengths.extend(steps)
-            frames.extend(f for i, f in enumerate(episode_frames) if filmed[i])
+    n = len(seeds)
+    success, lengths = [False] * n, [0] * n
+    frames = [[] for _ in range(min(video_episodes, n))]  # per filmed episode
+    running = {}  # worker index -> [episode index, the last To observations, steps taken]
+    queued = iter(range(n))
+    bar = tqdm(total=n, desc="robosuite", unit="episode", disable=not progress)
+
+    def start(idle):  # the next episodes on the idle workers: every env made at once, then their first frames
+        begun = list(zip(idle, queued))
+        for i, e in begun:
+            workers[i].send(
+                "make", dict(spec, video_camera=spec.get("video_camera") if e < video_episodes else None), seeds[e]
+            )
+        for i, e in begun:
+            reply = workers[i].receive()
+            running[i] = [e, [_policy_obs(reply["obs"], obs_keys)] * n_obs_steps, 0]
+            if e < video_episodes:
+                frames[e].append(reply["frame"])
+
+    try:  # a worker whose episode ends takes the next seed at once, so no worker waits for a round to finish
+        start(range(len(workers)))
+        while running:
+            order = sorted(running)
+            obs = {k: np.stack([np.stack([o[k] for o in running[i][1]]) for i in order]) for k in obs_keys}
+            actions = action_to_env(np.asarray(policy_fn(obs))[:, :n_action_steps])
+            for j, i in enumerate(order):
+                e, _, steps = running[i]
+                workers[i].send("step", actions[j, : max_steps - steps], e < video_episodes)
+            finished = []
+            for i in order:
+                reply = workers[i].receive()
+                slot = running[i]
+                slot[1] = (slot[1] + [_policy_obs(o, obs_keys) for o in reply["obs"]])[-n_obs_steps:]
+                slot[2] += len(reply["obs"])
+                if slot[0] < video_episodes:
+                    frames[slot[0]].extend(reply["frames"])
+                if reply["success"] or slot[2] >= max_steps:
+                    success[slot[0]], lengths[slot[0]] = bool(reply["success"]), slot[2]
+                    del running[i]
+                    finished.append(i)
+                    bar.update(1)
+            start(finished)
     finally:
         bar.close()
         for w in workers:

@@ -102,3 +102,48 @@ def test_training_checks_the_robosuite_worker_before_its_first_step(tmp_path):
     msg = str(err.value)
     assert "\n" not in msg and sys.executable in msg and "robosuite" in msg
     assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_evaluation_gives_a_finished_workers_slot_to_the_next_seed(monkeypatch):
+    """evaluate_robosuite with stand-in workers: an episode of seed s lasts 8 * (s % 5 + 1) steps and succeeds for
+    even s, else runs to max_steps; results come back in seed order, and a worker whose episode ends starts the next
+    seed at once, so the policy is called fewer times than rounds of n_workers episodes would need."""
+    from envs import robosuite_eval
+
+    class FakeWorker:
+        def __init__(self, python=None):
+            self.seed, self.steps = None, 0
+
+        def send(self, *request):
+            self.request = request
+
+        def receive(self):
+            kind, *args = self.request
+            if kind == "make":
+                self.seed, self.steps = args[1], 0
+                return {"obs": {"robot0_eef_pos": np.full(3, self.seed, np.float32)}, "frame": None}
+            self.steps += len(args[0])
+            done = self.seed % 2 == 0 and self.steps >= 8 * (self.seed % 5 + 1)
+            obs = {"robot0_eef_pos": np.full(3, self.seed, np.float32)}
+            return {"obs": [obs] * len(args[0]), "frames": [], "success": done}
+
+        def close(self):
+            pass
+
+    calls = []
+
+    def policy_fn(obs):
+        batch = obs["robot0_eef_pos"]
+        assert batch.shape[1:] == (2, 3) and len(batch) <= 3
+        calls.append(sorted(batch[:, 0, 0].astype(int).tolist()))
+        return np.zeros((len(batch), 8, 10))
+
+    monkeypatch.setattr(robosuite_eval, "Worker", FakeWorker)
+    seeds = list(range(10))
+    result = robosuite_eval.evaluate_robosuite(
+        policy_fn, seeds, {}, ("robot0_eef_pos",), 2, 8, 40, lambda a: a[..., :7], n_workers=3
+    )
+    lengths = [8 * (s % 5 + 1) if s % 2 == 0 else 40 for s in seeds]
+    assert result["episode_success"] == [s % 2 == 0 for s in seeds] and result["episode_steps"] == lengths
+    rounds = sum(max(lengths[r : r + 3]) // 8 for r in range(0, 10, 3))  # policy calls of 3-episode rounds
+    assert len(calls) < rounds and sum(map(len, calls)) == sum(lengths) // 8
