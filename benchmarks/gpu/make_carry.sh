@@ -39,6 +39,10 @@ carry_rs() {  # robosuite for the GPU image's Python 3.12 (which has numpy, scip
   chmod +x "$tmp/out/rspython" && mv "$tmp/out" .carry_rs && rm -rf "$tmp"
 }
 for f in $WANT; do
+  [[ " whl whl_min whl_perf whl_mjx gl carry carry_rs " == *" $f "* ]] \
+    || { echo "unknown folder '$f' (want: whl whl_min whl_perf whl_mjx gl carry carry_rs)"; exit 2; }
+done
+for f in $WANT; do
   [ -e ".$f" ] && { echo ".$f exists; skipped"; continue; }
   mkdir -p .git/info; exclude ".$f"
   echo "building .$f"
@@ -52,11 +56,10 @@ for f in $WANT; do
     carry) $PY - <<'PY'
 from dp_jax.data.replay_buffer import load_zarr_replay_buffer as load, save_zarr_replay_buffer as save
 src = "../shared/data/pusht/pusht_cchi_v7_replay.zarr"
-save(".carry/pusht_keypoint.zarr", load(src, keys=["action", "state", "keypoint"]), overwrite=True)
-save(".carry/pusht_image.zarr", load(src, keys=["action", "state", "img"]), overwrite=True)
+save(".carry.tmp/pusht_keypoint.zarr", load(src, keys=["action", "state", "keypoint"]), overwrite=True)
+save(".carry.tmp/pusht_image.zarr", load(src, keys=["action", "state", "img"]), overwrite=True)
 PY
-      ;;
+      mv .carry.tmp .carry ;;
     carry_rs) carry_rs ;;
-    *) echo "unknown folder '$f' (want: whl whl_min whl_perf whl_mjx gl carry carry_rs)"; exit 2 ;;
   esac
 done
