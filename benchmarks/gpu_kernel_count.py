@@ -45,6 +45,9 @@ _BATCH_VIEWS = flags.DEFINE_list(
     ["false"],
     "config.policy.batch_views values to count (two_view: both views in one ResNet call).",
 )
+flags.register_validator(
+    "batch_views", lambda v: set(v) <= {"false", "true"}, "--batch_views takes false and/or true"
+)
 _DENOISE = flags.DEFINE_bool("denoise", True, "Also count one batch-1 denoising step of the two-view U-Net.")
 _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
 
@@ -118,7 +121,7 @@ def main(argv):
     rows = []
     for variant in _VARIANTS.value:
         for dtype in _DTYPES.value:
-            for batch_views in (v.lower() == "true" for v in _BATCH_VIEWS.value):
+            for batch_views in (v == "true" for v in _BATCH_VIEWS.value):
                 rows.append(
                     {
                         "what": f"train step {variant}",

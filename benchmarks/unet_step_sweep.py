@@ -118,17 +118,15 @@ def main(argv):
             max_chunk=chunk, num_warps=warps, num_stages=stages, target_programs=programs, interpret=_INTERPRET.value,
         )  # fmt: skip
         fn = jax.jit(lambda p, f, x, fused=fused: scan_steps(lambda x, f: fused(p, x, f), f, x))
+        row = {"denoiser": "triton", "max_chunk": chunk, "num_warps": warps, "num_stages": stages,
+               "target_programs": programs}  # fmt: skip
         try:
-            ms = time_call(fn, prepared, packed, x) / STEPS
+            add({**row, "ms_per_step": time_call(fn, prepared, packed, x) / STEPS})
         except (
             jax.errors.JaxRuntimeError,
             ValueError,
         ) as e:  # a setting Triton cannot compile is a row, not a stop
-            add({"denoiser": "triton", "max_chunk": chunk, "num_warps": warps, "num_stages": stages,
-                 "target_programs": programs, "error": str(e).splitlines()[0][:200]})  # fmt: skip
-            continue
-        add({"denoiser": "triton", "max_chunk": chunk, "num_warps": warps, "num_stages": stages,
-             "target_programs": programs, "ms_per_step": ms})  # fmt: skip
+            add({**row, "error": str(e).splitlines()[0][:200]})
 
 
 if __name__ == "__main__":

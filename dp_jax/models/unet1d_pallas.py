@@ -314,7 +314,8 @@ def denoise(
 
     params: ``prepare(params["denoiser"], Da)`` of a policy's params (any float dtype: the kernels cast what they
     load); sample: (1, T, Da) with T <= ROWS; films: (1, F), ``pack_films`` of what ``ConditionalUnet1D.films``
-    returns. tuning: ``conv``'s max_chunk, num_warps, num_stages, target_programs for every kernel. Returns (1, T, Da) in ``dtype``.
+    returns. tuning: ``conv``'s max_chunk, num_warps, num_stages, target_programs for every kernel. Returns
+    (1, T, Da) in ``dtype``.
     """
     _, horizon, action_dim = sample.shape
     run = functools.partial(conv, n_groups=n_groups, dtype=dtype, interpret=interpret, **tuning)
