@@ -2,7 +2,7 @@ r"""Kernels XLA emits for an H100, counted on a machine without a GPU (deviceles
 
   python3 -m venv /tmp/cudavenv && /tmp/cudavenv/bin/pip install -e ".[cuda]" h5py   # tested: jax[cuda12]==0.10.2
   /tmp/cudavenv/bin/python benchmarks/gpu_kernel_count.py --dataset_dir=.carry --variants=keypoint,image,two_view \
-      [--batch_views=false,true] [--nodenoise] [--out=benchmarks/results/gpu_kernel_counts.json]
+      [--nodenoise] [--out=benchmarks/results/gpu_kernel_counts.json]
 
 The CUDA plugin goes in its own virtual environment: no GPU or driver is needed to compile, but in the dev
 environment it would make every JAX process probe for a GPU. At small batch a step's time on the GPU follows its
@@ -40,14 +40,6 @@ from dp_jax import datasets, train, training
 from dp_jax.models.unet1d import ConditionalUnet1D
 from dp_jax.policy import DiffusionPolicy
 
-_BATCH_VIEWS = flags.DEFINE_list(
-    "batch_views",
-    ["false"],
-    "config.policy.batch_views values to count (two_view: both views in one ResNet call).",
-)
-flags.register_validator(
-    "batch_views", lambda v: set(v) <= {"false", "true"}, "--batch_views takes false and/or true"
-)
 _DENOISE = flags.DEFINE_bool("denoise", True, "Also count one batch-1 denoising step of the two-view U-Net.")
 _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
 
@@ -82,11 +74,10 @@ def on_mesh(tree, mesh):
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), tree)
 
 
-def train_step_hlo(variant: str, dtype: str, mesh, batch_views: bool = False) -> str:
+def train_step_hlo(variant: str, dtype: str, mesh) -> str:
     with tempfile.TemporaryDirectory() as tmp:
         config = variant_config(variant, dtype, tmp)
         config.train.steps_per_call = 1
-        config.policy.batch_views = batch_views
         data = datasets.load_training_data(config)
     policy = DiffusionPolicy.from_config(config, data.stats, data.action_dim)
     optimizer = training.make_optimizer(config)
@@ -121,19 +112,14 @@ def main(argv):
     rows = []
     for variant in _VARIANTS.value:
         for dtype in _DTYPES.value:
-            for batch_views in (v == "true" for v in _BATCH_VIEWS.value):
-                rows.append(
-                    {
-                        "what": f"train step {variant}",
-                        "dtype": dtype,
-                        "batch_views": batch_views,
-                        **count_kernels(train_step_hlo(variant, dtype, mesh, batch_views)),
-                    }
-                )
-                print(
-                    f"{rows[-1]['what']:32s} {dtype:9s} batch_views={batch_views!s:5s} {rows[-1]['kernels']:5d} kernels",
-                    flush=True,
-                )
+            rows.append(
+                {
+                    "what": f"train step {variant}",
+                    "dtype": dtype,
+                    **count_kernels(train_step_hlo(variant, dtype, mesh)),
+                }
+            )
+            print(f"{rows[-1]['what']:32s} {dtype:9s} {rows[-1]['kernels']:5d} kernels", flush=True)
     if _DENOISE.value:
         rows.append(
             {"what": "denoise step two_view b=1", "dtype": "bfloat16", **count_kernels(denoise_step_hlo(mesh))}

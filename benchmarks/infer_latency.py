@@ -11,9 +11,6 @@ machine's platform, loaded with ``dp_jax.runtime.ExportedPolicy`` and timed per 
 and float32 state in, the (1, Ta, 10) action chunk back on the host. ``--throughput_batch`` also times one call at
 that batch (actions/s, the evaluation setting). ``--trace`` profiles 3 batch-1 calls per setting and lists the
 GPU kernels that take the most device time (the row's "trace": device ms per call by stream and by kernel).
-``--fused=0,1`` adds rows for the Triton U-Net (``write_artifact(fused_denoiser=True)``), each with the largest
-difference of its actions from the XLA row's for the same observation and key (``max_abs_diff_vs_xla``, in action
-units).
 """
 
 from __future__ import annotations
@@ -44,11 +41,6 @@ _CALLS = flags.DEFINE_integer("calls", 300, "Timed batch-1 calls per setting (af
 _SAMPLERS = flags.DEFINE_list("samplers", ["ddim16", "ddim10", "ddpm100"], "<ddim|ddpm><steps> settings.")
 _DTYPES = flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "Compute dtypes (weights stay float32).")
 _UNROLLS = flags.DEFINE_list("unrolls", ["1"], "Denoising steps per sampler-loop iteration (16: no loop).")
-_FUSED = flags.DEFINE_list(
-    "fused",
-    ["0"],
-    "0: XLA's U-Net; 1: dp_jax.models.unet1d_pallas's Triton kernels (CUDA, batch 1; no throughput).",
-)
 _SIZES = flags.DEFINE_list("sizes", ["96x96", "240x320"], "Camera image sizes HxW.")
 _THROUGHPUT_BATCH = flags.DEFINE_integer("throughput_batch", 256, "Batch of the throughput call; 0 skips it.")
 _TRACE = flags.DEFINE_bool("trace", False, "Profile 3 batch-1 calls per setting; list the top kernels.")
@@ -116,7 +108,6 @@ def summarize(rows: list[dict], platform: str) -> tuple[dict, dict]:
             best[f"{prefix}_p99_ms_{name}_ddim16"] = r["p99_ms"]
             best[f"{prefix}_{name}_ddim16_dtype"] = r["compute_dtype"]
             best[f"{prefix}_{name}_ddim16_unroll"] = r["unroll"]
-            best[f"{prefix}_{name}_ddim16_fused_denoiser"] = r["fused_denoiser"]
     result = {
         **train.provenance(_COMMIT.value),
         "platform": platform,
@@ -152,30 +143,14 @@ def main(argv):
         for dtype in _DTYPES.value:
             policy, params, obs_spec, n_obs = make_policy(size, dtype)
             n_params = sum(x.size for x in jax.tree.leaves(params))
-            check_obs = random_obs(obs_spec, 1, n_obs, np.random.default_rng(2))
-            xla_actions = {}
-            settings = itertools.product(_SAMPLERS.value, map(int, _UNROLLS.value), map(int, _FUSED.value))
-            for setting, unroll, fused in settings:
+            for setting, unroll in itertools.product(_SAMPLERS.value, map(int, _UNROLLS.value)):
                 sampler, steps = setting[:4], int(setting[4:])
-                if fused and platform != "cuda":
-                    print(f"--fused=1 needs CUDA (this is {platform}); skipped")
-                    continue
                 with tempfile.TemporaryDirectory() as tmp:
                     out = write_artifact(
-                        policy,
-                        params,
-                        "square",
-                        obs_spec,
-                        Path(tmp) / "policy",
-                        sampler,
-                        steps,
-                        (platform,),
-                        batch_size=1 if fused else 0,
+                        policy, params, "square", obs_spec, Path(tmp) / "policy", sampler, steps, (platform,),
                         unroll=unroll,
-                        fused_denoiser=bool(fused),
-                    )
+                    )  # fmt: skip
                     exported = ExportedPolicy(out)
-                    actions = exported(check_obs, np.array([4, 0], np.uint32))
                     ms = time_calls(exported, random_obs(obs_spec, 1, n_obs, rng), _CALLS.value)
                     row = {
                         "image_size": list(size),
@@ -185,17 +160,12 @@ def main(argv):
                         "sampler": sampler,
                         "steps": steps,
                         "unroll": unroll,
-                        "fused_denoiser": bool(fused),
                         "n_params": int(n_params),
                         "p50_ms": float(np.percentile(ms, 50)),
                         "p99_ms": float(np.percentile(ms, 99)),
                         "mean_ms": float(ms.mean()),
                         "calls": _CALLS.value,
                     }
-                    if not fused:
-                        xla_actions[setting, unroll] = actions
-                    elif (setting, unroll) in xla_actions:
-                        row["max_abs_diff_vs_xla"] = float(np.abs(actions - xla_actions[setting, unroll]).max())
                     if _TRACE.value:
                         obs = random_obs(obs_spec, 1, n_obs, rng)
                         row["trace"] = trace_summary(
@@ -207,7 +177,7 @@ def main(argv):
                         print(f"by kind: {kinds_line(row['trace'])}")
                         for k in row["trace"]["top"][:15]:
                             print(f"  {k['ms']:7.3f} ms x{k['count']:<4d} {k['name'][:100]}")
-                    b = 0 if fused else _THROUGHPUT_BATCH.value
+                    b = _THROUGHPUT_BATCH.value
                     if b:
                         big = random_obs(obs_spec, b, n_obs, rng)
                         exported(big, np.array([2, 0], np.uint32))  # compile for this batch
@@ -220,14 +190,9 @@ def main(argv):
                 rows.append(row)
                 write_results(rows, platform)  # a run cut short keeps its rows
                 print(
-                    f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d}{' fused' if fused else ''}: "
+                    f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d}: "
                     f"p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
-                    + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else "")
-                    + (
-                        f", max |a - a_xla| {row['max_abs_diff_vs_xla']:.2e}"
-                        if "max_abs_diff_vs_xla" in row
-                        else ""
-                    ),
+                    + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else ""),
                     flush=True,
                 )
 

@@ -26,7 +26,6 @@ from dp_jax import checkpoint, cli
 from dp_jax.evaluate import load_policy
 from dp_jax.runtime import MANIFEST, sha256
 
-TRITON_CALL = "__gpu$xla.gpu.triton"  # the custom call of Pallas' Triton kernels (fused_denoiser)
 # What the actions mean and how often the policy runs, per task.
 TASKS = {
     "pusht": {
@@ -44,7 +43,6 @@ def export_policy(
     steps=None,
     platforms=("cpu", "cuda"),
     batch_size=0,
-    fused_denoiser=False,
 ):
     """Exports a training run's checkpoint (default: the latest) into out_dir. Returns out_dir."""
     policy, params, config, step = load_policy(workdir, step)
@@ -52,9 +50,8 @@ def export_policy(
     obs_spec = {k: (tuple(meta["obs_shapes"][k]), meta["obs_dtypes"][k]) for k in policy.obs_keys}
     source = {"workdir": str(Path(workdir).absolute()), "step": step}
     return write_artifact(
-        policy, params, config.task, obs_spec, out_dir, sampler, steps, platforms, batch_size, source,
-        fused_denoiser=fused_denoiser,
-    )  # fmt: skip
+        policy, params, config.task, obs_spec, out_dir, sampler, steps, platforms, batch_size, source
+    )
 
 
 def write_artifact(
@@ -69,18 +66,11 @@ def write_artifact(
     batch_size=0,
     source=None,
     unroll=1,
-    fused_denoiser=False,
 ):
     """Writes the artifact of (policy, params) into out_dir (atomically: a temporary directory renamed when
     complete). obs_spec: {name: (per-frame shape, dtype name)} in policy.obs_keys order; source: where the
-    weights came from (recorded in the manifest); unroll: denoising steps per sampler-loop iteration;
-    fused_denoiser: the U-Net runs as dp_jax.models.unet1d_pallas's Triton kernels (needs batch_size=1 and
-    platforms=("cuda",); such an artifact loads only under the JAX version that wrote it, which the runtime
-    checks). Returns out_dir."""
-    if fused_denoiser and (batch_size != 1 or tuple(platforms) != ("cuda",)):
-        raise ValueError(
-            f"fused_denoiser needs batch_size=1 and platforms=cuda (got {batch_size or 'any'}, {','.join(platforms)})"
-        )
+    weights came from (recorded in the manifest); unroll: denoising steps per sampler-loop iteration.
+    Returns out_dir."""
     sampler = sampler or policy.sampler
     steps = steps or policy.num_inference_steps
     with_paths, treedef = jax.tree_util.tree_flatten_with_path(params)
@@ -102,18 +92,14 @@ def write_artifact(
         p = jax.tree.unflatten(treedef, flat_weights)
         key = jax.random.wrap_key_data(key_data)
         obs = dict(zip(obs_keys, obs))
-        return policy.predict_action(p, obs, key, sampler, steps, unroll, fused_denoiser)["action"]
+        return policy.predict_action(p, obs, key, sampler, steps, unroll)["action"]
 
     b = batch_size or jax.export.symbolic_shape("b")[0]
     obs_specs = [
         jax.ShapeDtypeStruct((b, policy.n_obs_steps, *obs_spec[k][0]), jnp.dtype(obs_spec[k][1])) for k in obs_keys
     ]
     key_spec = jax.ShapeDtypeStruct((2,), jnp.uint32)
-    # Triton kernels are not among jax.export's stable custom calls: their serialized form is tied to this JAX.
-    checks = [jax.export.DisabledSafetyCheck.custom_call(TRITON_CALL)] if fused_denoiser else []
-    exported = jax.export.export(jax.jit(infer), platforms=tuple(platforms), disabled_checks=checks)(
-        weight_specs, *obs_specs, key_spec
-    )
+    exported = jax.export.export(jax.jit(infer), platforms=tuple(platforms))(weight_specs, *obs_specs, key_spec)
 
     out_dir = Path(out_dir)
     if out_dir.exists():
@@ -137,7 +123,6 @@ def write_artifact(
             "sampler": sampler,
             "num_inference_steps": steps,
             "sampler_unroll": unroll,
-            "fused_denoiser": fused_denoiser,
             "control_hz": task_info["control_hz"],
             "batch_size": batch_size or "any",
             "platforms": list(platforms),
@@ -161,9 +146,7 @@ def main(argv):
     f = flags.FLAGS
     if not f.workdir or not f.out:
         raise app.UsageError("--workdir and --out are required")
-    out = export_policy(
-        f.workdir, f.out, f.checkpoint, f.sampler, f.steps, f.platforms, f.batch_size, f.fused_denoiser
-    )
+    out = export_policy(f.workdir, f.out, f.checkpoint, f.sampler, f.steps, f.platforms, f.batch_size)
     print(f"exported policy: {out} (load it with dp_jax.runtime.ExportedPolicy)")
 
 
@@ -175,9 +158,4 @@ if __name__ == "__main__":
     flags.DEFINE_integer("steps", None, "Denoising steps (default: the config's).")
     flags.DEFINE_list("platforms", ["cpu", "cuda"], "Platforms to export for.")
     flags.DEFINE_integer("batch_size", 0, "Fixed batch size; 0 exports a batch-polymorphic function.")
-    flags.DEFINE_bool(
-        "fused_denoiser",
-        False,
-        "The U-Net as one Triton kernel per convolution (needs --batch_size=1 --platforms=cuda).",
-    )
     cli.run(main)

@@ -26,7 +26,6 @@ import ml_collections
 import numpy as np
 
 from dp_jax import diffusion, normalizer
-from dp_jax.models import unet1d_pallas
 from dp_jax.models.transformer import TransformerDenoiser
 from dp_jax.models.unet1d import ConditionalUnet1D
 from dp_jax.models.vision import ResNet18Encoder, center_crop, random_crop
@@ -46,7 +45,6 @@ class PolicyNet(nn.Module):
     image_keys: tuple[str, ...] = ()
     lowdim_keys: tuple[str, ...] = ()
     dtype: Any = jnp.float32
-    batch_views: bool = False  # views of one shape through one vmapped ResNet call (_encode_views_together)
 
     def setup(self):
         self.encoders = {k: ResNet18Encoder(dtype=self.dtype) for k in self.image_keys}
@@ -57,36 +55,14 @@ class PolicyNet(nn.Module):
 
     def encode(self, obs: Mapping[str, jax.Array]) -> jax.Array:
         """Normalized observations {key: (B, To, ...)} -> condition (B, To*F) or (B, To, F)."""
-        together = (
-            self.batch_views
-            and len(self.image_keys) > 1
-            and len({obs[k].shape for k in self.image_keys}) == 1
-            and not self.is_initializing()  # each encoder makes its own parameters first
-        )
-        if together:
-            features = self._encode_views_together(obs)
-        else:
-            features = []
-            for k in self.image_keys:
-                images = obs[k]
-                b, t = images.shape[:2]
-                features.append(self.encoders[k](images.reshape(b * t, *images.shape[2:])).reshape(b, t, -1))
+        features = []
+        for k in self.image_keys:
+            images = obs[k]
+            b, t = images.shape[:2]
+            features.append(self.encoders[k](images.reshape(b * t, *images.shape[2:])).reshape(b, t, -1))
         features += [obs[k].astype(self.dtype) for k in self.lowdim_keys]
         cond = jnp.concatenate(features, axis=-1)
         return cond.reshape(cond.shape[0], -1) if self.flat_condition else cond
-
-    def _encode_views_together(self, obs: Mapping[str, jax.Array]) -> list[jax.Array]:
-        """Every view {key: (B, To, H, W, 3)} through one ResNet call vmapped over the views, each view with its own
-        encoder's parameters (stacked here): the features of one call per view, [(B, To, F)] in image_keys order,
-        in fewer, larger kernels."""
-        encoders = [self.encoders[k] for k in self.image_keys]
-        stacked = jax.tree.map(lambda *v: jnp.stack(v), *[{"params": e.variables["params"]} for e in encoders])
-        images = jnp.stack([obs[k] for k in self.image_keys])  # (V, B, To, H, W, 3)
-        v, b, t = images.shape[:3]
-        features = jax.vmap(encoders[0].clone(parent=None).apply)(
-            stacked, images.reshape(v, b * t, *images.shape[3:])
-        )
-        return [f.reshape(b, t, -1) for f in features]
 
     def denoise(
         self, x: jax.Array, t: jax.Array, cond: jax.Array, train: bool = False, films: dict | None = None
@@ -153,7 +129,6 @@ class DiffusionPolicy:
             image_keys=tuple(p.image_keys),
             lowdim_keys=tuple(p.lowdim_keys),
             dtype=dtype,
-            batch_views=p.get("batch_views", False),
         )
         d = config.diffusion
         return cls(
@@ -232,14 +207,12 @@ class DiffusionPolicy:
         sampler: str | None = None,
         num_inference_steps: int | None = None,
         unroll: int = 1,
-        fused_denoiser: bool = False,
     ) -> dict:
         """Samples an action sequence for raw observations {key: (B, To, ...)}. Pure; jit- and vmap-able.
 
         The observation features are computed once, and for the U-Net so is every step's FiLM conditioning (one
         batched pass over all N steps); only the rest of the denoiser runs inside the sampler's scan (``unroll``
-        denoising steps per iteration, see :func:`dp_jax.diffusion.sample`). ``fused_denoiser``: run the U-Net's
-        steps as :mod:`dp_jax.models.unet1d_pallas`'s Triton kernels, one per convolution (CUDA, batch 1 only).
+        denoising steps per iteration, see :func:`dp_jax.diffusion.sample`).
         """
         obs = self.normalize_obs({k: obs[k] for k in self.obs_keys})
         cond = self.net.apply({"params": params}, obs, method=PolicyNet.encode)
@@ -254,22 +227,6 @@ class DiffusionPolicy:
             return self.net.apply({"params": params}, x, t, cond, films=step_films, method=PolicyNet.denoise)
 
         step_inputs_fn = all_films if self.net.flat_condition else None
-        if fused_denoiser:
-            if not self.net.flat_condition or b != 1:
-                raise ValueError(f"fused_denoiser needs the U-Net at batch 1 (got batch {b})")
-            unet = self.net.denoiser
-            unet_params = unet1d_pallas.prepare(params["denoiser"], self.action_dim)  # once, outside the loop
-
-            def step_inputs_fn(steps):  # (N, 1, F): one FiLM array per step
-                return unet1d_pallas.pack_films(all_films(steps), unet.down_dims)
-
-            def denoise_fn(x, t, step_films):
-                del t  # every block's FiLM already holds the step
-                eps = unet1d_pallas.denoise(
-                    unet_params, x, step_films, down_dims=unet.down_dims, n_groups=unet.n_groups, dtype=unet.dtype
-                )
-                return eps.astype(jnp.float32)
-
         sample = diffusion.sample(
             denoise_fn,
             self.schedule,

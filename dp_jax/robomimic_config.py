@@ -87,9 +87,6 @@ def make_config(task: str, variant: str) -> ml_collections.ConfigDict:
     c.policy.image_keys = IMAGE_KEYS if image else ()
     c.policy.lowdim_keys = ROBOT_KEYS if image else ("object",) + ROBOT_KEYS
     c.policy.crop_shape = (76, 76)  # random crop in training, center crop in evaluation
-    # Both views through one vmapped ResNet call (same parameters and results, ~25% fewer kernels per two-view
-    # training step for an H100, counted without a GPU); off until it is timed on one (benchmarks/GPU.md).
-    c.policy.batch_views = False
     c.policy.unet = ml_collections.ConfigDict()
     c.policy.unet.down_dims = (512, 1024, 2048) if image else (256, 512, 1024)
     c.policy.unet.kernel_size = 5

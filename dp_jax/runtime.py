@@ -46,12 +46,6 @@ class ExportedPolicy:
                 raise ArtifactError(f"{file}: missing (listed in {MANIFEST})")
             if sha256(file) != digest:
                 raise ArtifactError(f"{file}: SHA-256 differs from {MANIFEST}; the artifact was altered")
-        exported_with = self.manifest["jax_version"]
-        if self.manifest.get("fused_denoiser") and exported_with != jax.__version__:
-            raise ArtifactError(
-                f"{self.path}: exported with fused_denoiser (Triton kernels, tied to their JAX) under JAX "
-                f"{exported_with}, loaded under {jax.__version__}; export it again with this JAX"
-            )
         self._fn = jax.export.deserialize(bytearray((self.path / self.manifest["function"]).read_bytes()))
         # Compiled once per batch size (Exported.call outside jit re-lowers on every call: ~5 ms of host time).
         self._call = jax.jit(self._fn.call)

@@ -92,22 +92,3 @@ def test_runtime_refuses_bad_observations_and_altered_files(workdir, tmp_path):
         ExportedPolicy(out)
     with pytest.raises(FileExistsError, match="exists"):
         export_policy(workdir, out, platforms=("cpu",))
-
-
-def test_fused_denoiser_export_is_cuda_batch_1_only_and_tied_to_its_jax(workdir, tmp_path):
-    """The Triton U-Net lowers for CUDA on a machine without a GPU: 35 kernels (one per convolution) in the sampler
-    loop's body, which is lowered once. Running it needs a GPU (benchmarks/infer_latency.py --fused)."""
-    with pytest.raises(ValueError, match="fused_denoiser needs batch_size=1 and platforms=cuda"):
-        export_policy(workdir, tmp_path / "a", platforms=("cpu", "cuda"), batch_size=1, fused_denoiser=True)
-    with pytest.raises(ValueError, match="fused_denoiser needs batch_size=1"):
-        export_policy(workdir, tmp_path / "b", platforms=("cuda",), fused_denoiser=True)
-    out = export_policy(workdir, tmp_path / "policy", platforms=("cuda",), batch_size=1, fused_denoiser=True)
-    manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["fused_denoiser"] and manifest["batch_size"] == 1
-    module = ExportedPolicy(out)._fn.mlir_module()
-    assert module.count("stablehlo.custom_call @__gpu$xla.gpu.triton(") == 35
-
-    manifest["jax_version"] = "0.0.1"
-    (out / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(ArtifactError, match="Triton kernels, tied to their JAX"):
-        ExportedPolicy(out)

@@ -171,37 +171,3 @@ def test_evaluation_without_a_video_encoder_keeps_its_results(tmp_path, monkeypa
     assert not (tmp_path / "rollouts.mp4").exists()
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["n_episodes"] == 1 and saved["mean_score"] == result["mean_score"]
-
-
-def test_views_through_one_vmapped_encoder_match_one_call_per_view():
-    """config.policy.batch_views: the same parameters, features and gradients as one encoder call per view, from
-    half the convolutions."""
-    import dataclasses
-
-    from dp_jax.models.unet1d import ConditionalUnet1D
-    from dp_jax.policy import PolicyNet
-
-    denoiser = ConditionalUnet1D(down_dims=(16, 32), kernel_size=3, n_groups=4, diffusion_step_embed_dim=8)
-    net = PolicyNet(denoiser=denoiser, image_keys=("front", "wrist"), lowdim_keys=("pos",))
-    rng = np.random.default_rng(0)
-    obs = {k: jnp.asarray(rng.uniform(-1, 1, (2, TO, 16, 16, 3)), jnp.float32) for k in ("front", "wrist")}
-    obs["pos"] = jnp.asarray(rng.normal(size=(2, TO, 4)), jnp.float32)
-    x, t = jnp.zeros((2, TP, 2)), jnp.zeros((2,), jnp.int32)
-    batched = dataclasses.replace(net, batch_views=True)
-    params = net.init(jax.random.PRNGKey(0), obs, x, t)
-    assert jax.tree.all(jax.tree.map(jnp.array_equal, params, batched.init(jax.random.PRNGKey(0), obs, x, t)))
-
-    def encoded_sum(p, model):
-        return model.apply(p, obs, method=PolicyNet.encode).sum()
-
-    convs = [
-        str(jax.make_jaxpr(encoded_sum, static_argnums=1)(params, m)).count("conv_general_dilated")
-        for m in (net, batched)
-    ]
-    assert convs[0] == 2 * convs[1] == 42  # 21 per ResNet-18 (SpatialSoftmax included)
-    for a, b in zip(
-        jax.tree.leaves(jax.jit(jax.value_and_grad(encoded_sum), static_argnums=1)(params, net)),
-        jax.tree.leaves(jax.jit(jax.value_and_grad(encoded_sum), static_argnums=1)(params, batched)),
-        strict=True,
-    ):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
