@@ -125,10 +125,7 @@ class DiffusionPolicy:
                 f"config.policy.backbone: unknown backbone {p.backbone!r} (use 'unet' or 'transformer')"
             )
         net = PolicyNet(
-            denoiser=denoiser,
-            image_keys=tuple(p.image_keys),
-            lowdim_keys=tuple(p.lowdim_keys),
-            dtype=dtype,
+            denoiser=denoiser, image_keys=tuple(p.image_keys), lowdim_keys=tuple(p.lowdim_keys), dtype=dtype
         )
         d = config.diffusion
         return cls(

@@ -2,7 +2,7 @@
 # Builds the git-ignored folders the GPU scripts carry; a fresh checkout has none of them. Run on the development
 # machine, in the repository root, with network; each folder is skipped when it already exists.
 #   .whl       every wheel the Push-T and robomimic rows import that the GPU image lacks (~27 MB)
-#   .whl_min   ml-collections and tensorboardX only: enough for robomimic, latency and the U-Net sweep (0.2 MB)
+#   .whl_min   ml-collections and tensorboardX only: enough for robomimic, latency and two-view train_ab (0.2 MB)
 #   .whl_perf  .whl_min plus zarr and its dependencies: the training-throughput rows (~10 MB)
 #   .whl_mjx   MuJoCo 4 and MJX for MJX evaluations (~18 MB)
 #   .gl        the libEGL / libglvnd debs robosuite's EGL rendering needs (~0.4 MB)
