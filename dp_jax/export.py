@@ -1,12 +1,14 @@
 r"""Export a trained policy for a robot host: one serialized function, its weights and a manifest.
 
   python -m dp_jax.export --workdir=DIR [--checkpoint=STEP] --out=policy/ [--sampler=ddim --steps=16] \
-      [--platforms=cpu,cuda] [--batch_size=0]
+      [--platforms=cpu,cuda] [--batch_size=0] [--quantize=int8]
 
 The EMA policy's whole inference (normalization, encoders, the sampler loop, unnormalization) is exported with
 `jax.export` for the named platforms; weights go beside it in weights.npz; manifest.json carries the observation
 and action specs, horizons, sampler, control rate, JAX version and a SHA-256 of every file. `dp_jax.runtime` loads
-it with jax and numpy alone. --batch_size=0 (default) exports a batch-polymorphic function.
+it with jax and numpy alone. --batch_size=0 (default) exports a batch-polymorphic function. --quantize=int8 stores
+the U-Net's convolution kernels as int8 with one float32 scale per output channel (`int8_conv_kernels`): the
+denoiser, which reads every kernel at every step, then reads half the bytes of bfloat16 kernels.
 """
 
 from __future__ import annotations
@@ -35,6 +37,27 @@ TASKS = {
 }
 
 
+def int8_conv_kernels(denoiser_params: dict) -> dict:
+    """The U-Net params with every (k, C_in, C_out) convolution kernel as int8 and its scale beside it.
+
+    Symmetric, per output channel: scale = max |w| over (k, C_in) / 127 (float32, shape (C_out,)), kernel =
+    round(w / scale) in [-127, 127], stored under 'kernel_scale' next to 'kernel'; so |kernel * scale - w| <=
+    scale / 2. `dp_jax.models.unet1d`'s convolutions multiply their output by the scale. Returns a new tree.
+    """
+    out = {}
+    for name, value in denoiser_params.items():
+        if isinstance(value, dict):
+            out[name] = int8_conv_kernels(value)
+        elif name == "kernel" and value.ndim == 3:
+            w = jnp.asarray(value, jnp.float32)
+            scale = jnp.maximum(jnp.max(jnp.abs(w), axis=(0, 1)), jnp.finfo(jnp.float32).tiny) / 127
+            out["kernel"] = jnp.clip(jnp.round(w / scale), -127, 127).astype(jnp.int8)
+            out["kernel_scale"] = scale
+        else:
+            out[name] = value
+    return out
+
+
 def export_policy(
     workdir,
     out_dir,
@@ -43,6 +66,7 @@ def export_policy(
     steps=None,
     platforms=("cpu", "cuda"),
     batch_size=0,
+    quantize=None,
 ):
     """Exports a training run's checkpoint (default: the latest) into out_dir. Returns out_dir."""
     policy, params, config, step = load_policy(workdir, step)
@@ -50,8 +74,9 @@ def export_policy(
     obs_spec = {k: (tuple(meta["obs_shapes"][k]), meta["obs_dtypes"][k]) for k in policy.obs_keys}
     source = {"workdir": str(Path(workdir).absolute()), "step": step}
     return write_artifact(
-        policy, params, config.task, obs_spec, out_dir, sampler, steps, platforms, batch_size, source
-    )
+        policy, params, config.task, obs_spec, out_dir, sampler, steps, platforms, batch_size, source,
+        quantize=quantize,
+    )  # fmt: skip
 
 
 def write_artifact(
@@ -66,22 +91,30 @@ def write_artifact(
     batch_size=0,
     source=None,
     unroll=1,
+    quantize=None,
 ):
     """Writes the artifact of (policy, params) into out_dir (atomically: a temporary directory renamed when
     complete). obs_spec: {name: (per-frame shape, dtype name)} in policy.obs_keys order; source: where the
-    weights came from (recorded in the manifest); unroll: denoising steps per sampler-loop iteration.
-    Returns out_dir."""
+    weights came from (recorded in the manifest); unroll: denoising steps per sampler-loop iteration;
+    quantize: None, or "int8" for `int8_conv_kernels` (U-Net policies only). Returns out_dir."""
     sampler = sampler or policy.sampler
     steps = steps or policy.num_inference_steps
+    if quantize not in (None, "int8"):
+        raise ValueError(f"quantize={quantize!r}: expected None or 'int8'")
+    if quantize and not policy.net.flat_condition:
+        raise ValueError("quantize='int8' quantizes U-Net convolution kernels; this policy's denoiser is not a U-Net")
+    if quantize:
+        params = {**params, "denoiser": int8_conv_kernels(params["denoiser"])}
     with_paths, treedef = jax.tree_util.tree_flatten_with_path(params)
     weights = [w for _, w in with_paths]
     # Every layer casts its kernel to the compute dtype on use; taking the kernels in that dtype moves the cast (of
-    # ~all the weights, at every denoising step) to load time, with bit-identical results. The file keeps float32;
-    # dp_jax.runtime casts to the function's input dtypes when it loads the weights.
+    # ~all the weights, at every denoising step) to load time, with bit-identical results. The file keeps float32
+    # (and int8 kernels); dp_jax.runtime casts to the function's input dtypes when it loads the weights.
     kernel_dtype = jnp.dtype(policy.net.dtype)
     weight_specs = [
         jax.ShapeDtypeStruct(
-            w.shape, kernel_dtype if jax.tree_util.keystr(path).endswith("['kernel']") else w.dtype
+            w.shape,
+            kernel_dtype if jax.tree_util.keystr(path).endswith("['kernel']") and w.dtype != jnp.int8 else w.dtype,
         )
         for path, w in with_paths
     ]
@@ -123,6 +156,9 @@ def write_artifact(
             "sampler": sampler,
             "num_inference_steps": steps,
             "sampler_unroll": unroll,
+            "quantization": "int8 U-Net convolution kernels, one float32 scale per output channel"
+            if quantize
+            else None,
             "control_hz": task_info["control_hz"],
             "batch_size": batch_size or "any",
             "platforms": list(platforms),
@@ -146,7 +182,9 @@ def main(argv):
     f = flags.FLAGS
     if not f.workdir or not f.out:
         raise app.UsageError("--workdir and --out are required")
-    out = export_policy(f.workdir, f.out, f.checkpoint, f.sampler, f.steps, f.platforms, f.batch_size)
+    out = export_policy(
+        f.workdir, f.out, f.checkpoint, f.sampler, f.steps, f.platforms, f.batch_size, f.quantize or None
+    )
     print(f"exported policy: {out} (load it with dp_jax.runtime.ExportedPolicy)")
 
 
@@ -158,4 +196,5 @@ if __name__ == "__main__":
     flags.DEFINE_integer("steps", None, "Denoising steps (default: the config's).")
     flags.DEFINE_list("platforms", ["cpu", "cuda"], "Platforms to export for.")
     flags.DEFINE_integer("batch_size", 0, "Fixed batch size; 0 exports a batch-polymorphic function.")
+    flags.DEFINE_enum("quantize", "", ["", "int8"], "int8: U-Net convolution kernels as int8 (weight-only).")
     cli.run(main)

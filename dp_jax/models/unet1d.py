@@ -6,7 +6,10 @@ both sides so output lengths and values match ``torch.nn.Conv1d(padding=k//2)``
 (Flax's ``'SAME'`` pads asymmetrically for strided convs and would not).
 
 Parameters are always float32 (Flax's default ``param_dtype``); ``dtype`` only
-sets the compute dtype, so the same checkpoint can be run in bfloat16.
+sets the compute dtype, so the same checkpoint can be run in bfloat16. An exported
+policy may hold int8 convolution kernels instead, each with a float32 scale per
+output channel beside it (``kernel_scale``); the convolution then multiplies its
+output by that scale.
 """
 
 from collections.abc import Sequence
@@ -40,6 +43,11 @@ def sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
     return jnp.concatenate([jnp.sin(args), jnp.cos(args)], axis=-1)
 
 
+def _int8_scale(module: nn.Module) -> jax.Array | None:
+    """The (C_out,) float32 scale stored beside an int8 kernel (``dp_jax.export.int8_conv_kernels``), else None."""
+    return module.get_variable("params", "kernel_scale") if module.has_variable("params", "kernel_scale") else None
+
+
 def correlate1d(x: jax.Array, kernel: jax.Array, stride: int = 1) -> jax.Array:
     """Unpadded 1-D cross-correlation as one matrix product over k shifted views of x (im2col).
 
@@ -69,10 +77,11 @@ class Conv1d(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         kernel = self.param("kernel", torch_kernel_init, (self.kernel_size, x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        scale = _int8_scale(self)
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
         pad = self.kernel_size // 2
-        x = jnp.pad(x, ((0, 0), (pad, pad), (0, 0)))
-        return correlate1d(x, kernel, self.stride) + bias
+        y = correlate1d(jnp.pad(x, ((0, 0), (pad, pad), (0, 0))), kernel, self.stride)
+        return (y if scale is None else y * scale.astype(y.dtype)) + bias
 
 
 class ConvTranspose1d(nn.Module):
@@ -100,6 +109,7 @@ class ConvTranspose1d(nn.Module):
         init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform", in_axis=-1, out_axis=-2)
         kernel = self.param("kernel", init, (self.kernel_size, x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        scale = _int8_scale(self)
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
         batch, length, channels = x.shape
         dilated = (
@@ -107,7 +117,8 @@ class ConvTranspose1d(nn.Module):
         )
         edge = self.kernel_size - 1 - self.padding
         dilated = jnp.pad(dilated, ((0, 0), (edge, edge), (0, 0)))
-        return correlate1d(dilated, jnp.flip(kernel, axis=0)) + bias
+        y = correlate1d(dilated, jnp.flip(kernel, axis=0))
+        return (y if scale is None else y * scale.astype(y.dtype)) + bias
 
 
 class Conv1dBlock(nn.Module):
