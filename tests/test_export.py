@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from configs import pusht
-from dp_jax.export import export_policy
+from dp_jax.export import export_policy, int8_conv_kernels, write_artifact
 from dp_jax.runtime import ArtifactError, ExportedPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -92,3 +92,67 @@ def test_runtime_refuses_bad_observations_and_altered_files(workdir, tmp_path):
         ExportedPolicy(out)
     with pytest.raises(FileExistsError, match="exists"):
         export_policy(workdir, out, platforms=("cpu",))
+
+
+def test_int8_conv_kernels_bound_the_error_and_scale_the_conv_output():
+    """Per output channel: the largest |int8| is 127 and |q * scale - w| <= scale / 2; a convolution on the int8
+    kernel (output scaled) equals the same convolution on the dequantized float kernel."""
+    import jax.numpy as jnp
+
+    from dp_jax.models.unet1d import Conv1d, ConvTranspose1d
+
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 16, 32))
+    for module in (Conv1d(48, 5), Conv1d(48, 3, stride=2), ConvTranspose1d(48)):
+        params = module.init(jax.random.PRNGKey(0), x)["params"]
+        quantized = int8_conv_kernels({"conv": params})["conv"]
+        q, scale = (np.asarray(quantized[k]) for k in ("kernel", "kernel_scale"))
+        w = np.asarray(params["kernel"])
+        assert q.dtype == np.int8 and scale.shape == (48,) and scale.dtype == np.float32
+        np.testing.assert_array_equal(np.abs(q.astype(np.int32)).max(axis=(0, 1)), 127)
+        np.testing.assert_allclose(scale, np.abs(w).max(axis=(0, 1)) / 127, rtol=1e-6)
+        assert np.all(np.abs(q * scale - w) <= scale / 2 * (1 + 1e-6))
+        np.testing.assert_array_equal(quantized["bias"], params["bias"])
+        dequantized = {"kernel": jnp.asarray(q * scale), "bias": params["bias"]}
+        np.testing.assert_allclose(
+            module.apply({"params": quantized}, x), module.apply({"params": dequantized}, x), atol=1e-5, rtol=1e-5
+        )
+
+
+def test_int8_export_stores_int8_kernels_and_acts_like_the_float_policy(workdir, tmp_path):
+    """The artifact's U-Net kernels are int8 in the file and in the function's signature; its actions equal the
+    in-process policy on the quantized params bitwise (CPU) and stay close to the float policy's (same key)."""
+    from dp_jax.evaluate import load_policy
+
+    out = export_policy(workdir, tmp_path / "policy", platforms=("cpu",), quantize="int8")
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["quantization"].startswith("int8")
+    policy, params, _, _ = load_policy(workdir)
+    n_conv = sum(
+        1
+        for path, w in jax.tree_util.tree_flatten_with_path(params["denoiser"])[0]
+        if jax.tree_util.keystr(path).endswith("['kernel']") and w.ndim == 3
+    )
+    with np.load(out / "weights.npz") as w:
+        assert sum(w[f].dtype == np.int8 for f in w.files) == n_conv > 0
+    assert sum(str(a.dtype) == "int8" for a in ExportedPolicy(out)._fn.in_avals) == n_conv
+
+    obs = {"obs": np.random.default_rng(1).uniform(0, 512, (3, 2, 20)).astype(np.float32)}
+    key = np.array([0, 42], np.uint32)
+    actions = ExportedPolicy(out)(obs, key)
+    predict = jax.jit(policy.predict_action)
+    quantized = {**params, "denoiser": int8_conv_kernels(params["denoiser"])}
+    np.testing.assert_array_equal(actions, predict(quantized, obs, jax.random.wrap_key_data(key))["action"])
+    float_actions = np.asarray(predict(params, obs, jax.random.wrap_key_data(key))["action"])
+    other_key = np.asarray(predict(params, obs, jax.random.wrap_key_data(key + 1))["action"])
+    # Quantization moves the actions by well under 1% of what another noise draw moves them (0.3% measured).
+    shift, spread = np.abs(actions - float_actions).mean(), np.abs(other_key - float_actions).mean()
+    assert 0 < shift < 0.01 * spread
+
+
+def test_int8_export_refuses_a_transformer_denoiser(tmp_path):
+    from dp_jax.policy import DiffusionPolicy
+
+    policy = DiffusionPolicy.from_config(pusht.get_config("keypoint_transformer"), {}, action_dim=2)
+    with pytest.raises(ValueError, match="not a U-Net"):
+        write_artifact(policy, {}, "pusht", {"obs": ((20,), "float32")}, tmp_path / "p", quantize="int8")
+    assert not (tmp_path / "p").exists()
