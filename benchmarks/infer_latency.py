@@ -1,14 +1,15 @@
 r"""Batch-1 inference latency of the exported two-view image CNN policy, as a robot host runs it.
 
   python benchmarks/infer_latency.py [--calls=300] [--samplers=ddim16,ddim10,ddpm100] [--dtypes=float32,bfloat16] \
-      [--unrolls=1,16] [--throughput_batch=256] [--out=latency.json] [--commit=SHA]
+      [--unrolls=1,16] [--quantize=none,int8] [--throughput_batch=256] [--out=latency.json] [--commit=SHA]
 
 The policy is the robomimic image CNN of configs/square.py:image (two ResNet-18 views with GroupNorm and
 SpatialSoftmax, eef pose + gripper, the 512/1024/2048 U-Net, 10-dim actions) with freshly initialised weights:
 latency does not depend on their values. Two camera sizes: 96x96 views (center crop 84x84) and 240x320 views
 (crop 216x288, the paper's real-robot setting). Each is written with ``dp_jax.export.write_artifact`` for this
 machine's platform, loaded with ``dp_jax.runtime.ExportedPolicy`` and timed per call, host to host: uint8 images
-and float32 state in, the (1, Ta, 10) action chunk back on the host. ``--throughput_batch`` also times one call at
+and float32 state in, the (1, Ta, 10) action chunk back on the host. ``--quantize=int8`` exports the U-Net's
+convolution kernels as int8 (``dp_jax.export.int8_conv_kernels``). ``--throughput_batch`` also times one call at
 that batch (actions/s, the evaluation setting). ``--trace`` profiles 3 batch-1 calls per setting and lists the
 GPU kernels that take the most device time (the row's "trace": device ms per call by stream and by kernel).
 """
@@ -41,6 +42,7 @@ _CALLS = flags.DEFINE_integer("calls", 300, "Timed batch-1 calls per setting (af
 _SAMPLERS = flags.DEFINE_list("samplers", ["ddim16", "ddim10", "ddpm100"], "<ddim|ddpm><steps> settings.")
 _DTYPES = flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "Compute dtypes (weights stay float32).")
 _UNROLLS = flags.DEFINE_list("unrolls", ["1"], "Denoising steps per sampler-loop iteration (16: no loop).")
+_QUANTIZE = flags.DEFINE_list("quantize", ["none"], "Weight formats: none (kernels in the compute dtype), int8.")
 _SIZES = flags.DEFINE_list("sizes", ["96x96", "240x320"], "Camera image sizes HxW.")
 _THROUGHPUT_BATCH = flags.DEFINE_integer("throughput_batch", 256, "Batch of the throughput call; 0 skips it.")
 _TRACE = flags.DEFINE_bool("trace", False, "Profile 3 batch-1 calls per setting; list the top kernels.")
@@ -108,6 +110,7 @@ def summarize(rows: list[dict], platform: str) -> tuple[dict, dict]:
             best[f"{prefix}_p99_ms_{name}_ddim16"] = r["p99_ms"]
             best[f"{prefix}_{name}_ddim16_dtype"] = r["compute_dtype"]
             best[f"{prefix}_{name}_ddim16_unroll"] = r["unroll"]
+            best[f"{prefix}_{name}_ddim16_quantize"] = r["quantize"]
     result = {
         **train.provenance(_COMMIT.value),
         "platform": platform,
@@ -143,12 +146,14 @@ def main(argv):
         for dtype in _DTYPES.value:
             policy, params, obs_spec, n_obs = make_policy(size, dtype)
             n_params = sum(x.size for x in jax.tree.leaves(params))
-            for setting, unroll in itertools.product(_SAMPLERS.value, map(int, _UNROLLS.value)):
+            for setting, unroll, quantize in itertools.product(
+                _SAMPLERS.value, map(int, _UNROLLS.value), _QUANTIZE.value
+            ):
                 sampler, steps = setting[:4], int(setting[4:])
                 with tempfile.TemporaryDirectory() as tmp:
                     out = write_artifact(
                         policy, params, "square", obs_spec, Path(tmp) / "policy", sampler, steps, (platform,),
-                        unroll=unroll,
+                        unroll=unroll, quantize=None if quantize == "none" else quantize,
                     )  # fmt: skip
                     exported = ExportedPolicy(out)
                     ms = time_calls(exported, random_obs(obs_spec, 1, n_obs, rng), _CALLS.value)
@@ -160,6 +165,7 @@ def main(argv):
                         "sampler": sampler,
                         "steps": steps,
                         "unroll": unroll,
+                        "quantize": quantize,
                         "n_params": int(n_params),
                         "p50_ms": float(np.percentile(ms, 50)),
                         "p99_ms": float(np.percentile(ms, 99)),
@@ -190,7 +196,7 @@ def main(argv):
                 rows.append(row)
                 write_results(rows, platform)  # a run cut short keeps its rows
                 print(
-                    f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d}: "
+                    f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d} {quantize:4s}: "
                     f"p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
                     + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else ""),
                     flush=True,
