@@ -1,12 +1,13 @@
 r"""Evaluate a trained policy (EMA weights) in simulation with the paper's protocol.
 
   python -m dp_jax.evaluate --workdir=DIR [--checkpoint=STEP] [--num_episodes=50] [--sampler=ddim --steps=16]
-      [--env=pusht_gym|pusht_mjx|lift_mjx|robosuite] [--latency_steps=0]
+      [--env=pusht_gym|pusht_mjx|lift_mjx|robosuite] [--latency_steps=0] [--quantize=int8]
 
 Push-T runs in the community simulator (gym-pusht, pymunk physics): test seeds 100000.. with the original env's
 initial states, 300 steps, To=2 / Ta=8. Reports mean_score (mean over episodes of the per-episode max reward) and
 success_rate (max coverage > 0.95). The robomimic tasks (configs/square.py, can.py, lift.py:robomimic_*) run in
-robosuite worker processes (envs/robosuite_eval.py): 50 inits from seed 100000, 400 steps (ph) / 500 (mh). Writes DIR/eval_<step>/results.json and rollouts.mp4.
+robosuite worker processes (envs/robosuite_eval.py): 50 inits from seed 100000, 400 steps (ph) / 500 (mh). Writes DIR/eval_<step>/results.json and rollouts.mp4
+(DIR/eval_<step>_int8/ with --quantize=int8: the U-Net's convolution kernels in int8, as the export makes them).
 """
 
 from __future__ import annotations
@@ -130,14 +131,22 @@ def evaluate_policy(
     seed: int = 0,
     env: str | None = None,
     latency_steps: int = 0,
+    quantize: str | None = None,
 ) -> dict:
     """Rolls the policy out and writes results.json (and rollouts.mp4) to out_dir.
+
+    quantize: None, or "int8" to roll out with the U-Net's convolution kernels in int8, as
+    ``dp_jax.export --quantize=int8`` exports them (`DiffusionPolicy.int8_params`).
 
     env: "pusht_gym" (the reference simulator, one gym-pusht env per episode on the host; the default for Push-T)
     or "pusht_mjx" / "lift_mjx" (all episodes in one compiled program; see dp_jax.rollout), or "robosuite" (the
     robomimic tasks, config.eval.robosuite.n_workers env processes; see envs/robosuite_eval.py).
     """
     env = resolve_env(config, env)
+    if quantize not in (None, "int8"):
+        raise ValueError(f"quantize={quantize!r}: expected None or 'int8'")
+    if quantize:
+        params = policy.int8_params(params)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     num_episodes = num_episodes or config.eval.num_episodes
@@ -182,6 +191,7 @@ def evaluate_policy(
         sampler=sampler or policy.sampler,
         num_inference_steps=steps or policy.num_inference_steps,
         latency_steps=latency_steps,
+        quantize=quantize,
     )
     tmp = out_dir / "results.json.tmp"
     tmp.write_text(json.dumps(result, indent=2))
@@ -280,7 +290,8 @@ def main(argv):
     if not f.workdir:
         raise app.UsageError("--workdir is required")
     policy, params, config, step = load_policy(f.workdir, f.checkpoint)
-    out = Path(f.out or Path(f.workdir) / f"eval_{step}")
+    quantize = f.quantize or None
+    out = Path(f.out or Path(f.workdir) / (f"eval_{step}" + (f"_{quantize}" if quantize else "")))
     r = evaluate_policy(
         policy,
         params,
@@ -292,6 +303,7 @@ def main(argv):
         steps=f.steps,
         env=f.env,
         latency_steps=f.latency_steps,
+        quantize=quantize,
     )
     print(
         f"checkpoint {step}: mean_score {r['mean_score']:.3f}, success_rate {r['success_rate']:.3f} "
@@ -312,4 +324,5 @@ if __name__ == "__main__":
     flags.DEFINE_integer("video_episodes", None, "Episodes in the video (0: no video).")
     flags.DEFINE_enum("env", None, list(ENVS), "Simulator (default: the task's reference simulator).")
     flags.DEFINE_integer("latency_steps", 0, "Simulated observation latency in control steps (JAX envs only).")
+    flags.DEFINE_enum("quantize", "", ["", "int8"], "int8: U-Net conv kernels in int8, as export makes them.")
     cli.run(main)

@@ -8,7 +8,8 @@ The EMA policy's whole inference (normalization, encoders, the sampler loop, unn
 and action specs, horizons, sampler, control rate, JAX version and a SHA-256 of every file. `dp_jax.runtime` loads
 it with jax and numpy alone. --batch_size=0 (default) exports a batch-polymorphic function. --quantize=int8 stores
 the U-Net's convolution kernels as int8 with one float32 scale per output channel (`int8_conv_kernels`): the
-denoiser, which reads every kernel at every step, then reads half the bytes of bfloat16 kernels.
+denoiser, which reads every kernel at every step, then reads half the bytes of bfloat16 kernels
+(`DiffusionPolicy.int8_params`; `dp_jax.evaluate --quantize=int8` scores a checkpoint that way).
 """
 
 from __future__ import annotations
@@ -35,27 +36,6 @@ TASKS = {
         "control_hz": 10,
     },
 }
-
-
-def int8_conv_kernels(denoiser_params: dict) -> dict:
-    """The U-Net params with every (k, C_in, C_out) convolution kernel as int8 and its scale beside it.
-
-    Symmetric, per output channel: scale = max |w| over (k, C_in) / 127 (float32, shape (C_out,)), kernel =
-    round(w / scale) in [-127, 127], stored under 'kernel_scale' next to 'kernel'; so |kernel * scale - w| <=
-    scale / 2. `dp_jax.models.unet1d`'s convolutions multiply their output by the scale. Returns a new tree.
-    """
-    out = {}
-    for name, value in denoiser_params.items():
-        if isinstance(value, dict):
-            out[name] = int8_conv_kernels(value)
-        elif name == "kernel" and value.ndim == 3:
-            w = jnp.asarray(value, jnp.float32)
-            scale = jnp.maximum(jnp.max(jnp.abs(w), axis=(0, 1)), jnp.finfo(jnp.float32).tiny) / 127
-            out["kernel"] = jnp.clip(jnp.round(w / scale), -127, 127).astype(jnp.int8)
-            out["kernel_scale"] = scale
-        else:
-            out[name] = value
-    return out
 
 
 def export_policy(
@@ -96,15 +76,13 @@ def write_artifact(
     """Writes the artifact of (policy, params) into out_dir (atomically: a temporary directory renamed when
     complete). obs_spec: {name: (per-frame shape, dtype name)} in policy.obs_keys order; source: where the
     weights came from (recorded in the manifest); unroll: denoising steps per sampler-loop iteration;
-    quantize: None, or "int8" for `int8_conv_kernels` (U-Net policies only). Returns out_dir."""
+    quantize: None, or "int8" (`DiffusionPolicy.int8_params`; U-Net policies only). Returns out_dir."""
     sampler = sampler or policy.sampler
     steps = steps or policy.num_inference_steps
     if quantize not in (None, "int8"):
         raise ValueError(f"quantize={quantize!r}: expected None or 'int8'")
-    if quantize and not policy.net.flat_condition:
-        raise ValueError("quantize='int8' quantizes U-Net convolution kernels; this policy's denoiser is not a U-Net")
     if quantize:
-        params = {**params, "denoiser": int8_conv_kernels(params["denoiser"])}
+        params = policy.int8_params(params)
     with_paths, treedef = jax.tree_util.tree_flatten_with_path(params)
     weights = [w for _, w in with_paths]
     # Every layer casts its kernel to the compute dtype on use; taking the kernels in that dtype moves the cast (of

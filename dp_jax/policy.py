@@ -27,7 +27,7 @@ import numpy as np
 
 from dp_jax import diffusion, normalizer
 from dp_jax.models.transformer import TransformerDenoiser
-from dp_jax.models.unet1d import ConditionalUnet1D
+from dp_jax.models.unet1d import ConditionalUnet1D, int8_conv_kernels
 from dp_jax.models.vision import ResNet18Encoder, center_crop, random_crop
 
 Params = Any
@@ -195,6 +195,13 @@ class DiffusionPolicy:
     @property
     def obs_keys(self) -> tuple[str, ...]:
         return tuple(self.net.image_keys) + tuple(self.net.lowdim_keys)
+
+    def int8_params(self, params: Params) -> Params:
+        """params with the U-Net's convolution kernels in int8, a float32 scale per output channel beside each
+        (`dp_jax.models.unet1d.int8_conv_kernels`); predict_action runs on them as on float params."""
+        if not self.net.flat_condition:
+            raise ValueError("int8 quantizes U-Net convolution kernels; this policy's denoiser is not a U-Net")
+        return {**params, "denoiser": int8_conv_kernels(params["denoiser"])}
 
     def predict_action(
         self,

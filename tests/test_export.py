@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from configs import pusht
-from dp_jax.export import export_policy, int8_conv_kernels, write_artifact
+from dp_jax.export import export_policy, write_artifact
+from dp_jax.models.unet1d import Conv1d, ConvTranspose1d, int8_conv_kernels
 from dp_jax.runtime import ArtifactError, ExportedPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -99,8 +100,6 @@ def test_int8_conv_kernels_bound_the_error_and_scale_the_conv_output():
     kernel (output scaled) equals the same convolution on the dequantized float kernel."""
     import jax.numpy as jnp
 
-    from dp_jax.models.unet1d import Conv1d, ConvTranspose1d
-
     x = jax.random.normal(jax.random.PRNGKey(1), (2, 16, 32))
     for module in (Conv1d(48, 5), Conv1d(48, 3, stride=2), ConvTranspose1d(48)):
         params = module.init(jax.random.PRNGKey(0), x)["params"]
@@ -140,8 +139,8 @@ def test_int8_export_stores_int8_kernels_and_acts_like_the_float_policy(workdir,
     key = np.array([0, 42], np.uint32)
     actions = ExportedPolicy(out)(obs, key)
     predict = jax.jit(policy.predict_action)
-    quantized = {**params, "denoiser": int8_conv_kernels(params["denoiser"])}
-    np.testing.assert_array_equal(actions, predict(quantized, obs, jax.random.wrap_key_data(key))["action"])
+    in_process = predict(policy.int8_params(params), obs, jax.random.wrap_key_data(key))["action"]
+    np.testing.assert_array_equal(actions, in_process)
     float_actions = np.asarray(predict(params, obs, jax.random.wrap_key_data(key))["action"])
     other_key = np.asarray(predict(params, obs, jax.random.wrap_key_data(key + 1))["action"])
     # Quantization moves the actions by well under 1% of what another noise draw moves them (0.3% measured).

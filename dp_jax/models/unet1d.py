@@ -44,8 +44,29 @@ def sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
 
 
 def _int8_scale(module: nn.Module) -> jax.Array | None:
-    """The (C_out,) float32 scale stored beside an int8 kernel (``dp_jax.export.int8_conv_kernels``), else None."""
+    """The (C_out,) float32 scale stored beside an int8 kernel (``int8_conv_kernels``), else None."""
     return module.get_variable("params", "kernel_scale") if module.has_variable("params", "kernel_scale") else None
+
+
+def int8_conv_kernels(denoiser_params: dict) -> dict:
+    """The U-Net params with every (k, C_in, C_out) convolution kernel as int8 and its scale beside it.
+
+    Symmetric, per output channel: scale = max |w| over (k, C_in) / 127 (float32, shape (C_out,)), kernel =
+    round(w / scale) in [-127, 127], stored under 'kernel_scale' next to 'kernel'; so |kernel * scale - w| <=
+    scale / 2. `Conv1d` and `ConvTranspose1d` multiply their output by the scale. Returns a new tree.
+    """
+    out = {}
+    for name, value in denoiser_params.items():
+        if isinstance(value, dict):
+            out[name] = int8_conv_kernels(value)
+        elif name == "kernel" and value.ndim == 3:
+            w = jnp.asarray(value, jnp.float32)
+            scale = jnp.maximum(jnp.max(jnp.abs(w), axis=(0, 1)), jnp.finfo(jnp.float32).tiny) / 127
+            out["kernel"] = jnp.clip(jnp.round(w / scale), -127, 127).astype(jnp.int8)
+            out["kernel_scale"] = scale
+        else:
+            out[name] = value
+    return out
 
 
 def correlate1d(x: jax.Array, kernel: jax.Array, stride: int = 1) -> jax.Array:
