@@ -4,7 +4,7 @@
 # $OUT/square_image.log. Carry: .gl .whl_min .carry_rs (26 MB; .gl: the libEGL debs). With LIMIT_S > 0 training
 # checkpoints and stops after LIMIT_S s (less if the demos leave less of the call's 590 s); the same command issued
 # within the machine's idle window resumes it (/tmp survives while the machine is warm).
-# Usage: bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
+# Usage: [INT8=1] bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
 SHA=$1; STEPS=${2:-30000}; LIMIT=${3:-0}; ROOT=$PWD
 [[ $SHA =~ ^[0-9a-f]{7,40}$ && $STEPS =~ ^[0-9]+$ && $LIMIT =~ ^[0-9]+$ ]] \
   || { echo "usage: square_image.sh SHA [STEPS] [LIMIT_S] (got: $*)"; exit 2; }
@@ -29,4 +29,11 @@ timeout $((590 - SECONDS)) python benchmarks/robomimic_score.py --config=configs
 tr '\r' '\n' < $OUT/square_image.log | grep -v -i warn | grep -v "^$" | grep -v "^robosuite:\|^train:" | tail -8
 for bar in train robosuite; do tr '\r' '\n' < $OUT/square_image.log | grep "^$bar:" | tail -1; done
 cp /tmp/sqimg/w/train_summary.json $OUT/ 2>/dev/null
+# INT8=1: once the result is written, the same 50 test inits again with int8 U-Net kernels (export --quantize=int8)
+# in what is left of the call (~130 s needed); the same command again finds the run trained and evaluated.
+if [ "${INT8:-0}" = 1 ] && [ -f $OUT/square_image_cnn.json ]; then
+  timeout $((590 - SECONDS)) python -m dp_jax.evaluate --workdir=/tmp/sqimg/w --video_episodes=0 --quantize=int8 \
+    --out=/tmp/sqimg/eval_int8 >> $OUT/square_image.log 2>&1 && cp /tmp/sqimg/eval_int8/results.json $OUT/square_image_int8_eval.json
+  tr '\r' '\n' < $OUT/square_image.log | grep "^checkpoint" | tail -1
+fi
 echo "done at $SECONDS s"
