@@ -7,9 +7,10 @@ The EMA policy's whole inference (normalization, encoders, the sampler loop, unn
 `jax.export` for the named platforms; weights go beside it in weights.npz; manifest.json carries the observation
 and action specs, horizons, sampler, control rate, JAX version and a SHA-256 of every file. `dp_jax.runtime` loads
 it with jax and numpy alone. --batch_size=0 (default) exports a batch-polymorphic function. --quantize=int8 stores
-the U-Net's convolution kernels as int8 with one float32 scale per output channel (`dp_jax.models.unet1d.int8_conv_kernels`): the
-denoiser, which reads every kernel at every step, then reads half the bytes of bfloat16 kernels
-(`DiffusionPolicy.int8_params`; `dp_jax.evaluate --quantize=int8` scores a checkpoint that way).
+the U-Net's convolution kernels as int8 with one float32 scale per output channel
+(`dp_jax.models.unet1d.int8_conv_kernels`): the denoiser, which reads every kernel at every step, then reads half
+the bytes of bfloat16 kernels (`DiffusionPolicy.int8_params`; `dp_jax.evaluate --quantize=int8` scores a
+checkpoint that way).
 """
 
 from __future__ import annotations
