@@ -9,7 +9,7 @@ latency does not depend on their values. Two camera sizes: 96x96 views (center c
 (crop 216x288, the paper's real-robot setting). Each is written with ``dp_jax.export.write_artifact`` for this
 machine's platform, loaded with ``dp_jax.runtime.ExportedPolicy`` and timed per call, host to host: uint8 images
 and float32 state in, the (1, Ta, 10) action chunk back on the host. ``--quantize=int8`` exports the U-Net's
-convolution kernels as int8 (``dp_jax.export.int8_conv_kernels``). ``--throughput_batch`` also times one call at
+convolution kernels as int8 (``dp_jax.models.unet1d.int8_conv_kernels``). ``--throughput_batch`` also times one call at
 that batch (actions/s, the evaluation setting). ``--trace`` profiles 3 batch-1 calls per setting and lists the
 GPU kernels that take the most device time (the row's "trace": device ms per call by stream and by kernel).
 """

@@ -136,17 +136,14 @@ def evaluate_policy(
     """Rolls the policy out and writes results.json (and rollouts.mp4) to out_dir.
 
     quantize: None, or "int8" to roll out with the U-Net's convolution kernels in int8, as
-    ``dp_jax.export --quantize=int8`` exports them (`DiffusionPolicy.int8_params`).
+    ``dp_jax.export --quantize=int8`` exports them (`DiffusionPolicy.quantize_params`).
 
     env: "pusht_gym" (the reference simulator, one gym-pusht env per episode on the host; the default for Push-T)
     or "pusht_mjx" / "lift_mjx" (all episodes in one compiled program; see dp_jax.rollout), or "robosuite" (the
     robomimic tasks, config.eval.robosuite.n_workers env processes; see envs/robosuite_eval.py).
     """
     env = resolve_env(config, env)
-    if quantize not in (None, "int8"):
-        raise ValueError(f"quantize={quantize!r}: expected None or 'int8'")
-    if quantize:
-        params = policy.int8_params(params)
+    params = policy.quantize_params(params, quantize)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     num_episodes = num_episodes or config.eval.num_episodes

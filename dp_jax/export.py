@@ -9,7 +9,7 @@ and action specs, horizons, sampler, control rate, JAX version and a SHA-256 of 
 it with jax and numpy alone. --batch_size=0 (default) exports a batch-polymorphic function. --quantize=int8 stores
 the U-Net's convolution kernels as int8 with one float32 scale per output channel
 (`dp_jax.models.unet1d.int8_conv_kernels`): the denoiser, which reads every kernel at every step, then reads half
-the bytes of bfloat16 kernels (`DiffusionPolicy.int8_params`; `dp_jax.evaluate --quantize=int8` scores a
+the bytes of bfloat16 kernels (`DiffusionPolicy.quantize_params`; `dp_jax.evaluate --quantize=int8` scores a
 checkpoint that way).
 """
 
@@ -77,13 +77,10 @@ def write_artifact(
     """Writes the artifact of (policy, params) into out_dir (atomically: a temporary directory renamed when
     complete). obs_spec: {name: (per-frame shape, dtype name)} in policy.obs_keys order; source: where the
     weights came from (recorded in the manifest); unroll: denoising steps per sampler-loop iteration;
-    quantize: None, or "int8" (`DiffusionPolicy.int8_params`; U-Net policies only). Returns out_dir."""
+    quantize: None, or "int8" (`DiffusionPolicy.quantize_params`; U-Net policies only). Returns out_dir."""
     sampler = sampler or policy.sampler
     steps = steps or policy.num_inference_steps
-    if quantize not in (None, "int8"):
-        raise ValueError(f"quantize={quantize!r}: expected None or 'int8'")
-    if quantize:
-        params = policy.int8_params(params)
+    params = policy.quantize_params(params, quantize)
     with_paths, treedef = jax.tree_util.tree_flatten_with_path(params)
     weights = [w for _, w in with_paths]
     # Every layer casts its kernel to the compute dtype on use; taking the kernels in that dtype moves the cast (of

@@ -196,9 +196,14 @@ class DiffusionPolicy:
     def obs_keys(self) -> tuple[str, ...]:
         return tuple(self.net.image_keys) + tuple(self.net.lowdim_keys)
 
-    def int8_params(self, params: Params) -> Params:
-        """params with the U-Net's convolution kernels in int8, a float32 scale per output channel beside each
-        (`dp_jax.models.unet1d.int8_conv_kernels`); predict_action runs on them as on float params."""
+    def quantize_params(self, params: Params, quantize: str | None) -> Params:
+        """params as they are (quantize None), or with the U-Net's convolution kernels in int8, a float32 scale
+        per output channel beside each ("int8": `dp_jax.models.unet1d.int8_conv_kernels`); predict_action runs on
+        either."""
+        if quantize is None:
+            return params
+        if quantize != "int8":
+            raise ValueError(f"quantize={quantize!r}: expected None or 'int8'")
         if not self.net.flat_condition:
             raise ValueError("int8 quantizes U-Net convolution kernels; this policy's denoiser is not a U-Net")
         return {**params, "denoiser": int8_conv_kernels(params["denoiser"])}

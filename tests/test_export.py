@@ -139,7 +139,7 @@ def test_int8_export_stores_int8_kernels_and_acts_like_the_float_policy(workdir,
     key = np.array([0, 42], np.uint32)
     actions = ExportedPolicy(out)(obs, key)
     predict = jax.jit(policy.predict_action)
-    in_process = predict(policy.int8_params(params), obs, jax.random.wrap_key_data(key))["action"]
+    in_process = predict(policy.quantize_params(params, "int8"), obs, jax.random.wrap_key_data(key))["action"]
     np.testing.assert_array_equal(actions, in_process)
     float_actions = np.asarray(predict(params, obs, jax.random.wrap_key_data(key))["action"])
     other_key = np.asarray(predict(params, obs, jax.random.wrap_key_data(key + 1))["action"])

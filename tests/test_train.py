@@ -99,8 +99,8 @@ def test_smoke_train_is_killed_resumes_and_evaluates(tmp_path):
     assert result["mean_score"] == pytest.approx(sum(result["episode_max_reward"]) / 2)
     assert (workdir / f"eval_{step}" / "rollouts.mp4").stat().st_size > 1000
     # The same episodes with int8 U-Net kernels (as `dp_jax.export --quantize=int8` exports them), kept apart.
-    r = _run([sys.executable, "-m", "dp_jax.evaluate", f"--workdir={workdir}", "--num_episodes=2",
-                          "--video_episodes=0", "--quantize=int8"])  # fmt: skip
+    eval_cmd = [sys.executable, "-m", "dp_jax.evaluate", f"--workdir={workdir}", "--num_episodes=2"]
+    r = _run([*eval_cmd, "--video_episodes=0", "--quantize=int8"])
     assert r.returncode == 0, r.stderr[-2000:]
     quantized = json.loads((workdir / f"eval_{step}_int8" / "results.json").read_text())
     assert quantized["quantize"] == "int8" and result["quantize"] is None

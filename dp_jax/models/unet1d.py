@@ -43,9 +43,12 @@ def sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
     return jnp.concatenate([jnp.sin(args), jnp.cos(args)], axis=-1)
 
 
-def _int8_scale(module: nn.Module) -> jax.Array | None:
-    """The (C_out,) float32 scale stored beside an int8 kernel (``int8_conv_kernels``), else None."""
-    return module.get_variable("params", "kernel_scale") if module.has_variable("params", "kernel_scale") else None
+def _scale_and_bias(module: nn.Module, y: jax.Array, bias: jax.Array) -> jax.Array:
+    """y (B, T, C_out) times the float32 scale stored beside an int8 kernel (``int8_conv_kernels``), if any, plus
+    bias."""
+    if module.has_variable("params", "kernel_scale"):
+        y = y * module.get_variable("params", "kernel_scale").astype(y.dtype)
+    return y + bias
 
 
 def int8_conv_kernels(denoiser_params: dict) -> dict:
@@ -98,11 +101,10 @@ class Conv1d(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         kernel = self.param("kernel", torch_kernel_init, (self.kernel_size, x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
-        scale = _int8_scale(self)
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
         pad = self.kernel_size // 2
         y = correlate1d(jnp.pad(x, ((0, 0), (pad, pad), (0, 0))), kernel, self.stride)
-        return (y if scale is None else y * scale.astype(y.dtype)) + bias
+        return _scale_and_bias(self, y, bias)
 
 
 class ConvTranspose1d(nn.Module):
@@ -130,7 +132,6 @@ class ConvTranspose1d(nn.Module):
         init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform", in_axis=-1, out_axis=-2)
         kernel = self.param("kernel", init, (self.kernel_size, x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
-        scale = _int8_scale(self)
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
         batch, length, channels = x.shape
         dilated = (
@@ -138,8 +139,7 @@ class ConvTranspose1d(nn.Module):
         )
         edge = self.kernel_size - 1 - self.padding
         dilated = jnp.pad(dilated, ((0, 0), (edge, edge), (0, 0)))
-        y = correlate1d(dilated, jnp.flip(kernel, axis=0))
-        return (y if scale is None else y * scale.astype(y.dtype)) + bias
+        return _scale_and_bias(self, correlate1d(dilated, jnp.flip(kernel, axis=0)), bias)
 
 
 class Conv1dBlock(nn.Module):
