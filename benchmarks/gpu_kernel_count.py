@@ -13,6 +13,10 @@ for an H100 described by TARGET_CONFIG and counts the kernels in the optimized H
 of the two-view image U-Net at batch 1 (every FiLM precomputed, as the exported policy runs it; --nodenoise skips
 it). Without a device there is no autotuning, so GEMM tilings (split-K or not) are XLA's defaults: one denoising
 step counted 131 kernels here and ~133 in an H100 trace.
+
+Each row also carries a model of the step's time on an H100: every launch takes the longest of its bytes at the
+copy bandwidth, its dot FLOPs at the bf16 matrix rate and a fixed cost per launch (MODEL below), summed in launch
+order. It ignores caches, overlap and cuDNN's FLOPs, so it ranks where time goes rather than predicting it.
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ from absl import app, flags
 from jax.experimental import topologies
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
-from trace_summary import count_kernels
+from trace_summary import MODEL, kernel_model
 from train_throughput import _DTYPES, _OUT, _VARIANTS, variant_config
 
 from configs import square
@@ -58,6 +62,12 @@ dnn_version_info { major: 9 minor: 7 }
 runtime_version { major: 12 minor: 8 patch: 0 }
 device_description_str: "NVIDIA H100 80GB HBM3"
 """
+
+
+def row(what: str, dtype: str, hlo: str) -> dict:
+    return {"what": what, "dtype": dtype, **kernel_model(hlo)}
+
+
 # The two-view policy's condition: To=2 steps of two views' 64-wide SpatialSoftmax features (32 keypoints, x and y)
 # and 9 low-dim values.
 TWO_VIEW_COND_DIM = 2 * (2 * 64 + 9)
@@ -106,28 +116,30 @@ def denoise_step_hlo(mesh) -> str:
     return jax.jit(step).lower(*abstract).compile().as_text()
 
 
+def print_row(r: dict) -> None:
+    top = ", ".join(f"{kind.split(':')[-1]} {ms:.2f}" for kind, ms in list(r["modeled_ms_by_kind"].items())[:3])
+    print(
+        f"{r['what']:28s} {r['dtype']:9s} {r['kernels']:5d} kernels {r['gb']:6.2f} GB {r['tflop']:6.3f} TFLOP "
+        f"model {r['modeled_ms']:6.2f} ms ({r['launches_at_launch_cost']} at the launch cost; {top})",
+        flush=True,
+    )
+
+
 def main(argv):
     del argv
     mesh = h100_mesh()
     rows = []
     for variant in _VARIANTS.value:
         for dtype in _DTYPES.value:
-            rows.append(
-                {
-                    "what": f"train step {variant}",
-                    "dtype": dtype,
-                    **count_kernels(train_step_hlo(variant, dtype, mesh)),
-                }
-            )
-            print(f"{rows[-1]['what']:32s} {dtype:9s} {rows[-1]['kernels']:5d} kernels", flush=True)
+            rows.append(row(f"train step {variant}", dtype, train_step_hlo(variant, dtype, mesh)))
+            print_row(rows[-1])
     if _DENOISE.value:
-        rows.append(
-            {"what": "denoise step two_view b=1", "dtype": "bfloat16", **count_kernels(denoise_step_hlo(mesh))}
-        )
-        print(f"{rows[-1]['what']:32s} bfloat16  {rows[-1]['kernels']:5d} kernels")
+        rows.append(row("denoise step two_view b=1", "bfloat16", denoise_step_hlo(mesh)))
+        print_row(rows[-1])
     result = {
         **train.provenance(_COMMIT.value),
         "device": "NVIDIA H100 80GB HBM3 (deviceless compilation, no autotuning)",
+        "model": MODEL,
         "rows": rows,
     }
     if _OUT.value:

@@ -27,7 +27,7 @@ import flax.linen
 import jax
 import jax.numpy as jnp
 from absl import app, flags
-from trace_summary import count_kernels, kinds_line, trace_summary
+from trace_summary import kernel_model, kinds_line, trace_summary
 from train_throughput import _DTYPES, _OUT, _STEPS_PER_CALL, _VARIANTS, dataset_path
 
 from configs import pusht
@@ -146,7 +146,7 @@ def profile(variant: str, dtype: str) -> dict:
         compiled, run = build(part)
         compile_s = time.perf_counter() - t0
         ms = median_ms(run, _REPEATS.value, steps)
-        row[part] = {"ms_per_step": ms, "compile_s": compile_s, "kernels": count_kernels(compiled.as_text())}
+        row[part] = {"ms_per_step": ms, "compile_s": compile_s, "kernels": kernel_model(compiled.as_text())}
         if _TRACE.value:
             row[part]["trace"] = trace_summary(run)
             print(f"    by kind: {kinds_line(row[part]['trace'])}")
@@ -154,7 +154,7 @@ def profile(variant: str, dtype: str) -> dict:
                 print(f"    {k['ms']:8.3f} ms x{k['count']:<5d} {k['line'][:24]:24s} {k['name'][:90]}")
         print(
             f"{variant:22s} {dtype:9s} {_CONV.value:6s} {part:7s} {ms:8.3f} ms/step  "
-            f"{row[part]['kernels']['kernels']} kernels",
+            f"{row[part]['kernels']['kernels']} kernels (modeled {row[part]['kernels']['modeled_ms']:.2f} ms)",
             flush=True,
         )
     return row

@@ -1,9 +1,11 @@
 """Device time per kernel from a jax.profiler trace (used by step_profile.py and infer_latency.py), and kernels
-counted in compiled HLO text (gpu_kernel_count.py)."""
+counted in compiled HLO text with a bytes / FLOPs / launch-cost model of their time (gpu_kernel_count.py,
+step_profile.py)."""
 
 from __future__ import annotations
 
 import collections
+import math
 import re
 import tempfile
 from pathlib import Path
@@ -76,9 +78,98 @@ def kinds_line(summary: dict) -> str:
     return " | ".join(f"{kind} {v['ms']:.2f} ms x{v['count']}" for kind, v in summary["kinds"].items())
 
 
+_ELEMENT_BYTES = {
+    "pred": 1,
+    "s8": 1,
+    "u8": 1,
+    "bf16": 2,
+    "f16": 2,
+    "f32": 4,
+    "s32": 4,
+    "u32": 4,
+    "s64": 8,
+    "f64": 8,
+}
+_INSTRUCTION = re.compile(r"\s*(?:ROOT )?%?([\w.\-]+) = (\([^=]*?\)|\S+) ([a-z][\w\-]*)\((.*)")
+# Ops that may stand between a fused parameter and the slice that reads it.
+_PASS_THROUGH = ("convert", "bitcast", "reshape", "copy")
+
+
+def type_bytes(hlo_type: str, elements: bool = False) -> int:
+    """Bytes of an HLO type: 'bf16[64,16]{1,0}' -> 2048 (elements=True: 1024); a tuple type sums its elements; token
+    and opaque -> 0."""
+    total = 0
+    for dtype, dims in re.findall(r"\b(" + "|".join(_ELEMENT_BYTES) + r")\[([\d,]*)\]", hlo_type):
+        total += (1 if elements else _ELEMENT_BYTES[dtype]) * math.prod(int(d) for d in dims.split(",") if d)
+    return total
+
+
+def _instructions(lines: list[str]):
+    """(name, type, op, operand names, line) of each instruction line of one computation."""
+    for line in lines:
+        line = re.sub(r"/\*.*?\*/", "", line)  # tuple types carry /*index=5*/ comments
+        match = _INSTRUCTION.match(line)
+        if match:
+            name, hlo_type, op, rest = match.groups()
+            yield name, hlo_type, op, re.findall(r"%([\w.\-]+)", rest.split(")")[0]), line
+
+
+def _sliced_parameter_bytes(lines: list[str]) -> dict[int, int]:
+    """Parameter number -> bytes read, for each parameter of a fused computation that is read only through slices or
+    gathers (possibly after converts, bitcasts or reshapes): a fusion reads those elements alone, not the whole
+    operand."""
+    parameters, uses = {}, collections.defaultdict(list)
+    for name, hlo_type, op, operands, line in _instructions(lines):
+        if op == "parameter":
+            number = int(re.search(r"parameter\((\d+)\)", line).group(1))
+            parameters[name] = (number, type_bytes(hlo_type), type_bytes(hlo_type, elements=True))
+        for position, operand in enumerate(operands):
+            uses[operand].append((op, position, type_bytes(hlo_type, elements=True), name))
+
+    def elements_read(name: str) -> int | None:
+        total = 0
+        for op, position, elements, user in uses[name] or [("none", 0, 0, "")]:
+            if op in ("slice", "dynamic-slice") or (op == "gather" and position == 0):
+                part = elements
+            elif op in _PASS_THROUGH:
+                part = elements_read(user)
+            else:
+                return None
+            if part is None:
+                return None
+            total += part
+        return total
+
+    return {
+        number: nbytes * min(elements, size) // max(size, 1)
+        for name, (number, nbytes, size) in parameters.items()
+        if (elements := elements_read(name)) is not None
+    }
+
+
+def _dot_flops(lines: list[str]) -> int:
+    """Multiply-add FLOPs (2 per MAC) of the dots in a fused computation: 2 x output elements x contracted size."""
+    types, flops = {}, 0
+    for name, hlo_type, op, operands, line in _instructions(lines):
+        types[name] = hlo_type
+        if op == "dot":
+            lhs_dims = [int(d) for d in re.search(r"\[([\d,]*)\]", types[operands[0]]).group(1).split(",") if d]
+            contracting = re.search(r"lhs_contracting_dims=\{([\d,]*)\}", line).group(1)
+            depth = math.prod(lhs_dims[int(c)] for c in contracting.split(",") if c)
+            flops += 2 * type_bytes(hlo_type, elements=True) * depth
+    return flops
+
+
 def count_kernels(hlo: str) -> dict:
     """Launches in optimized HLO text: fusions (by name stem), custom calls (by target) and copies in the entry
-    computation and in while/conditional/call bodies; fused computations are one launch each."""
+    computation and in while/conditional/call bodies; fused computations are one launch each, loop bodies count
+    once. Also a model of what each launch moves and computes: bytes = every operand read whole (only its slices or
+    gathered rows where the fusion reads it only that way) plus the output written, caches ignored; FLOPs = the
+    dots inside fusions (library calls such as cuDNN convolutions count 0).
+
+    Returns {"kernels": n, "by_kind": {kind: n}, "bytes": total, "bytes_by_kind": {kind: bytes}, "flops": total,
+    "launches": [(kind, bytes, flops) of each launch]}.
+    """
     bodies, entry, name = {}, None, None
     for line in hlo.splitlines():
         header = re.match(r"(ENTRY )?%?([\w.\-]+) .*\{$", line)
@@ -90,28 +181,67 @@ def count_kernels(hlo: str) -> dict:
             name = None
         elif name is not None:
             bodies[name].append(line)
-    kinds, seen, todo = collections.Counter(), set(), [entry]
+    kinds, kind_bytes, launches = collections.Counter(), collections.Counter(), []
+    seen, todo = set(), [entry]
     while todo:
         comp = todo.pop()
         if comp in seen:
             continue
         seen.add(comp)
-        for line in bodies.get(comp, []):
-            line = re.sub(r"/\*.*?\*/", "", line)  # tuple types carry /*index=5*/ comments
-            op = re.search(r"= (?:\([^=]*\)|\S+) ([a-z][\w\-]*)\(", line)
-            if not op:
-                continue
-            op = op.group(1)
+        sizes = {}
+        for name, hlo_type, op, operands, line in _instructions(bodies.get(comp, [])):
+            sizes[name] = type_bytes(hlo_type)
             if op == "fusion":
-                stem = re.sub(r"(\.\d+)+$", "", line.split("=")[0].split()[-1].lstrip("%"))
-                kinds[f"fusion:{stem}"] += 1
+                kind = "fusion:" + re.sub(r"(\.\d+)+$", "", name)
+                fused = bodies.get(re.search(r"calls=%?([\w.\-]+)", line).group(1), [])
+                sliced, flops = _sliced_parameter_bytes(fused), _dot_flops(fused)
             elif op == "custom-call":
-                target = re.search(r'custom_call_target="([^"]+)"', line).group(1)
-                kinds[f"custom-call:{target}"] += 1
+                kind = "custom-call:" + re.search(r'custom_call_target="([^"]+)"', line).group(1)
+                sliced, flops = {}, 0
             elif op == "copy":
-                kinds["copy"] += 1
-            elif op in ("while", "conditional", "call"):
-                todo += re.findall(r"(?:body|condition|to_apply)=%?([\w.\-]+)", line)
-                if "branch_computations=" in line:
-                    todo += re.findall(r"%([\w.\-]+)", line.split("branch_computations=")[1].split("}")[0])
-    return {"kernels": sum(kinds.values()), "by_kind": dict(kinds.most_common())}
+                kind, sliced, flops = "copy", {}, 0
+            else:
+                if op in ("while", "conditional", "call"):
+                    todo += re.findall(r"(?:body|condition|to_apply)=%?([\w.\-]+)", line)
+                    if "branch_computations=" in line:
+                        todo += re.findall(r"%([\w.\-]+)", line.split("branch_computations=")[1].split("}")[0])
+                continue
+            nbytes = sizes[name] + sum(sliced.get(i, sizes.get(operand, 0)) for i, operand in enumerate(operands))
+            kinds[kind] += 1
+            kind_bytes[kind] += nbytes
+            launches.append((kind, nbytes, flops))
+    return {
+        "kernels": sum(kinds.values()),
+        "by_kind": dict(kinds.most_common()),
+        "bytes": sum(nbytes for _, nbytes, _ in launches),
+        "bytes_by_kind": dict(kind_bytes.most_common()),
+        "flops": sum(flops for _, _, flops in launches),
+        "launches": launches,
+    }
+
+
+# The model's H100: copy bandwidth and bf16 matrix rate as the performance issue states them (B/s, FLOP/s), and
+# ~4 us per launch: small kernels ran 2-3 us with ~1.4 us between them in session 7's traces (NOTES.md).
+MODEL = {"bytes_per_s": 3.0e12, "flops_per_s": 790e12, "launch_s": 4e-6}
+
+
+def kernel_model(hlo: str) -> dict:
+    """count_kernels' launch counts of optimized HLO text plus the model's figures: total GB and TFLOP, modeled ms
+    (each launch the longest of bytes / bandwidth, FLOPs / rate and the launch cost), how many launches cost only
+    the launch time, and the modeled ms of the 8 costliest kinds."""
+    counted = count_kernels(hlo)
+    by_kind = collections.Counter()
+    at_floor = 0
+    for kind, nbytes, flops in counted["launches"]:
+        seconds = max(nbytes / MODEL["bytes_per_s"], flops / MODEL["flops_per_s"], MODEL["launch_s"])
+        by_kind[kind] += seconds * 1e3
+        at_floor += seconds == MODEL["launch_s"]
+    return {
+        "kernels": counted["kernels"],
+        "by_kind": counted["by_kind"],
+        "gb": counted["bytes"] / 1e9,
+        "tflop": counted["flops"] / 1e12,
+        "modeled_ms": sum(by_kind.values()),
+        "launches_at_launch_cost": at_floor,
+        "modeled_ms_by_kind": dict(by_kind.most_common(8)),
+    }

@@ -82,3 +82,63 @@ def test_gpu_kernel_count_walks_loop_bodies_once_and_not_fused_computations():
         "copy": 1,
     }
     assert counted["kernels"] == 5
+
+
+def test_gpu_kernel_count_bytes_count_outputs_operands_and_only_the_slices_a_fusion_reads():
+    from benchmarks.trace_summary import count_kernels, type_bytes
+
+    assert type_bytes("(bf16[64,16]{1,0}, f32[3]{0})") == 64 * 16 * 2 + 12
+    assert type_bytes("bf16[64,16]{1,0}", elements=True) == 1024
+    # The 176 bytes of HLO above: every launch reads its f32[4] operand (16 B) and writes f32[4] (16 B), the
+    # multi-output fusion two of them.
+    assert count_kernels(HLO)["bytes"] == 5 * 32 + 16
+    sliced = """HloModule s
+
+%fused_slice (p0: f32[1000], p1: bf16[8]) -> bf16[8] {
+  %p0 = f32[1000]{0} parameter(0)
+  %cv = bf16[1000]{0} convert(%p0)
+  %sl = bf16[8]{0} slice(%cv), slice={[10:18]}
+  %p1 = bf16[8]{0} parameter(1)
+  ROOT %add = bf16[8]{0} add(%sl, %p1)
+}
+
+ENTRY %main (a: f32[1000], b: bf16[8]) -> bf16[8] {
+  %a = f32[1000]{0} parameter(0)
+  %b = bf16[8]{0} parameter(1)
+  ROOT %loop_add_fusion = bf16[8]{0} fusion(%a, %b), kind=kLoop, calls=%fused_slice
+}
+"""
+    counted = count_kernels(sliced)
+    # 8 f32 elements of the flat parameter (32 B, not its 4000), the whole bf16[8] (16 B), the output (16 B).
+    assert [nbytes for _, nbytes, _ in counted["launches"]] == [32 + 16 + 16]
+    assert counted["bytes_by_kind"] == {"fusion:loop_add_fusion": 64}
+
+
+def test_kernel_model_takes_the_longest_of_bytes_flops_and_launch_cost_per_launch():
+    from benchmarks.trace_summary import MODEL, kernel_model
+
+    gemm = """HloModule g
+
+%gemm (p0: bf16[1024,4096], p1: bf16[4096,4096]) -> bf16[1024,4096] {
+  %p0 = bf16[1024,4096]{1,0} parameter(0)
+  %p1 = bf16[4096,4096]{1,0} parameter(1)
+  ROOT %d = bf16[1024,4096]{1,0} dot(%p0, %p1), lhs_contracting_dims={1}, rhs_contracting_dims={0}
+}
+
+ENTRY %main (a: bf16[1024,4096], w: bf16[4096,4096]) -> bf16[1024,4096] {
+  %a = bf16[1024,4096]{1,0} parameter(0)
+  %w = bf16[4096,4096]{1,0} parameter(1)
+  ROOT %gemm_fusion_dot = bf16[1024,4096]{1,0} fusion(%a, %w), kind=kCustom, calls=%gemm
+}
+"""
+    modeled = kernel_model(gemm)
+    flops = 2 * 1024 * 4096 * 4096
+    nbytes = 2 * (2 * 1024 * 4096 + 4096 * 4096)
+    assert modeled["tflop"] == flops / 1e12 and modeled["gb"] == nbytes / 1e9
+    expected = max(flops / MODEL["flops_per_s"], nbytes / MODEL["bytes_per_s"], MODEL["launch_s"]) * 1e3
+    assert flops / MODEL["flops_per_s"] > nbytes / MODEL["bytes_per_s"]  # this GEMM is compute bound
+    assert abs(modeled["modeled_ms"] - expected) < 1e-12 and modeled["launches_at_launch_cost"] == 0
+    # The 5 tiny launches of HLO above each cost the launch time alone.
+    tiny = kernel_model(HLO)
+    assert tiny["launches_at_launch_cost"] == 5
+    assert abs(tiny["modeled_ms"] - 5 * MODEL["launch_s"] * 1e3) < 1e-12
