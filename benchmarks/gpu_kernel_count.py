@@ -14,9 +14,10 @@ of the two-view image U-Net at batch 1 (every FiLM precomputed, as the exported 
 it). Without a device there is no autotuning, so GEMM tilings (split-K or not) are XLA's defaults: one denoising
 step counted 131 kernels here and ~133 in an H100 trace.
 
-Each row also carries a model of the step's time on an H100: every launch takes the longest of its bytes at the
-copy bandwidth, its dot FLOPs at the bf16 matrix rate and a fixed cost per launch (MODEL below), summed in launch
-order. It ignores caches, overlap and cuDNN's FLOPs, so it ranks where time goes rather than predicting it.
+Each row also carries a model of the step's time on an H100 (trace_summary.kernel_model): every launch takes the
+longest of its bytes at the copy bandwidth, its dot FLOPs at the bf16 matrix rate and a fixed cost per launch
+(trace_summary.MODEL), and the step the sum. It ignores caches, overlap and cuDNN's FLOPs, so it ranks where time
+goes rather than predicting it.
 """
 
 from __future__ import annotations
@@ -62,10 +63,6 @@ dnn_version_info { major: 9 minor: 7 }
 runtime_version { major: 12 minor: 8 patch: 0 }
 device_description_str: "NVIDIA H100 80GB HBM3"
 """
-
-
-def row(what: str, dtype: str, hlo: str) -> dict:
-    return {"what": what, "dtype": dtype, **kernel_model(hlo)}
 
 
 # The two-view policy's condition: To=2 steps of two views' 64-wide SpatialSoftmax features (32 keypoints, x and y)
@@ -114,6 +111,10 @@ def denoise_step_hlo(mesh) -> str:
 
     abstract = on_mesh((params, films, jax.ShapeDtypeStruct(x.shape, jnp.float32)), mesh)
     return jax.jit(step).lower(*abstract).compile().as_text()
+
+
+def row(what: str, dtype: str, hlo: str) -> dict:
+    return {"what": what, "dtype": dtype, **kernel_model(hlo)}
 
 
 def print_row(r: dict) -> None:
