@@ -9,10 +9,10 @@ environment it would make every JAX process probe for a GPU. At small batch a st
 kernel count more than its FLOPs or bytes (benchmarks/NOTES.md), so this is the quick check of a change before a
 GPU run. Each row compiles one bf16 training step of a benchmarks/train_throughput.py variant (steps_per_call 1)
 for an H100 described by TARGET_CONFIG and counts the kernels in the optimized HLO: every fusion, library call
-(cuBLAS, cuDNN) and copy outside fused computations, loop bodies counted once. A last row counts one denoising step
-of the two-view image U-Net at batch 1 (every FiLM precomputed, as the exported policy runs it; --nodenoise skips
-it). Without a device there is no autotuning, so GEMM tilings (split-K or not) are XLA's defaults: one denoising
-step counted 131 kernels here and ~133 in an H100 trace.
+(cuBLAS, cuDNN) and copy outside fused computations, loop bodies counted once. Two last rows count one denoising
+step of the two-view image U-Net at batch 1 (every FiLM precomputed, as the exported policy runs it), with bf16
+and with int8 conv kernels (--nodenoise skips both). Without a device there is no autotuning, so GEMM tilings
+(split-K or not) are XLA's defaults: one denoising step counted 131 kernels here and ~133 in an H100 trace.
 
 Each row also carries a model of the step's time on an H100 (trace_summary.kernel_model): every launch takes the
 longest of its bytes at the copy bandwidth, its dot FLOPs at the bf16 matrix rate and a fixed cost per launch
@@ -42,10 +42,12 @@ from train_throughput import _DTYPES, _OUT, _VARIANTS, variant_config
 
 from configs import square
 from dp_jax import datasets, train, training
-from dp_jax.models.unet1d import ConditionalUnet1D
+from dp_jax.models.unet1d import ConditionalUnet1D, int8_conv_kernels
 from dp_jax.policy import DiffusionPolicy
 
-_DENOISE = flags.DEFINE_bool("denoise", True, "Also count one batch-1 denoising step of the two-view U-Net.")
+_DENOISE = flags.DEFINE_bool(
+    "denoise", True, "Also count one batch-1 denoising step of the two-view U-Net (bf16 and int8 kernels)."
+)
 _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
 
 # An H100 SXM as XLA's GPU compiler sees it (stream_executor GpuTargetConfig, text format).
@@ -94,7 +96,9 @@ def train_step_hlo(variant: str, dtype: str, mesh) -> str:
     return step.lower(on_mesh(state, mesh), on_mesh(data.device_data, mesh)).compile().as_text()
 
 
-def denoise_step_hlo(mesh) -> str:
+def denoise_step_hlo(mesh, int8: bool = False) -> str:
+    """One batch-1 denoising step of the two-view U-Net, weights in bf16 as exported (int8: its conv kernels int8
+    with their scales, as `dp_jax.export --quantize=int8` stores them)."""
     u = square.get_config("image").policy.unet
     net = ConditionalUnet1D(
         tuple(u.down_dims), u.kernel_size, u.n_groups, u.diffusion_step_embed_dim, jnp.bfloat16
@@ -103,7 +107,11 @@ def denoise_step_hlo(mesh) -> str:
     params = jax.eval_shape(
         lambda: net.init(jax.random.PRNGKey(0), x, jnp.zeros((1,), jnp.int32), jnp.zeros((1, TWO_VIEW_COND_DIM)))
     )["params"]
-    params = jax.tree.map(lambda p: jax.ShapeDtypeStruct(p.shape, jnp.bfloat16), params)  # as exported in bf16
+    if int8:
+        params = jax.eval_shape(int8_conv_kernels, params)
+    params = jax.tree.map(  # as exported: bf16, but int8 kernels stay int8
+        lambda p: p if p.dtype == jnp.int8 else jax.ShapeDtypeStruct(p.shape, jnp.bfloat16), params
+    )
     films = {name: jax.ShapeDtypeStruct((1, 2 * dim), jnp.bfloat16) for name, dim in net.residual_blocks()}
 
     def step(params, films, x):
@@ -136,6 +144,8 @@ def main(argv):
             print_row(rows[-1])
     if _DENOISE.value:
         rows.append(row("denoise step two_view b=1", "bfloat16", denoise_step_hlo(mesh)))
+        print_row(rows[-1])
+        rows.append(row("denoise step two_view b=1 int8", "bfloat16", denoise_step_hlo(mesh, int8=True)))
         print_row(rows[-1])
     result = {
         **train.provenance(_COMMIT.value),
