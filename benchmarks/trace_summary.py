@@ -167,7 +167,7 @@ def count_kernels(hlo: str) -> dict:
     gathered rows where the fusion reads it only that way) plus the output written, caches ignored; FLOPs = the
     dots inside fusions (library calls such as cuDNN convolutions count 0).
 
-    Returns {"kernels": n, "by_kind": {kind: n}, "bytes": total, "bytes_by_kind": {kind: bytes}, "flops": total,
+    Returns {"kernels": n, "by_kind": {kind: n}, "bytes": total, "flops": total,
     "launches": [(kind, bytes, flops) of each launch]}.
     """
     bodies, entry, name = {}, None, None
@@ -181,7 +181,7 @@ def count_kernels(hlo: str) -> dict:
             name = None
         elif name is not None:
             bodies[name].append(line)
-    kinds, kind_bytes, launches = collections.Counter(), collections.Counter(), []
+    kinds, launches = collections.Counter(), []
     seen, todo = set(), [entry]
     while todo:
         comp = todo.pop()
@@ -208,13 +208,11 @@ def count_kernels(hlo: str) -> dict:
                 continue
             nbytes = sizes[name] + sum(sliced.get(i, sizes.get(operand, 0)) for i, operand in enumerate(operands))
             kinds[kind] += 1
-            kind_bytes[kind] += nbytes
             launches.append((kind, nbytes, flops))
     return {
         "kernels": sum(kinds.values()),
         "by_kind": dict(kinds.most_common()),
         "bytes": sum(nbytes for _, nbytes, _ in launches),
-        "bytes_by_kind": dict(kind_bytes.most_common()),
         "flops": sum(flops for _, _, flops in launches),
         "launches": launches,
     }

@@ -111,7 +111,7 @@ ENTRY %main (a: f32[1000], b: bf16[8]) -> bf16[8] {
     counted = count_kernels(sliced)
     # 8 f32 elements of the flat parameter (32 B, not its 4000), the whole bf16[8] (16 B), the output (16 B).
     assert [nbytes for _, nbytes, _ in counted["launches"]] == [32 + 16 + 16]
-    assert counted["bytes_by_kind"] == {"fusion:loop_add_fusion": 64}
+    assert counted["launches"] == [("fusion:loop_add_fusion", 64, 0)]
 
 
 def test_kernel_model_takes_the_longest_of_bytes_flops_and_launch_cost_per_launch():
