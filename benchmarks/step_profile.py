@@ -7,7 +7,7 @@ For each variant it times (ms per optimizer step, steady state, median of --repe
   scan        the training step as `dp_jax.train` runs it: config.train.steps_per_call steps in one lax.scan
   single      one step per compiled call, dispatched back to back from Python
   grad        loss and gradients only, `steps` of them in one lax.scan
-  update      AdamW + EMA only (training.apply_gradients), on fixed gradients, in one lax.scan
+  update      AdamW + EMA only (training.apply_gradients, update_ema), on fixed gradients, in one lax.scan
 and counts the kernels XLA emits for one step (fusions, library calls) from the compiled HLO. With --trace it also
 profiles each part (jax.profiler) and lists the kernels that take the most device time. Run it once per
 XLA_FLAGS setting to compare launch modes (for example command buffers over while loops).
@@ -119,13 +119,14 @@ def profile(variant: str, dtype: str) -> dict:
                 box[0] = grad_fn(box[0], device_data, jax.random.PRNGKey(1))
                 return box[0]
 
-        elif part == "update":  # AdamW + EMA (training.apply_gradients) in a scan, on fixed gradients
+        elif part == "update":  # AdamW + EMA (apply_gradients, update_ema) in a scan, on fixed gradients
             state = fresh_state()
             grads = jax.tree.map(lambda p: jnp.full_like(p, 1e-3), state.params)
 
             def update_steps(s, g):
                 def body(c, _):
-                    return training.apply_gradients(c, g, optimizer, config.ema.power, config.ema.max_decay), None
+                    c = training.apply_gradients(c, g, optimizer)
+                    return training.update_ema(c, config.ema.power, config.ema.max_decay), None
 
                 return jax.lax.scan(body, s, None, length=steps)[0]
 

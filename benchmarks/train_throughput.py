@@ -1,13 +1,15 @@
 r"""Steady-state training throughput of dp_jax configs (data pipeline, optimizer and EMA included).
 
   python benchmarks/train_throughput.py --dataset_dir=DIR --variants=keypoint,image,two_view \
-      --dtypes=float32,bfloat16 [--calls=5] [--out=throughput.json]
+      --dtypes=float32,bfloat16 [--calls=5] [--set=optim.mu_dtype=bfloat16,ema.every=10] [--out=throughput.json]
 
 Variants are configs/pusht.py's (DIR holds pusht_keypoint.zarr / pusht_image.zarr, or the full
 pusht_cchi_v7_replay.zarr for both) plus ``two_view``: configs/square.py:image (two 84x84 views cropped to
 76x76, eef pose and gripper, 10-dim actions, batch 64) on a synthetic robomimic file of Lift ph's size (9,666
 steps, random pixels; speed does not depend on the values), written to a temporary folder. Each row is one
-(variant, dtype): compile time, then `calls` timed calls of the jitted multi-step train step.
+(variant, dtype): compile time, then `calls` timed calls of the jitted multi-step train step. --set overrides
+config entries of every variant (each value parsed as the type of the entry it replaces), so an option's A/B is
+two runs of this script on one machine.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ _VARIANTS = flags.DEFINE_list("variants", ["keypoint", "image"], "configs/pusht.
 _DTYPES = flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "Compute dtypes.")
 _CALLS = flags.DEFINE_integer("calls", 5, "Timed calls per row.")
 _STEPS_PER_CALL = flags.DEFINE_integer("steps_per_call", 50, "Optimizer steps per call.")
+_SET = flags.DEFINE_list("set", [], "Config overrides for every variant, KEY=VALUE (e.g. ema.every=10).")
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
 
 
@@ -109,6 +112,21 @@ def variant_config(variant: str, dtype: str, tmp: str):
     config.policy.compute_dtype = dtype
     config.train.steps_per_call = _STEPS_PER_CALL.value
     config.train.num_steps = 100 * _STEPS_PER_CALL.value
+    return override(config, _SET.value)
+
+
+def override(config, items: list[str]):
+    """config with each "a.b=value" of items set, value parsed as the type of the entry it replaces."""
+    for item in items:
+        key, sep, text = item.partition("=")
+        *parents, leaf = key.split(".")
+        node = config
+        for name in parents:
+            node = node.get(name)
+        if not sep or node is None or leaf not in node:
+            raise ValueError(f"--set: {item!r} is not KEY=VALUE for an existing config entry")
+        old = node[leaf]
+        node[leaf] = text.lower() in ("1", "true") if isinstance(old, bool) else type(old)(text)
     return config
 
 
@@ -124,6 +142,7 @@ def main(argv):
         "device": jax.devices()[0].device_kind,
         "jax_version": jax.__version__,
         "date": datetime.date.today().isoformat(),
+        "config_overrides": _SET.value,
         "rows": [],
     }
     for variant in _VARIANTS.value:

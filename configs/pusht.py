@@ -92,10 +92,12 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
         c.optim.weight_decay = 1e-1 if obs_type == "keypoint" else 1e-3
         c.optim.warmup_steps = 1000
     c.optim.eps = 1e-8
+    c.optim.mu_dtype = "float32"  # AdamW's first moment; "bfloat16" halves its bytes
 
     c.ema = ml_collections.ConfigDict()
     c.ema.power = 0.75
     c.ema.max_decay = 0.9999
+    c.ema.every = 1  # optimizer steps per EMA update (training.update_ema); must divide train.steps_per_call
 
     c.train = ml_collections.ConfigDict()
     c.train.batch_size = 64 if obs_type == "image" else 256

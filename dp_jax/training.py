@@ -141,14 +141,18 @@ def learning_rate_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
 
 def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
     """AdamW (config.optim) on the warmup-cosine schedule, over a train state's flat parameter vectors: weight
-    decay on the "decay_*" vectors only (`decay_mask` says which leaves are in them)."""
+    decay on the "decay_*" vectors only (`decay_mask` says which leaves are in them). config.optim.mu_dtype stores
+    the first moment in that dtype ("bfloat16" halves its bytes; the second moment stays float32)."""
     o = config.optim
     schedule = learning_rate_schedule(config)
 
     def mask(flat):
         return {name: name.startswith("decay_") for name in flat}
 
-    return optax.adamw(schedule, b1=o.b1, b2=o.b2, eps=o.eps, weight_decay=o.weight_decay, mask=mask)
+    mu_dtype = jnp.dtype(o.get("mu_dtype", "float32"))  # absent from the configs of workdirs written before it
+    return optax.adamw(
+        schedule, b1=o.b1, b2=o.b2, eps=o.eps, weight_decay=o.weight_decay, mask=mask, mu_dtype=mu_dtype
+    )
 
 
 def decay_mask(policy: DiffusionPolicy, params):
@@ -200,17 +204,25 @@ def sample_batch(policy: DiffusionPolicy, data: DeviceData, rng: jax.Array, batc
     return batch
 
 
-def apply_gradients(
-    state: TrainState, grads, optimizer: optax.GradientTransformation, ema_power: float, ema_max_decay: float
-) -> TrainState:
-    """One AdamW update of the parameters from grads (a tree like state.params), then the EMA update; step + 1.
-    Both are elementwise over the flat vectors, so together they are one pass per vector."""
+def apply_gradients(state: TrainState, grads, optimizer: optax.GradientTransformation) -> TrainState:
+    """One AdamW update of the parameters from grads (a tree like state.params); step + 1. The EMA is
+    `update_ema`'s; in one compiled step the two are elementwise over the same flat vectors, so XLA fuses them
+    into one pass per vector."""
     flat_grads = state.layout.ravel(grads)
     updates, opt_state = optimizer.update(flat_grads, state.opt_state, state.flat_params)
     flat = optax.apply_updates(state.flat_params, updates)
-    decay = ema_decay(state.step, ema_power, ema_max_decay)
-    ema = jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, state.flat_ema, flat)
-    return state.replace(step=state.step + 1, flat_params=flat, flat_ema=ema, opt_state=opt_state)
+    return state.replace(step=state.step + 1, flat_params=flat, opt_state=opt_state)
+
+
+def update_ema(state: TrainState, power: float, max_decay: float, every: int = 1) -> TrainState:
+    """The EMA update after the last of `every` optimizer updates: ema <- d^every * ema + (1 - d^every) * params,
+    with d = ema_decay of that last update (state.step - 1 updates before it). every=1 is the reference's update
+    after each step. every=N touches the EMA once per N steps, as ema_pytorch's `update_every` does, but with the
+    decay raised to the N so that the average spans as many steps as the reference's; it saves the EMA's bytes
+    (a read and a write of every parameter) on N - 1 of N steps."""
+    decay = ema_decay(state.step - 1, power, max_decay) ** every
+    ema = jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, state.flat_ema, state.flat_params)
+    return state.replace(flat_ema=ema)
 
 
 def make_train_step(
@@ -228,24 +240,39 @@ def make_train_step(
     samples do not depend on the device count. The state's buffers are donated. metrics["loss"] is
     (steps_per_call,).
     """
-    batch_size = config.train.batch_size
+    batch_size, steps_per_call = config.train.batch_size, config.train.steps_per_call
     power, max_decay = config.ema.power, config.ema.max_decay
+    every = config.ema.get("every", 1)  # absent from the configs of workdirs written before it
+    if every < 1 or steps_per_call % every:
+        raise ValueError(
+            f"config.ema.every ({every}) must be >= 1 and divide config.train.steps_per_call ({steps_per_call})"
+        )
     batch_sharding = NamedSharding(mesh, P("data"))
 
-    def one_step(state: TrainState, data: DeviceData):
+    def one_step(state: TrainState, data: DeviceData, with_ema: bool):
         rng = jax.random.wrap_key_data(state.rng)
         rng, batch_rng, loss_rng = jax.random.split(rng, 3)
         batch = sample_batch(policy, data, batch_rng, batch_size)
         batch = jax.lax.with_sharding_constraint(batch, batch_sharding)
         loss, grads = jax.value_and_grad(policy.loss)(state.params, batch, loss_rng)
-        new_state = apply_gradients(state, grads, optimizer, power, max_decay)
+        new_state = apply_gradients(state, grads, optimizer)
+        if with_ema:
+            new_state = update_ema(new_state, power, max_decay)
         return new_state.replace(rng=jax.random.key_data(rng)), loss
 
+    def steps_then_ema(state: TrainState, data: DeviceData):
+        """`every` optimizer steps, then one EMA update standing for them."""
+        state, losses = jax.lax.scan(lambda s, _: one_step(s, data, False), state, None, length=every)
+        return update_ema(state, power, max_decay, every), losses
+
     def train_step(state: TrainState, data: DeviceData):
-        state, losses = jax.lax.scan(
-            lambda s, _: one_step(s, data), state, None, length=config.train.steps_per_call
-        )
-        return state, {"loss": losses}
+        if every == 1:
+            state, losses = jax.lax.scan(lambda s, _: one_step(s, data, True), state, None, length=steps_per_call)
+        else:
+            state, losses = jax.lax.scan(
+                lambda s, _: steps_then_ema(s, data), state, None, length=steps_per_call // every
+            )
+        return state, {"loss": losses.reshape(steps_per_call)}
 
     if shardings is None:
         return jax.jit(train_step, donate_argnums=0)

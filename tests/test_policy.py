@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from configs import pusht
@@ -100,20 +101,22 @@ def test_image_observations_are_cropped_and_scaled_to_unit_range():
     assert policy.predict_action(params, obs, jax.random.PRNGKey(1))["action"].shape == (2, TA, 2)
 
 
-def test_ema_follows_the_power_schedule_through_train_steps():
-    policy, _, act = _keypoint_policy()
-    config = _config()
+def _keypoint_train_data(n=64):
     rng = np.random.default_rng(1)
-    n = 64
     arrays = {
         "obs": jnp.asarray(rng.uniform(0, 512, (n, 20)), jnp.float32),
         "action": jnp.asarray(rng.uniform(20, 500, (n, 2)), jnp.float32),
     }
     windows = jnp.asarray(np.clip(np.arange(n - TP)[:, None] + np.arange(TP), 0, n - 1), jnp.int32)
-    data = training.DeviceData(arrays=arrays, windows=windows)
+    return training.DeviceData(arrays=arrays, windows=windows), {"obs": arrays["obs"][None, :TO]}
+
+
+def test_ema_follows_the_power_schedule_through_train_steps():
+    policy, _, _ = _keypoint_policy()
+    config = _config()
+    data, example = _keypoint_train_data()
     optimizer = training.make_optimizer(config)
     mesh = training.make_mesh()
-    example = {"obs": arrays["obs"][None, :TO]}
     state = training.create_train_state(policy, optimizer, jax.random.PRNGKey(0), example)
     step = training.make_train_step(policy, optimizer, config, mesh)
 
@@ -129,6 +132,53 @@ def test_ema_follows_the_power_schedule_through_train_steps():
         jax.tree.leaves(state2.ema_params), jax.tree.leaves(ema1), jax.tree.leaves(state2.params)
     ):
         np.testing.assert_allclose(e2, d * e1 + (1 - d) * np.asarray(p2), rtol=1e-5, atol=1e-6)
+
+
+def test_ema_every_n_steps_and_a_bf16_first_moment():
+    policy, _, _ = _keypoint_policy()
+    data, example = _keypoint_train_data()
+    mesh = training.make_mesh()
+    finals = {}
+    params = {}  # the parameters after steps 2 and 4, from two calls of 2 steps with the EMA of every step
+    for every, mu_dtype in ((1, "float32"), (2, "float32"), (2, "bfloat16")):
+        config = _config()
+        config.train.steps_per_call, config.ema.every, config.optim.mu_dtype = 4, every, mu_dtype
+        optimizer = training.make_optimizer(config)
+        state0 = training.create_train_state(policy, optimizer, jax.random.PRNGKey(0), example)
+        ema0 = jax.tree.map(np.asarray, state0.ema_params)  # the step-0 parameters (the state is donated)
+        if every == 1:
+            config.train.steps_per_call = 2
+            state = state0
+            for k in (2, 4):
+                state, _ = training.make_train_step(policy, optimizer, config, mesh)(state, data)
+                params[k] = jax.tree.map(np.asarray, state.params)
+            finals["every1"] = state
+            continue
+        state, metrics = training.make_train_step(policy, optimizer, config, mesh)(state0, data)
+        assert int(state.step) == 4 and metrics["loss"].shape == (4,)
+        moments = [optax.tree_utils.tree_get(state.opt_state, name) for name in ("mu", "nu")]
+        assert {x.dtype for x in jax.tree.leaves(moments[0])} == {jnp.dtype(mu_dtype)}
+        assert {x.dtype for x in jax.tree.leaves(moments[1])} == {jnp.dtype(jnp.float32)}
+        finals[mu_dtype] = state
+    ref = finals["every1"]
+    # every=2 leaves the parameters as they are (the EMA is not read by the update) ...
+    for got, want in zip(jax.tree.leaves(finals["float32"].params), jax.tree.leaves(ref.params)):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    # ... and its EMA is two updates, after steps 2 and 4, with the decay of updates 2 and 4 squared.
+    d2, d4 = ((1 - (1.0 + s) ** -0.75) ** 2 for s in (1, 3))
+    ema2 = jax.tree.map(lambda e, p: d2 * e + (1 - d2) * p, ema0, params[2])
+    ema4 = jax.tree.map(lambda e, p: d4 * e + (1 - d4) * p, ema2, params[4])
+    for got, want in zip(jax.tree.leaves(finals["float32"].ema_params), jax.tree.leaves(ema4)):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    # A bf16 first moment changes the update by its rounding only (relative 2^-8 of each step's size).
+    for got, want, start in zip(
+        jax.tree.leaves(finals["bfloat16"].params), jax.tree.leaves(ref.params), jax.tree.leaves(ema0)
+    ):
+        np.testing.assert_allclose(got - start, want - start, rtol=0.05, atol=1e-6)
+    config = _config()
+    config.train.steps_per_call, config.ema.every = 4, 3
+    with pytest.raises(ValueError, match=r"config.ema.every \(3\) must be >= 1 and divide"):
+        training.make_train_step(policy, training.make_optimizer(config), config, mesh)
 
 
 def test_ema_decay_values():

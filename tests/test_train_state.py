@@ -57,7 +57,9 @@ def test_flat_update_equals_per_leaf_adamw_and_ema(backbone):
     )
     tree_state, ema = tree_opt.init(params), params
     update = jax.jit(
-        lambda s, g: training.apply_gradients(s, g, optimizer, config.ema.power, config.ema.max_decay)
+        lambda s, g: training.update_ema(
+            training.apply_gradients(s, g, optimizer), config.ema.power, config.ema.max_decay
+        )
     )
     for step in range(3):
         grads = jax.tree.map(lambda p: rng.normal(size=p.shape).astype(np.float32), params)
