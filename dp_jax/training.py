@@ -242,7 +242,7 @@ def make_train_step(
     """
     batch_size, steps_per_call = config.train.batch_size, config.train.steps_per_call
     power, max_decay = config.ema.power, config.ema.max_decay
-    every = config.ema.get("every", 1)  # absent from the configs of workdirs written before it
+    every = config.ema.every
     if every < 1 or steps_per_call % every:
         raise ValueError(
             f"config.ema.every ({every}) must be >= 1 and divide config.train.steps_per_call ({steps_per_call})"
