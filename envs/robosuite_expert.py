@@ -26,6 +26,13 @@ robot0_eye_in_hand_image (84x84 uint8, as robosuite renders them, i.e. as envs/r
 attributes ``model_file`` and ``seed`` per demo; ``data`` attributes env_args (JSON), total, expert_success_rate,
 n_failed, n_attempts; ``mask/train`` and ``mask/valid`` (every 10th demo from the last). Only successful episodes
 are kept; ``<out>.json`` beside the file summarizes the run. Written to a temporary file and renamed into place.
+
+``--images_from=LOWDIM.hdf5`` adds the two camera views to episodes this module recorded without them: each
+recorded state is loaded into the episode's model and rendered (as robomimic converts states to observations), and
+everything else is copied. The simulation, most of the cost, can then run on any CPU and only the rendering where
+there is a GPU. A live step renders the scene of the state one physics step (2 ms) before the recorded one (MuJoCo's
+step leaves the kinematics of its start), so the two differ by sub-pixel motion (tests/test_robosuite_expert.py
+measures it).
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ import functools
 import json
 import multiprocessing
 import os
+import re
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -58,6 +66,7 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0, help="first episode seed (episode i uses seed + i)")
     p.add_argument("--max_steps", type=int, default=400, help="control steps per episode (20 Hz; default 400)")
     p.add_argument("--images", action="store_true", help="record 84x84 agentview and eye-in-hand images")
+    p.add_argument("--images_from", default=None, help="render the images of this file's episodes (see above)")
     p.add_argument("--max_attempts", type=int, default=None, help="give up after this many (default: 2 n)")
     p.add_argument("--workers", type=int, default=1, help="episodes simulated in parallel processes (default 1)")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
@@ -255,14 +264,12 @@ def write_hdf5(path: Path, episodes: list, spec: dict, attempts: int, n_failed: 
             g.attrs["model_file"] = model_xml
             g.attrs["seed"] = seed
             for k in ("actions", "actions_delta", "states", "rewards"):
-                g.create_dataset(k, data=ep[k])
+                g.create_dataset(k, data=ep[k], compression="gzip")
             g.create_dataset("dones", data=np.r_[np.zeros(n - 1), 1].astype(np.int64))
             for k in ep:
                 if k.startswith("robot0_") or k.endswith("_image") or k == "object-state":
                     name = "object" if k == "object-state" else k
-                    g.create_dataset(
-                        f"obs/{name}", data=ep[k], compression="gzip" if k.endswith("_image") else None
-                    )
+                    g.create_dataset(f"obs/{name}", data=ep[k], compression="gzip")
             total += n
         data.attrs["total"] = total
         env_kwargs = {k: v for k, v in spec.items() if k != "env_name"}
@@ -279,6 +286,83 @@ def write_hdf5(path: Path, episodes: list, spec: dict, attempts: int, n_failed: 
     os.replace(tmp, path)
 
 
+def read_episodes(path: Path, env_name: str) -> tuple[list, dict]:
+    """The episodes of a file this module wrote -> ([(seed, model xml, {key: (T, ...) array})], data attributes).
+    Exits with a one-line error naming the file and what it lacks."""
+    import h5py
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        sys.exit(f"--images_from={path}: cannot read it as hdf5 ({e})")
+    with f:
+        if "data" not in f or "env_args" not in f["data"].attrs:
+            sys.exit(f"--images_from={path}: no data group with env_args (not a robomimic file)")
+        found = json.loads(f["data"].attrs["env_args"])["env_name"]
+        if found != env_name:
+            sys.exit(f"--images_from={path}: its episodes are {found}, not --task's {env_name}")
+        episodes = []
+        for name in sorted(f["data"], key=lambda n: int(n.removeprefix("demo_"))):
+            g = f["data"][name]
+            need = [
+                "actions",
+                "actions_delta",
+                "states",
+                "rewards",
+                "obs/object",
+                *(f"obs/{k}" for k in LOWDIM_KEYS),
+            ]
+            missing = [k for k in need if k not in g] + [a for a in ("model_file", "seed") if a not in g.attrs]
+            if missing:
+                sys.exit(f"--images_from={path}: data/{name} has no {missing[0]} (not written by this module)")
+            ep = {k: g[k][()] for k in ("actions", "actions_delta", "states", "rewards")}
+            ep["object-state"] = g["obs/object"][()]
+            ep.update({k: g[f"obs/{k}"][()] for k in LOWDIM_KEYS})
+            episodes.append((int(g.attrs["seed"]), str(g.attrs["model_file"]), ep))
+        attrs = {k: int(f["data"].attrs[k]) for k in ("n_failed", "n_attempts")}
+    return episodes, attrs
+
+
+_RENDER_SCENE = {}  # per process: the env that renders, and the model xml it holds
+
+
+def local_assets(model_xml: str) -> str:
+    """``model_xml`` with its mesh and texture paths moved into this robosuite's ``models/assets`` (a recorded
+    model names the files of the machine that recorded it)."""
+    import robosuite
+
+    assets = Path(robosuite.__file__).parent / "models" / "assets"
+    return re.sub(r'file="[^"]*?/robosuite/models/assets/', f'file="{assets}/', model_xml)
+
+
+def render_states(spec: dict, model_xml: str, states: np.ndarray) -> dict:
+    """(T, S) flattened MuJoCo states in the scene ``model_xml`` -> {camera key: (T, H, W, 3) uint8} as the env's
+    observations show them. One env per process, reloaded only when the model changes."""
+    from envs.robosuite_worker import make_env
+
+    if "env" not in _RENDER_SCENE:
+        _RENDER_SCENE.update(env=make_env(spec, 0), xml=None)
+    env, model_xml = _RENDER_SCENE["env"], local_assets(model_xml)
+    if _RENDER_SCENE["xml"] != model_xml:
+        env.reset_from_xml_string(model_xml)
+        _RENDER_SCENE["xml"] = model_xml
+    env.sim.reset()
+    frames = {k: [] for k in IMAGE_KEYS}
+    for state in states:
+        env.sim.set_state_from_flattened(state)
+        env.sim.forward()
+        obs = env._get_observations(force_update=True)
+        for k in IMAGE_KEYS:
+            frames[k].append(obs[k])
+    return {k: np.stack(v) for k, v in frames.items()}
+
+
+def render_episode(spec: dict, episode: tuple):
+    """(seed, model xml, {key: array}) -> the same with the camera keys added."""
+    seed, model_xml, ep = episode
+    return seed, model_xml, dict(ep, **render_states(spec, model_xml, ep["states"]))
+
+
 def simulate_seed(spec: dict, task: str, max_steps: int, images: bool, seed: int):
     """One expert episode in a fresh env -> (seed, success, model xml, {key: (T, ...) array})."""
     from envs.robosuite_worker import make_env
@@ -291,6 +375,36 @@ def simulate_seed(spec: dict, task: str, max_steps: int, images: bool, seed: int
         env.close()
 
 
+def simulate(spec: dict, args, run) -> tuple[list, int, int]:
+    """The first ``args.n`` successful expert episodes in seed order, simulated with ``run`` (a map) ->
+    ([(seed, model xml, {key: array})], episodes simulated, failures left out)."""
+    from tqdm import tqdm
+
+    max_attempts = args.max_attempts or 2 * args.n
+    episodes, n_failed, attempts = [], 0, 0
+    bar = tqdm(total=args.n, desc=f"{args.task} expert", unit="demo")
+    job = functools.partial(simulate_seed, spec, args.task, args.max_steps, args.images)
+    while len(episodes) < args.n and attempts < max_attempts:
+        # A wave of seeds, in seed order; the wave is sized so that it rarely overshoots n by much.
+        wave = min(max(args.workers, args.n - len(episodes)), max_attempts - attempts)
+        for seed, success, model_xml, ep in run(job, range(args.seed + attempts, args.seed + attempts + wave)):
+            attempts += 1
+            if success and len(episodes) < args.n:
+                episodes.append((seed, model_xml, ep))
+                bar.update(1)
+            elif not success:
+                n_failed += 1
+            bar.set_postfix(success=f"{(attempts - n_failed) / attempts:.0%}")
+    bar.close()
+    rate = (attempts - n_failed) / attempts
+    print(f"expert success rate {rate:.1%} ({n_failed} failed of {attempts} episodes, left out)")
+    if not episodes:
+        sys.exit("no successful episodes: nothing written")
+    if len(episodes) < args.n:
+        print(f"warning: only {len(episodes)} successful episodes after {attempts} attempts", file=sys.stderr)
+    return episodes, attempts, n_failed
+
+
 def main(argv=None) -> dict:
     args = parse_args(argv)
     out = Path(args.out)
@@ -301,42 +415,28 @@ def main(argv=None) -> dict:
     spec = {
         "env_name": TASKS[args.task],
         "robots": ["Panda"],
-        "camera_names": [c.removesuffix("_image") for c in IMAGE_KEYS] if args.images else [],
+        "camera_names": [c.removesuffix("_image") for c in IMAGE_KEYS] if args.images or args.images_from else [],
         "image_size": 84,
         "control_freq": CONTROL_HZ,
     }
-    max_attempts = args.max_attempts or 2 * args.n
-    episodes, n_failed, attempts = [], 0, 0
     start = time.time()
-    bar = tqdm(total=args.n, desc=f"{args.task} expert", unit="demo")
-    job = functools.partial(simulate_seed, spec, args.task, args.max_steps, args.images)
     with contextlib.ExitStack() as stack:
         if args.workers > 1:  # spawn: no EGL or MuJoCo state shared with the parent
             ctx = multiprocessing.get_context("spawn")
             run = stack.enter_context(ProcessPoolExecutor(args.workers, mp_context=ctx)).map
         else:
             run = map
-        while len(episodes) < args.n and attempts < max_attempts:
-            # A wave of seeds, in seed order; the wave is sized so that it rarely overshoots n by much.
-            wave = min(max(args.workers, args.n - len(episodes)), max_attempts - attempts)
-            for seed, success, model_xml, ep in run(job, range(args.seed + attempts, args.seed + attempts + wave)):
-                attempts += 1
-                if success and len(episodes) < args.n:
-                    episodes.append((seed, model_xml, ep))
-                    bar.update(1)
-                elif not success:
-                    n_failed += 1
-                bar.set_postfix(success=f"{(attempts - n_failed) / attempts:.0%}")
-    bar.close()
-    rate = (attempts - n_failed) / attempts
-    print(f"expert success rate {rate:.1%} ({n_failed} failed of {attempts} episodes, left out)")
-    if not episodes:
-        sys.exit("no successful episodes: nothing written")
-    if len(episodes) < args.n:
-        print(f"warning: only {len(episodes)} successful episodes after {attempts} attempts", file=sys.stderr)
+        if args.images_from:
+            recorded, attrs = read_episodes(Path(args.images_from), spec["env_name"])
+            attempts, n_failed = attrs["n_attempts"], attrs["n_failed"]
+            rendered = run(functools.partial(render_episode, spec), recorded)
+            episodes = list(tqdm(rendered, total=len(recorded), desc=f"{args.task} images", unit="demo"))
+        else:
+            episodes, attempts, n_failed = simulate(spec, args, run)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_hdf5(out, episodes, spec, attempts, n_failed)
     lengths = [len(ep["actions"]) for _, _, ep in episodes]
+    seeds = [seed for seed, _, _ in episodes]
     summary = {
         "task": args.task,
         "env_name": spec["env_name"],
@@ -345,11 +445,12 @@ def main(argv=None) -> dict:
         "episode_length_mean": float(np.mean(lengths)),
         "episode_length_max": int(max(lengths)),
         "episodes_simulated": attempts,
-        "expert_success_rate": rate,
+        "expert_success_rate": (attempts - n_failed) / attempts,
         "failures_left_out": n_failed,
-        "seeds": [args.seed, args.seed + attempts - 1],
+        "seeds": [min(seeds), max(seeds)] if args.images_from else [args.seed, args.seed + attempts - 1],
         "control_hz": CONTROL_HZ,
-        "images": args.images,
+        "images": bool(args.images or args.images_from),
+        "images_from": args.images_from,
         "action": "absolute OSC pose: pos (3, m, world) + axis-angle (3, rad, world) + gripper (1, -1 open .. +1"
         " closed); actions_delta: robosuite delta OSC input (pos / 0.05 m, axis-angle / 0.5 rad, clipped to 1)",
         "seconds": round(time.time() - start, 1),

@@ -4,6 +4,7 @@ it first) or $DP_JAX_ROBOSUITE_PYTHON."""
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -103,3 +104,65 @@ def test_robosuite_processes_get_one_blas_thread_unless_set(tmp_path):
     seen = dict(item.split("=", 1) for item in (tmp_path / "env").read_text().split("\0") if item)
     assert [seen[v] for v in threads] == ["1", "1", "3"]
     assert seen["PYTHONPATH"] == str(REPO_ROOT)
+
+
+@pytest.mark.robosuite
+@pytest.mark.render
+@pytest.mark.usefixtures("robosuite_interpreter")
+def test_images_from_renders_the_recorded_states(tmp_path):
+    """A live --images episode against the same episode's states rendered afterwards (--images_from): every other
+    dataset is copied bitwise, and the images differ only where edges moved by the one physics step (2 ms) that a
+    live step's kinematics lag its recorded state. Needs OpenGL (MUJOCO_GL=egl on a GPU, or osmesa)."""
+    live, rendered = tmp_path / "live.hdf5", tmp_path / "rendered.hdf5"
+    run = _make_demos("--task=lift", "--n=1", "--seed=3", "--images", f"--out={live}")
+    assert run.returncode == 0, run.stderr[-2000:]
+    with h5py.File(live, "r+") as f:  # as if recorded on another machine: its asset paths do not exist here
+        demo = f["data/demo_0"]
+        xml = demo.attrs["model_file"]
+        assert xml.count("/robosuite/models/assets/") > 10
+        demo.attrs["model_file"] = re.sub(r'file="[^"]*?/robosuite/', 'file="/elsewhere/robosuite/', xml)
+    run = _make_demos("--task=lift", f"--images_from={live}", f"--out={rendered}")
+    assert run.returncode == 0, run.stderr[-2000:]
+    summary = json.loads(rendered.with_suffix(".json").read_text())
+    assert summary["images_from"] == str(live) and summary["images"] and summary["n_episodes"] == 1
+    with h5py.File(live) as a, h5py.File(rendered) as b:
+        assert a["data"].attrs["env_args"] == b["data"].attrs["env_args"]
+        x, y = a["data/demo_0"], b["data/demo_0"]
+        assert x.attrs["seed"] == y.attrs["seed"] and x.attrs["model_file"] == y.attrs["model_file"]
+        for key in ("actions", "actions_delta", "states", "rewards", "dones", "obs/object", "obs/robot0_eef_pos"):
+            np.testing.assert_array_equal(x[key][()], y[key][()], err_msg=key)
+        for key in ("obs/agentview_image", "obs/robot0_eye_in_hand_image"):
+            diff = np.abs(x[key][()].astype(int) - y[key][()].astype(int))
+            assert diff.shape == (len(x["actions"]), 84, 84, 3)
+            assert (diff.max(-1) == 0).mean() > 0.9, key  # measured: 0.96 agentview, 0.93 eye-in-hand
+            assert diff.mean(axis=(1, 2, 3)).max() < 1.5, key  # per frame, in 0..255 levels; measured < 0.65
+
+
+def _robomimic_file(path: Path, env_name: str, demo: dict) -> Path:
+    with h5py.File(path, "w") as f:
+        f.create_group("data").attrs["env_args"] = json.dumps({"env_name": env_name, "env_kwargs": {}})
+        for key, value in demo.items():
+            f.create_dataset(f"data/demo_0/{key}", data=value)
+    return path
+
+
+@pytest.mark.robosuite
+@pytest.mark.usefixtures("robosuite_interpreter")
+def test_images_from_rejects_other_files_in_one_line(tmp_path):
+    out = tmp_path / "out.hdf5"
+    lift = _robomimic_file(tmp_path / "lift.hdf5", "Lift", {"actions": np.zeros((3, 7))})
+    run = _make_demos("--task=square", f"--images_from={lift}", f"--out={out}")
+    lines = run.stderr.strip().splitlines()
+    assert run.returncode == 1 and len(lines) == 1 and str(lift) in lines[0] and "Lift" in lines[0]
+    run = _make_demos("--task=lift", f"--images_from={lift}", f"--out={out}")
+    lines = run.stderr.strip().splitlines()
+    assert run.returncode == 1 and len(lines) == 1 and "data/demo_0 has no actions_delta" in lines[0]
+    assert not out.exists() and not out.with_suffix(".json").exists()
+
+
+def test_images_from_takes_no_simulation_options(tmp_path):
+    lift = _robomimic_file(tmp_path / "lift.hdf5", "Lift", {"actions": np.zeros((3, 7))})
+    run = _make_demos("--task=lift", f"--images_from={lift}", "--n=5", "--seed=1", f"--out={tmp_path / 'o.hdf5'}")
+    assert run.returncode == 2 and "--n, --seed do not apply" in run.stderr.strip().splitlines()[-1]
+    run = _make_demos("--task=lift", f"--images_from={tmp_path / 'none.hdf5'}", f"--out={tmp_path / 'o.hdf5'}")
+    assert run.returncode == 2 and "none.hdf5: no such file" in run.stderr.strip().splitlines()[-1]

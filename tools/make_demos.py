@@ -52,10 +52,13 @@ def parse_args(argv=None):
         choices=["lift_mjx", *ROBOSUITE_TASKS],
         help="environment (default: lift_mjx)",
     )
-    p.add_argument("--n", type=int, default=200, help="successful episodes to keep (default: 200)")
+    p.add_argument("--n", type=int, default=None, help="successful episodes to keep (default: 200)")
     p.add_argument("--out", required=True, help="output path: a .zarr (lift_mjx) or .hdf5 (lift, square)")
     p.add_argument(
-        "--seed", type=int, default=0, help="PRNG seed (lift_mjx); first episode seed, then +1 (lift, square)"
+        "--seed",
+        type=int,
+        default=None,
+        help="PRNG seed (lift_mjx); first episode seed, then +1 (lift, square) (default: 0)",
     )
     p.add_argument("--batch", type=int, default=64, help="lift_mjx: episodes simulated together (default: 64)")
     p.add_argument(
@@ -65,6 +68,13 @@ def parse_args(argv=None):
         help="control steps per episode at most (default: 60 at 10 Hz for lift_mjx, 400 at 20 Hz for robosuite)",
     )
     p.add_argument("--images", action="store_true", help="lift, square: record 84x84 agentview + eye-in-hand")
+    p.add_argument(
+        "--images_from",
+        default=None,
+        help="lift, square: an hdf5 this tool wrote without --images; render its episodes' recorded states\n"
+        "(the simulation on any CPU, the rendering where there is a GPU); --n, --seed, --n_steps and\n"
+        "--max_attempts then do not apply",
+    )
     p.add_argument(
         "--max_attempts",
         type=int,
@@ -85,8 +95,23 @@ def parse_args(argv=None):
     )
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     args = p.parse_args(argv)
-    if args.task not in ROBOSUITE_TASKS and (args.images or args.max_attempts is not None or args.workers != 1):
-        p.error("--images, --max_attempts and --workers are for the robosuite tasks (lift, square)")
+    robosuite_only = args.images or args.images_from or args.max_attempts is not None or args.workers != 1
+    if args.task not in ROBOSUITE_TASKS and robosuite_only:
+        p.error("--images, --images_from, --max_attempts and --workers are for the robosuite tasks (lift, square)")
+    if args.images_from:
+        simulation = {
+            "--n": args.n,
+            "--seed": args.seed,
+            "--n_steps": args.n_steps,
+            "--max_attempts": args.max_attempts,
+        }
+        given = [flag for flag, value in simulation.items() if value is not None]
+        if given:
+            p.error(f"--images_from renders recorded episodes: {', '.join(given)} do not apply")
+        if not Path(args.images_from).is_file():
+            p.error(f"--images_from={args.images_from}: no such file")
+    args.n = 200 if args.n is None else args.n
+    args.seed = 0 if args.seed is None else args.seed
     return args
 
 
@@ -106,6 +131,7 @@ def run_robosuite_expert(args) -> int:
     cmd = [python, "-m", "envs.robosuite_expert", f"--task={args.task}", f"--n={args.n}", f"--out={args.out}"]
     cmd += [f"--seed={args.seed}", f"--max_steps={args.n_steps or 400}", f"--workers={args.workers}"]
     cmd += ["--images"] * args.images + ["--overwrite"] * args.overwrite
+    cmd += [f"--images_from={Path(args.images_from).resolve()}"] if args.images_from else []
     cmd += [f"--max_attempts={args.max_attempts}"] if args.max_attempts is not None else []
     return subprocess.run(cmd, check=False, cwd=REPO_ROOT, env=worker_env()).returncode
 

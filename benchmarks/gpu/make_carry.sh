@@ -9,11 +9,13 @@
 #   .carry     Push-T subsets from ../shared: keypoint (1.2 MB) and image (17 MB) zarrs
 #   .carry_rs  robosuite 1.5.2 + MuJoCo 3.3 for Python 3.12 as one zip, its assets pruned to the files Lift and
 #              Square open (benchmarks/gpu/robosuite_assets.txt), plus the rspython wrapper (~25 MB)
+#   .carry_sq  the 200 Square expert demos of square_image.sh, simulated here without images (seed 1000, ~5 min
+#              with 2 workers; 38 MB): the GPU machine only renders them (make_demos --images_from)
 # Usage: bash benchmarks/gpu/make_carry.sh [FOLDER ...]   (default: all of them)
 set -eo pipefail
 cd "$(git rev-parse --show-toplevel)"
 PY=${PYTHON:-python3}
-WANT=${*:-whl whl_min whl_perf whl_mjx gl carry carry_rs}
+WANT=${*:-whl whl_min whl_perf whl_mjx gl carry carry_rs carry_sq}
 exclude() { grep -qx "/$1/" .git/info/exclude 2>/dev/null || echo "/$1/" >> .git/info/exclude; }
 download() {  # folder, then requirement specifiers: cp312 manylinux wheels, no dependencies
   local dir=$1; shift
@@ -39,8 +41,8 @@ carry_rs() {  # robosuite for the GPU image's Python 3.12 (which has numpy, scip
   chmod +x "$tmp/out/rspython" && mv "$tmp/out" .carry_rs && rm -rf "$tmp"
 }
 for f in $WANT; do
-  [[ " whl whl_min whl_perf whl_mjx gl carry carry_rs " == *" $f "* ]] \
-    || { echo "unknown folder '$f' (want: whl whl_min whl_perf whl_mjx gl carry carry_rs)"; exit 2; }
+  [[ " whl whl_min whl_perf whl_mjx gl carry carry_rs carry_sq " == *" $f "* ]] \
+    || { echo "unknown folder '$f' (want: whl whl_min whl_perf whl_mjx gl carry carry_rs carry_sq)"; exit 2; }
 done
 for f in $WANT; do
   [ -e ".$f" ] && { echo ".$f exists; skipped"; continue; }
@@ -61,5 +63,7 @@ save(".carry.tmp/pusht_image.zarr", load(src, keys=["action", "state", "img"]), 
 PY
       mv .carry.tmp .carry ;;
     carry_rs) carry_rs ;;
+    carry_sq) $PY tools/make_demos.py --task=square --n=200 --seed=1000 --workers=2 --overwrite \
+          --out=.carry_sq.tmp/square_lowdim.hdf5 && mv .carry_sq.tmp .carry_sq ;;
   esac
 done

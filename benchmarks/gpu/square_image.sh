@@ -1,7 +1,9 @@
 #!/bin/bash
 # Square image (two 84x84 views) end to end on the GPU machine: 200 scripted demos rendered there (EGL, 16 worker
 # processes, one BLAS thread each), trained (bf16) and evaluated once, at the end, in robosuite; the run's whole log is
-# $OUT/square_image.log. Carry: .gl .whl_min .carry_rs (26 MB; .gl: the libEGL debs). With LIMIT_S > 0 training
+# $OUT/square_image.log. Carry: .gl .whl_min .carry_rs .carry_sq (63 MB; .gl: the libEGL debs; .carry_sq: the demos
+# simulated without images on the development machine, so that only their rendering runs here; without it the demos
+# are simulated and rendered here, 201 s in session 16). With LIMIT_S > 0 training
 # checkpoints and stops after LIMIT_S s (less if the demos leave less of the call's 590 s); the same command issued
 # within the machine's idle window resumes it (/tmp survives while the machine is warm).
 # Usage: [INT8=1] bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
@@ -15,8 +17,10 @@ for f in .gl/*.deb; do dpkg -x $f /; done; ldconfig
 V=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json; [ -f $V ] && export __EGL_VENDOR_LIBRARY_FILENAMES=$V
 [ -d /tmp/rs/robosuite ] || { mkdir -p /tmp/rs && python3 -m zipfile -e .carry_rs/robosuite_py312.zip /tmp/rs; }
 export DP_JAX_ROBOSUITE_PYTHON=$ROOT/.carry_rs/rspython MUJOCO_GL=egl DP_JAX_PROGRESS=1  # bars in the log
-[ -f /tmp/sqimg/demos.hdf5 ] || python tools/make_demos.py --task=square --n=200 --images --workers=16 --seed=1000 \
-  --out=/tmp/sqimg/demos.hdf5 2>&1 | tail -3
+DEMOS="--n=200 --images --seed=1000"
+[ -f .carry_sq/square_lowdim.hdf5 ] && DEMOS=--images_from=.carry_sq/square_lowdim.hdf5
+[ -f /tmp/sqimg/demos.hdf5 ] || python tools/make_demos.py --task=square $DEMOS --workers=16 --out=/tmp/sqimg/demos.hdf5 \
+  2>&1 | tr '\r' '\n' | grep -v "^\[robosuite" | tail -3
 cp /tmp/sqimg/demos.json $OUT/square_image_demos.json
 echo "=== demos done at $SECONDS s"
 # Training must checkpoint (~15 s for 4 GB) before the call's 590 s timeout, however long the demos took.
