@@ -344,7 +344,15 @@ def render_states(spec: dict, model_xml: str, states: np.ndarray) -> dict:
         _RENDER_SCENE.update(env=make_env(spec, 0), xml=None)
     env, model_xml = _RENDER_SCENE["env"], local_assets(model_xml)
     if _RENDER_SCENE["xml"] != model_xml:
-        env.reset_from_xml_string(model_xml)
+        try:
+            env.reset_from_xml_string(model_xml)
+        except ValueError as e:  # e.g. attributes a newer MuJoCo wrote ("colorspace" of 3.3.7 in 3.3.0)
+            import mujoco
+
+            raise ValueError(
+                f"a recorded model does not load in MuJoCo {mujoco.__version__} ({' '.join(str(e).split())}); "
+                "record and render with the same MuJoCo"
+            ) from None
         _RENDER_SCENE["xml"] = model_xml
     env.sim.reset()
     frames = {k: [] for k in IMAGE_KEYS}
@@ -430,7 +438,10 @@ def main(argv=None) -> dict:
             recorded, attrs = read_episodes(Path(args.images_from), spec["env_name"])
             attempts, n_failed = attrs["n_attempts"], attrs["n_failed"]
             rendered = run(functools.partial(render_episode, spec), recorded)
-            episodes = list(tqdm(rendered, total=len(recorded), desc=f"{args.task} images", unit="demo"))
+            try:
+                episodes = list(tqdm(rendered, total=len(recorded), desc=f"{args.task} images", unit="demo"))
+            except ValueError as e:
+                sys.exit(f"--images_from={args.images_from}: {e}")
         else:
             episodes, attempts, n_failed = simulate(spec, args, run)
     out.parent.mkdir(parents=True, exist_ok=True)

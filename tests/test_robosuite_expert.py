@@ -136,6 +136,14 @@ def test_images_from_renders_the_recorded_states(tmp_path):
             assert diff.shape == (len(x["actions"]), 84, 84, 3)
             assert (diff.max(-1) == 0).mean() > 0.9, key  # measured: 0.96 agentview, 0.93 eye-in-hand
             assert diff.mean(axis=(1, 2, 3)).max() < 1.5, key  # per frame, in 0..255 levels; measured < 0.65
+    # A model this MuJoCo cannot load (as 3.3.0 rejects the "colorspace" that 3.3.7 writes): one line, no file.
+    with h5py.File(live, "r+") as f:
+        demo = f["data/demo_0"]
+        demo.attrs["model_file"] = demo.attrs["model_file"].replace("<texture ", '<texture colourspace="x" ', 1)
+    run = _make_demos("--task=lift", f"--images_from={live}", f"--out={tmp_path / 'broken.hdf5'}")
+    lines = run.stderr.strip().splitlines()
+    assert run.returncode == 1 and str(live) in lines[-1] and "does not load in MuJoCo" in lines[-1], lines[-3:]
+    assert "colourspace" in lines[-1] and not (tmp_path / "broken.hdf5").exists()
 
 
 def _robomimic_file(path: Path, env_name: str, demo: dict) -> Path:

@@ -10,7 +10,8 @@
 #   .carry_rs  robosuite 1.5.2 + MuJoCo 3.3 for Python 3.12 as one zip, its assets pruned to the files Lift and
 #              Square open (benchmarks/gpu/robosuite_assets.txt), plus the rspython wrapper (~25 MB)
 #   .carry_sq  the 200 Square expert demos of square_image.sh, simulated here without images (seed 1000, ~5 min
-#              with 2 workers; 38 MB): the GPU machine only renders them (make_demos --images_from)
+#              with 2 workers; 38 MB): the GPU machine only renders them (make_demos --images_from). Recorded
+#              with .carry_rs's MuJoCo 3.3.0 in a venv of its own: 3.3.0 rejects the models 3.3.7 writes
 # Usage: bash benchmarks/gpu/make_carry.sh [FOLDER ...]   (default: all of them)
 set -eo pipefail
 cd "$(git rev-parse --show-toplevel)"
@@ -63,7 +64,10 @@ save(".carry.tmp/pusht_image.zarr", load(src, keys=["action", "state", "img"]), 
 PY
       mv .carry.tmp .carry ;;
     carry_rs) carry_rs ;;
-    carry_sq) $PY tools/make_demos.py --task=square --n=200 --seed=1000 --workers=2 --overwrite \
-          --out=.carry_sq.tmp/square_lowdim.hdf5 && mv .carry_sq.tmp .carry_sq ;;
+    carry_sq) rm -rf .carry_sq.tmp && $PY -m venv .carry_sq.tmp/venv \
+          && .carry_sq.tmp/venv/bin/pip install -q robosuite==1.5.2 mujoco==3.3.0 "numpy<2" h5py tqdm \
+          && DP_JAX_ROBOSUITE_PYTHON=$PWD/.carry_sq.tmp/venv/bin/python $PY tools/make_demos.py --task=square --n=200 \
+             --seed=1000 --workers=2 --out=.carry_sq.tmp/square_lowdim.hdf5 \
+          && rm -rf .carry_sq.tmp/venv && mv .carry_sq.tmp .carry_sq ;;
   esac
 done
