@@ -17,10 +17,10 @@ for f in .gl/*.deb; do dpkg -x $f /; done; ldconfig
 V=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json; [ -f $V ] && export __EGL_VENDOR_LIBRARY_FILENAMES=$V
 [ -d /tmp/rs/robosuite ] || { mkdir -p /tmp/rs && python3 -m zipfile -e .carry_rs/robosuite_py312.zip /tmp/rs; }
 export DP_JAX_ROBOSUITE_PYTHON=$ROOT/.carry_rs/rspython MUJOCO_GL=egl DP_JAX_PROGRESS=1  # bars in the log
-DEMOS="--n=200 --images --seed=1000"
-[ -f .carry_sq/square_lowdim.hdf5 ] && DEMOS=--images_from=.carry_sq/square_lowdim.hdf5
-[ -f /tmp/sqimg/demos.hdf5 ] || python tools/make_demos.py --task=square $DEMOS --workers=16 --out=/tmp/sqimg/demos.hdf5 \
-  2>&1 | tr '\r' '\n' | grep -v "^\[robosuite" | tail -3
+demos() { python tools/make_demos.py --task=square --workers=16 --out=/tmp/sqimg/demos.hdf5 "$@" 2>&1 \
+  | tr '\r' '\n' | grep -v "^\[robosuite" | tail -3; }
+[ -f /tmp/sqimg/demos.hdf5 ] || [ ! -f .carry_sq/square_lowdim.hdf5 ] || demos --images_from=.carry_sq/square_lowdim.hdf5
+[ -f /tmp/sqimg/demos.hdf5 ] || demos --n=200 --images --seed=1000  # no carried demos, or rendering them failed
 cp /tmp/sqimg/demos.json $OUT/square_image_demos.json
 echo "=== demos done at $SECONDS s"
 # Training must checkpoint (~15 s for 4 GB) before the call's 590 s timeout, however long the demos took.
