@@ -9,7 +9,7 @@
 #   .carry     Push-T subsets from ../shared: keypoint (1.2 MB) and image (17 MB) zarrs
 #   .carry_rs  robosuite 1.5.2 + MuJoCo 3.3 for Python 3.12 as one zip, its assets pruned to the files Lift and
 #              Square open (benchmarks/gpu/robosuite_assets.txt), plus the rspython wrapper (~25 MB)
-#   .carry_sq  the 200 Square expert demos of square_image.sh, simulated here without images (seed 1000, ~5 min
+#   .carry_sq  the 200 Square expert demos of square_image.sh, simulated here without images (seed 1000, ~8 min
 #              with 2 workers; 38 MB): the GPU machine only renders them (make_demos --images_from). Recorded
 #              with .carry_rs's MuJoCo 3.3.0 in a venv of its own: 3.3.0 rejects the models 3.3.7 writes
 # Usage: bash benchmarks/gpu/make_carry.sh [FOLDER ...]   (default: all of them)

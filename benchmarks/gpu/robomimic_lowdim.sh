@@ -11,10 +11,8 @@ SHA=$1; END=${2:-540}; SQ=${3:-20000}; LIFT=${4:-10000}; ROOT=$PWD
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_min/*.whl \
   && export PYTHONPATH=/tmp/site:$ROOT PYTHONUNBUFFERED=1 || exit
 nvidia-smi --query-gpu=name --format=csv,noheader
-for f in .gl/*.deb; do dpkg -x $f /; done; ldconfig
-V=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json; [ -f $V ] && export __EGL_VENDOR_LIBRARY_FILENAMES=$V
-mkdir -p /tmp/rs && python3 -m zipfile -e .carry_rs/robosuite_py312.zip /tmp/rs || exit
-export DP_JAX_ROBOSUITE_PYTHON=$ROOT/.carry_rs/rspython MUJOCO_GL=egl DP_JAX_PROGRESS=1  # episode bar in the log
+. benchmarks/gpu/robosuite_env.sh
+export DP_JAX_PROGRESS=1  # episode bar in the log
 run() {  # config-file variant steps timeout_s; the whole log (tqdm bars with their elapsed times) is $OUT/<task>.log
   [ $4 -ge 60 ] || { echo "=== $1 skipped: $4 s left before END_S"; return; }  # (timeout 0 would mean no limit)
   echo "=== $1 at $SECONDS s, $3 steps, $4 s at most"

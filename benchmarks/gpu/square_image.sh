@@ -13,10 +13,8 @@ SHA=$1; STEPS=${2:-30000}; LIMIT=${3:-0}; ROOT=$PWD
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_min/*.whl \
   && export PYTHONPATH=/tmp/site:$ROOT PYTHONUNBUFFERED=1 || exit
 nvidia-smi --query-gpu=name --format=csv,noheader
-for f in .gl/*.deb; do dpkg -x $f /; done; ldconfig
-V=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json; [ -f $V ] && export __EGL_VENDOR_LIBRARY_FILENAMES=$V
-[ -d /tmp/rs/robosuite ] || { mkdir -p /tmp/rs && python3 -m zipfile -e .carry_rs/robosuite_py312.zip /tmp/rs; }
-export DP_JAX_ROBOSUITE_PYTHON=$ROOT/.carry_rs/rspython MUJOCO_GL=egl DP_JAX_PROGRESS=1  # bars in the log
+. benchmarks/gpu/robosuite_env.sh
+export DP_JAX_PROGRESS=1  # bars in the log
 demos() { python tools/make_demos.py --task=square --workers=16 --out=/tmp/sqimg/demos.hdf5 "$@" 2>&1 \
   | tr '\r' '\n' | grep -v "^\[robosuite" | tail -3; }
 [ -f /tmp/sqimg/demos.hdf5 ] || [ ! -f .carry_sq/square_lowdim.hdf5 ] || demos --images_from=.carry_sq/square_lowdim.hdf5
