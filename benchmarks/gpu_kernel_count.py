@@ -38,7 +38,7 @@ from jax.experimental import topologies
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 from trace_summary import MODEL, kernel_model
-from train_throughput import _DTYPES, _OUT, _VARIANTS, variant_config
+from train_throughput import _COMMIT, _DTYPES, _OUT, _VARIANTS, variant_config
 
 from configs import square
 from dp_jax import datasets, train, training
@@ -48,7 +48,6 @@ from dp_jax.policy import DiffusionPolicy
 _DENOISE = flags.DEFINE_bool(
     "denoise", True, "Also count one batch-1 denoising step of the two-view U-Net (bf16 and int8 kernels)."
 )
-_COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
 
 # An H100 SXM as XLA's GPU compiler sees it (stream_executor GpuTargetConfig, text format).
 TARGET_CONFIG = """

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 from absl import app, flags
 from trace_summary import kernel_model, kinds_line, trace_summary
-from train_throughput import _DTYPES, _OUT, _STEPS_PER_CALL, _VARIANTS, dataset_path
+from train_throughput import _COMMIT, _DTYPES, _OUT, _STEPS_PER_CALL, _VARIANTS, dataset_path
 
 from configs import pusht
 from dp_jax import datasets, train, training
@@ -38,7 +38,6 @@ from dp_jax.policy import DiffusionPolicy
 _PARTS = flags.DEFINE_list("parts", ["scan", "single", "grad", "update"], "What to time.")
 _REPEATS = flags.DEFINE_integer("repeats", 5, "Timed repeats (median is reported).")
 _TRACE = flags.DEFINE_bool("trace", False, "Profile two calls of each part and summarize GPU kernel time by name.")
-_COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
 _CONV = flags.DEFINE_enum("conv", "matmul", ["xla", "matmul"], "U-Net Conv1d as im2col matmul or XLA convolution.")
 
 

@@ -1,7 +1,8 @@
 r"""Steady-state training throughput of dp_jax configs (data pipeline, optimizer and EMA included).
 
   python benchmarks/train_throughput.py --dataset_dir=DIR --variants=keypoint,image,two_view \
-      --dtypes=float32,bfloat16 [--calls=5] [--set=optim.mu_dtype=bfloat16,ema.every=10] [--out=throughput.json]
+      --dtypes=float32,bfloat16 [--calls=5] [--set=optim.mu_dtype=bfloat16,ema.every=10] [--gpus=1,2,4,8] \
+      [--out=throughput.json]
 
 Variants are configs/pusht.py's (DIR holds pusht_keypoint.zarr / pusht_image.zarr, or the full
 pusht_cchi_v7_replay.zarr for both) plus ``two_view``: configs/square.py:image (two 84x84 views cropped to
@@ -10,6 +11,12 @@ steps, random pixels; speed does not depend on the values), written to a tempora
 (variant, dtype): compile time, then `calls` timed calls of the jitted multi-step train step. --set overrides
 config entries of every variant (each value parsed as the type of the entry it replaces), so an option's A/B is
 two runs of this script on one machine.
+
+--gpus=1,2,4,8 times every row on each of those device counts (data parallel over the first N devices, the config's
+batch size per device, so the global batch grows with N; counts above the devices present are left out) and adds
+the data-parallel scaling: per (variant, dtype) the samples/s at each count and the scaling efficiency at the
+largest, samples/s(N) / (N / n * samples/s(n)) against the smallest count n; the top-level ``scaling_efficiency``
+is the lowest of these (benchmarks/gpu/scaling.sh writes it as results/scaling_<card>.json).
 """
 
 from __future__ import annotations
@@ -37,6 +44,8 @@ _DTYPES = flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "Compute dtypes."
 _CALLS = flags.DEFINE_integer("calls", 5, "Timed calls per row.")
 _STEPS_PER_CALL = flags.DEFINE_integer("steps_per_call", 50, "Optimizer steps per call.")
 _SET = flags.DEFINE_list("set", [], "Config overrides for every variant, KEY=VALUE (e.g. ema.every=10).")
+_GPUS = flags.DEFINE_list("gpus", [], "Device counts to time each row on, e.g. 1,2,4,8 (empty: every device).")
+_COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
 
 
@@ -69,9 +78,10 @@ def write_synthetic_robomimic(path: Path, n_steps: int = 9666, episode_len: int 
             )
 
 
-def measure_config(config, calls: int) -> dict:
-    """Compile time and steady-state speed of config's train step: `calls` timed calls after the first."""
-    mesh = training.make_mesh()
+def measure_config(config, calls: int, num_devices: int = 0) -> dict:
+    """Compile time and steady-state speed of config's train step on the first num_devices devices (0: all), with
+    config.train.batch_size as the global batch: `calls` timed calls after the first."""
+    mesh = training.make_mesh(num_devices)
     data = datasets.load_training_data(config)
     policy = DiffusionPolicy.from_config(config, data.stats, data.action_dim)
     optimizer = training.make_optimizer(config)
@@ -91,6 +101,7 @@ def measure_config(config, calls: int) -> dict:
     wall = time.perf_counter() - t0
     n_steps = calls * config.train.steps_per_call
     return {
+        "n_devices": mesh.size,
         "batch_size": config.train.batch_size,
         "n_params": state.layout.n_params,
         "compile_s": compile_s,
@@ -130,32 +141,68 @@ def override(config, items: list[str]):
     return config
 
 
-def measure(variant: str, dtype: str) -> dict:
+def measure(variant: str, dtype: str, num_devices: int = 0) -> dict:
+    """One row; with num_devices > 0 on that many devices with the config's batch size on each."""
     with tempfile.TemporaryDirectory() as tmp:
         config = variant_config(variant, dtype, tmp)
-        return {"variant": variant, "dtype": dtype, **measure_config(config, _CALLS.value)}
+        config.train.batch_size *= max(num_devices, 1)
+        return {"variant": variant, "dtype": dtype, **measure_config(config, _CALLS.value, num_devices)}
+
+
+def scaling(rows: list[dict]) -> dict:
+    """Rows of several device counts -> {"<variant>_<dtype>": {"samples_per_s": {count: samples/s},
+    "scaling_efficiency": at the largest count against the smallest, samples/s(N) / (N / n * samples/s(n))}}."""
+    by_config: dict[str, dict[int, float]] = {}
+    for r in rows:
+        by_config.setdefault(f"{r['variant']}_{r['dtype']}", {})[r["n_devices"]] = r["samples_per_s"]
+    out = {}
+    for name, rate in by_config.items():
+        low, high = min(rate), max(rate)
+        out[name] = {
+            "samples_per_s": {str(n): v for n, v in sorted(rate.items())},
+            "scaling_efficiency": rate[high] / (high / low * rate[low]),
+        }
+    return out
 
 
 def main(argv):
     del argv
+    try:
+        counts = sorted({int(n) for n in _GPUS.value})
+    except ValueError:
+        raise app.UsageError(f"--gpus={','.join(_GPUS.value)}: not a list of device counts") from None
+    if counts and counts[0] < 1:
+        raise app.UsageError(f"--gpus: device counts must be >= 1 (got {counts[0]})")
+    present = jax.device_count()
+    if any(n > present for n in counts):
+        print(f"--gpus: leaving out {[n for n in counts if n > present]}: only {present} devices", flush=True)
+    counts = [n for n in counts if n <= present]
     result = {
         "device": jax.devices()[0].device_kind,
         "jax_version": jax.__version__,
         "date": datetime.date.today().isoformat(),
+        "commit": _COMMIT.value,
         "config_overrides": _SET.value,
         "rows": [],
     }
+    if counts:
+        result["max_gpus"] = counts[-1]
     for variant in _VARIANTS.value:
         for dtype in _DTYPES.value:
-            r = measure(variant, dtype)
-            result["rows"].append(r)
-            print(
-                f"{variant:22s} {dtype:9s} batch {r['batch_size']:4d}  {r['ms_per_step']:8.2f} ms/step  "
-                f"{r['samples_per_s']:9.0f} samples/s  compile {r['compile_s']:.0f}s  loss {r['final_loss']:.3f}",
-                flush=True,
-            )
-            if _OUT.value:  # after every row, so a run cut off by its time limit keeps the rows it measured
-                train.write_json_atomic(Path(_OUT.value), result)
+            for n in counts or [0]:
+                r = measure(variant, dtype, n)
+                result["rows"].append(r)
+                print(
+                    f"{variant:22s} {dtype:9s} {r['n_devices']} dev  batch {r['batch_size']:4d}  "
+                    f"{r['ms_per_step']:8.2f} ms/step  {r['samples_per_s']:9.0f} samples/s  "
+                    f"compile {r['compile_s']:.0f}s  loss {r['final_loss']:.3f}",
+                    flush=True,
+                )
+                if counts:
+                    result["scaling"] = scaling(result["rows"])
+                    result["scaling_efficiency"] = min(e["scaling_efficiency"] for e in result["scaling"].values())
+                if _OUT.value:  # after every row, so a run cut off by its time limit keeps the rows it measured
+                    train.write_json_atomic(Path(_OUT.value), result)
 
 
 if __name__ == "__main__":

@@ -81,3 +81,62 @@ def test_distributed_args_from_environment():
 def test_distributed_args_errors_name_the_variable(environ, message):
     with pytest.raises(ValueError, match=message):
         distributed.initialize_args(environ)
+
+
+@pytest.mark.shared_data
+def test_throughput_scaling_over_device_counts(tmp_path):
+    """benchmarks/train_throughput.py --gpus on 8 simulated devices: one row per count that exists, the config's
+    batch on each device, and the scaling efficiency recomputed here from the rows."""
+    out = tmp_path / "scaling.json"
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "train_throughput.py"),
+            f"--dataset_dir={SMALL.parent}",
+            "--variants=smoke",
+            "--dtypes=float32",
+            "--gpus=8,1,16",
+            "--calls=1",
+            "--steps_per_call=2",
+            "--commit=abc1234",
+            f"--out={out}",
+        ],
+        check=False,
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "--gpus: leaving out [16]: only 8 devices" in r.stdout
+    result = json.loads(out.read_text())
+    rows = result["rows"]
+    assert [row["n_devices"] for row in rows] == [1, 8]
+    assert [row["batch_size"] for row in rows] == [16, 128]  # the smoke config's 16 per device
+    for row in rows:
+        np.testing.assert_allclose(row["samples_per_s"], row["batch_size"] * 1e3 / row["ms_per_step"], rtol=1e-9)
+    sps = {row["n_devices"]: row["samples_per_s"] for row in rows}
+    entry = result["scaling"]["smoke_float32"]
+    assert entry["samples_per_s"] == {str(n): v for n, v in sps.items()}
+    np.testing.assert_allclose(entry["scaling_efficiency"], sps[8] / (8 * sps[1]), rtol=1e-12)
+    assert result["scaling_efficiency"] == entry["scaling_efficiency"]
+    assert result["max_gpus"] == 8 and result["commit"] == "abc1234"
+
+
+def test_throughput_rejects_bad_device_counts():
+    for arg, message in (
+        ("--gpus=two", "--gpus=two: not a list of device counts"),
+        ("--gpus=0,1", ">= 1 (got 0)"),
+    ):
+        r = subprocess.run(
+            [sys.executable, str(ROOT / "benchmarks" / "train_throughput.py"), arg, "--variants=smoke"],
+            check=False,
+            cwd=ROOT,
+            env=dict(os.environ, JAX_PLATFORMS="cpu"),
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert r.returncode != 0 and message in r.stderr + r.stdout, (arg, r.stderr[-2000:])
