@@ -70,6 +70,12 @@ def parse_args(argv=None):
     p.add_argument("--max_attempts", type=int, default=None, help="give up after this many (default: 2 n)")
     p.add_argument("--workers", type=int, default=1, help="episodes simulated in parallel processes (default 1)")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    p.add_argument(
+        "--compression",
+        choices=("gzip", "none"),
+        default="gzip",
+        help="hdf5 compression of every dataset (default gzip; none writes and reads faster, ~4x larger with images)",
+    )
     args = p.parse_args(argv)
     if args.workers < 1:
         p.error(f"--workers={args.workers}: must be at least 1")
@@ -248,9 +254,11 @@ def run_episode(env, task: str, seed: int, max_steps: int, images: bool):
     return bool(env._check_success()), {k: np.stack(v) for k, v in rec.items()}
 
 
-def write_hdf5(path: Path, episodes: list, spec: dict, attempts: int, n_failed: int) -> None:
+def write_hdf5(
+    path: Path, episodes: list, spec: dict, attempts: int, n_failed: int, compression: str | None = "gzip"
+) -> None:
     """[(seed, model xml, {key: (T, ...) array})] -> robomimic layout (see the module docstring), written to a
-    temporary file and renamed into place."""
+    temporary file and renamed into place; compression: h5py's filter for every per-step dataset (None: none)."""
     import h5py
 
     tmp = path.with_name(f".{path.name}.tmp")
@@ -264,12 +272,12 @@ def write_hdf5(path: Path, episodes: list, spec: dict, attempts: int, n_failed: 
             g.attrs["model_file"] = model_xml
             g.attrs["seed"] = seed
             for k in ("actions", "actions_delta", "states", "rewards"):
-                g.create_dataset(k, data=ep[k], compression="gzip")
+                g.create_dataset(k, data=ep[k], compression=compression)
             g.create_dataset("dones", data=np.r_[np.zeros(n - 1), 1].astype(np.int64))
             for k in ep:
                 if k.startswith("robot0_") or k.endswith("_image") or k == "object-state":
                     name = "object" if k == "object-state" else k
-                    g.create_dataset(f"obs/{name}", data=ep[k], compression="gzip")
+                    g.create_dataset(f"obs/{name}", data=ep[k], compression=compression)
             total += n
         data.attrs["total"] = total
         env_kwargs = {k: v for k, v in spec.items() if k != "env_name"}
@@ -445,7 +453,7 @@ def main(argv=None) -> dict:
         else:
             episodes, attempts, n_failed = simulate(spec, args, run)
     out.parent.mkdir(parents=True, exist_ok=True)
-    write_hdf5(out, episodes, spec, attempts, n_failed)
+    write_hdf5(out, episodes, spec, attempts, n_failed, None if args.compression == "none" else args.compression)
     lengths = [len(ep["actions"]) for _, _, ep in episodes]
     seeds = [seed for seed, _, _ in episodes]
     summary = {

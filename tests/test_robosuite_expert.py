@@ -67,12 +67,18 @@ def test_lift_expert_writes_a_robomimic_file(tmp_path):
     np.testing.assert_allclose(back[:, :3], actions[:, :3], atol=1e-5)
     # The cube ends lifted: the last commanded position is well above the first (the table).
     assert actions[both.episode_ends[0] - 1, 2] > both.data["object"][0, 2] + 0.1
-    # Parallel workers keep the same episodes: the first n successes in seed order, bitwise.
+    # Parallel workers keep the same episodes: the first n successes in seed order, bitwise (and uncompressed).
     out2 = tmp_path / "lift_parallel.hdf5"
-    run = _make_demos("--task=lift", "--n=2", f"--out={out2}", "--seed=3", "--workers=2")
+    run = _make_demos("--task=lift", "--n=2", f"--out={out2}", "--seed=3", "--workers=2", "--compression=none")
     assert run.returncode == 0, run.stderr[-2000:]
+    with h5py.File(out) as f, h5py.File(out2) as f2:
+        assert (
+            f["data/demo_0/obs/object"].compression == "gzip" and f2["data/demo_0/obs/object"].compression is None
+        )
+        assert f["data/demo_0/states"].compression == "gzip" and f2["data/demo_0/states"].compression is None
     parallel = robomimic.load_robomimic(out2)
     np.testing.assert_array_equal(parallel.data["action"], actions)
+    np.testing.assert_array_equal(parallel.data["object"], both.data["object"])
     np.testing.assert_array_equal(parallel.episode_lengths, both.episode_lengths)
 
 
@@ -85,8 +91,10 @@ def test_make_demos_without_robosuite_fails_in_one_line(tmp_path):
 
 
 def test_make_demos_images_only_for_robosuite_tasks(tmp_path):
-    run = _make_demos("--task=lift_mjx", "--images", f"--out={tmp_path / 'x.zarr'}")
-    assert run.returncode == 2 and "--images" in run.stderr.strip().splitlines()[-1]
+    for flag in ("--images", "--compression=none"):
+        run = _make_demos("--task=lift_mjx", flag, f"--out={tmp_path / 'x.zarr'}")
+        last = run.stderr.strip().splitlines()[-1]
+        assert run.returncode == 2 and "--images" in last and "--compression" in last, flag
 
 
 def test_robosuite_processes_get_one_blas_thread_unless_set(tmp_path):

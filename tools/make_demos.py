@@ -93,11 +93,26 @@ def parse_args(argv=None):
         default=None,
         help="give up after this many batches (default: enough for a 50%% success rate)",
     )
+    p.add_argument(
+        "--compression",
+        choices=("gzip", "none"),
+        default="gzip",
+        help="lift, square: hdf5 compression (default gzip; none writes and reads faster, ~4x larger with images)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     args = p.parse_args(argv)
-    robosuite_only = args.images or args.images_from or args.max_attempts is not None or args.workers != 1
+    robosuite_only = (
+        args.images
+        or args.images_from
+        or args.max_attempts is not None
+        or args.workers != 1
+        or args.compression != "gzip"
+    )
     if args.task not in ROBOSUITE_TASKS and robosuite_only:
-        p.error("--images, --images_from, --max_attempts and --workers are for the robosuite tasks (lift, square)")
+        p.error(
+            "--images, --images_from, --max_attempts, --workers and --compression are for the robosuite tasks "
+            "(lift, square)"
+        )
     if args.images_from:
         simulation = {
             "--n": args.n,
@@ -130,6 +145,7 @@ def run_robosuite_expert(args) -> int:
         )
     cmd = [python, "-m", "envs.robosuite_expert", f"--task={args.task}", f"--n={args.n}", f"--out={args.out}"]
     cmd += [f"--seed={args.seed}", f"--max_steps={args.n_steps or 400}", f"--workers={args.workers}"]
+    cmd += [f"--compression={args.compression}"]
     cmd += ["--images"] * args.images + ["--overwrite"] * args.overwrite
     cmd += [f"--images_from={Path(args.images_from).resolve()}"] if args.images_from else []
     cmd += [f"--max_attempts={args.max_attempts}"] if args.max_attempts is not None else []

@@ -3,9 +3,10 @@
 # processes, one BLAS thread each), trained (bf16) and evaluated once, at the end, in robosuite; the run's whole log is
 # $OUT/square_image.log. Carry: .gl .whl_min .carry_rs .carry_sq (63 MB; .gl: the libEGL debs; .carry_sq: the demos
 # simulated without images on the development machine, so that only their rendering runs here; without it the demos
-# are simulated and rendered here, 201 s in session 16). With LIMIT_S > 0 training
-# checkpoints and stops after LIMIT_S s (less if the demos leave less of the call's 590 s); the same command issued
-# within the machine's idle window resumes it (/tmp survives while the machine is warm).
+# are simulated and rendered here, 201 s in session 16). The demos are written uncompressed (1.9 GB in /tmp): on the
+# development CPU that saved ~20 s of gzip writing and up to ~40 s of reading (benchmarks/NOTES.md, session 17).
+# With LIMIT_S > 0 training checkpoints and stops after LIMIT_S s (less if the demos leave less of the call's 590 s);
+# the same command issued within the machine's idle window resumes it (/tmp survives while the machine is warm).
 # Usage: [INT8=1] bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
 SHA=$1; STEPS=${2:-30000}; LIMIT=${3:-0}; ROOT=$PWD
 [[ $SHA =~ ^[0-9a-f]{7,40}$ && $STEPS =~ ^[0-9]+$ && $LIMIT =~ ^[0-9]+$ ]] \
@@ -15,7 +16,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 nvidia-smi --query-gpu=name --format=csv,noheader
 . benchmarks/gpu/robosuite_env.sh
 export DP_JAX_PROGRESS=1  # bars in the log
-demos() { python tools/make_demos.py --task=square --workers=16 --out=/tmp/sqimg/demos.hdf5 "$@" 2>&1 \
+demos() { python tools/make_demos.py --task=square --workers=16 --compression=none --out=/tmp/sqimg/demos.hdf5 "$@" 2>&1 \
   | tr '\r' '\n' | grep -v "^\[robosuite" | tail -3; }
 [ -f /tmp/sqimg/demos.hdf5 ] || [ ! -f .carry_sq/square_lowdim.hdf5 ] || demos --images_from=.carry_sq/square_lowdim.hdf5
 [ -f /tmp/sqimg/demos.hdf5 ] || demos --n=200 --images --seed=1000  # no carried demos, or rendering them failed
