@@ -56,6 +56,7 @@ TASKS = {"lift": "Lift", "square": "NutAssemblySquare"}
 CONTROL_HZ = 20
 LOWDIM_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 IMAGE_KEYS = ("agentview_image", "robot0_eye_in_hand_image")
+STEP_KEYS = ("actions", "actions_delta", "states", "rewards")  # per-step datasets at a demo's top level
 
 
 def parse_args(argv=None):
@@ -211,7 +212,7 @@ def run_episode(env, task: str, seed: int, max_steps: int, images: bool):
     noise = rng.uniform(0.0005, 0.002)  # m, std of the commanded position's Gaussian noise
     target = first["eef_pos"].copy()
     keys = ("object-state",) + LOWDIM_KEYS + (IMAGE_KEYS if images else ())
-    rec = {k: [] for k in keys + ("actions", "actions_delta", "states", "rewards")}
+    rec = {k: [] for k in keys + STEP_KEYS}
     leg, held, leg_steps = 0, 0, 0
     state = first
     while len(rec["actions"]) < max_steps and leg < len(legs):
@@ -271,7 +272,7 @@ def write_hdf5(
             g.attrs["num_samples"] = n
             g.attrs["model_file"] = model_xml
             g.attrs["seed"] = seed
-            for k in ("actions", "actions_delta", "states", "rewards"):
+            for k in STEP_KEYS:
                 g.create_dataset(k, data=ep[k], compression=compression)
             g.create_dataset("dones", data=np.r_[np.zeros(n - 1), 1].astype(np.int64))
             for k in ep:
@@ -312,18 +313,11 @@ def read_episodes(path: Path, env_name: str) -> tuple[list, dict]:
         episodes = []
         for name in sorted(f["data"], key=lambda n: int(n.removeprefix("demo_"))):
             g = f["data"][name]
-            need = [
-                "actions",
-                "actions_delta",
-                "states",
-                "rewards",
-                "obs/object",
-                *(f"obs/{k}" for k in LOWDIM_KEYS),
-            ]
+            need = [*STEP_KEYS, "obs/object", *(f"obs/{k}" for k in LOWDIM_KEYS)]
             missing = [k for k in need if k not in g] + [a for a in ("model_file", "seed") if a not in g.attrs]
             if missing:
                 sys.exit(f"--images_from={path}: data/{name} has no {missing[0]} (not written by this module)")
-            ep = {k: g[k][()] for k in ("actions", "actions_delta", "states", "rewards")}
+            ep = {k: g[k][()] for k in STEP_KEYS}
             ep["object-state"] = g["obs/object"][()]
             ep.update({k: g[f"obs/{k}"][()] for k in LOWDIM_KEYS})
             episodes.append((int(g.attrs["seed"]), str(g.attrs["model_file"]), ep))

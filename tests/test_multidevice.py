@@ -14,15 +14,15 @@ from dp_jax import distributed
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ROOT / ".." / "shared" / "data" / "pusht" / "pusht_small.zarr"
+EIGHT_CPU_DEVICES = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
 
 
 @pytest.fixture(scope="module")
 def multidevice():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
     r = subprocess.run(
         [sys.executable, str(ROOT / "tests" / "multidevice_check.py"), str(SMALL)],
         cwd=ROOT,
-        env=dict(env, PYTHONPATH=str(ROOT)),
+        env=dict(EIGHT_CPU_DEVICES, PYTHONPATH=str(ROOT)),
         capture_output=True,
         text=True,
         timeout=600,
@@ -88,7 +88,6 @@ def test_throughput_scaling_over_device_counts(tmp_path):
     """benchmarks/train_throughput.py --gpus on 8 simulated devices: one row per count that exists, the config's
     batch on each device, and the scaling efficiency recomputed here from the rows."""
     out = tmp_path / "scaling.json"
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
     r = subprocess.run(
         [
             sys.executable,
@@ -104,7 +103,7 @@ def test_throughput_scaling_over_device_counts(tmp_path):
         ],
         check=False,
         cwd=ROOT,
-        env=env,
+        env=EIGHT_CPU_DEVICES,
         capture_output=True,
         text=True,
         timeout=600,
