@@ -7,10 +7,12 @@
 # development CPU that saved ~20 s of gzip writing and up to ~40 s of reading (benchmarks/NOTES.md, session 17).
 # With LIMIT_S > 0 training checkpoints and stops after LIMIT_S s (less if the demos leave less of the call's 590 s);
 # the same command issued within the machine's idle window resumes it (/tmp survives while the machine is warm).
-# Usage: [INT8=1] bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
+# BATCH=N trains at batch N instead of the config's 64 (the paper's): at 128 the two-view step is modeled 1.7x the
+# samples per second (benchmarks/NOTES.md, session 14), so half the steps see as many epochs in ~60% of the time.
+# Usage: [INT8=1] [BATCH=N] bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
 SHA=$1; STEPS=${2:-30000}; LIMIT=${3:-0}; ROOT=$PWD
-[[ $SHA =~ ^[0-9a-f]{7,40}$ && $STEPS =~ ^[0-9]+$ && $LIMIT =~ ^[0-9]+$ ]] \
-  || { echo "usage: square_image.sh SHA [STEPS] [LIMIT_S] (got: $*)"; exit 2; }
+[[ $SHA =~ ^[0-9a-f]{7,40}$ && $STEPS =~ ^[0-9]+$ && $LIMIT =~ ^[0-9]+$ && ( -z $BATCH || $BATCH =~ ^[1-9][0-9]*$ ) ]] \
+  || { echo "usage: [BATCH=N] square_image.sh SHA [STEPS] [LIMIT_S] (got: $*, BATCH=$BATCH)"; exit 2; }
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_min/*.whl \
   && export PYTHONPATH=/tmp/site:$ROOT PYTHONUNBUFFERED=1 || exit
 nvidia-smi --query-gpu=name --format=csv,noheader
@@ -26,7 +28,7 @@ echo "=== demos done at $SECONDS s"
 [ $LIMIT -gt 0 ] && LIMIT=$(( LIMIT < 555 - SECONDS ? LIMIT : 555 - SECONDS ))
 timeout $((590 - SECONDS)) python benchmarks/robomimic_score.py --config=configs/square.py:image \
   --config.dataset.path=/tmp/sqimg/demos.hdf5 --config.train.num_steps=$STEPS --config.train.time_limit_s=$LIMIT \
-  --config.eval.every_steps=0 --config.train.checkpoint_every=$((STEPS / 2)) \
+  --config.eval.every_steps=0 --config.train.checkpoint_every=$((STEPS / 2)) ${BATCH:+--config.train.batch_size=$BATCH} \
   --config.policy.compute_dtype=bfloat16 --config.eval.robosuite.n_workers=16 \
   --workdir=/tmp/sqimg/w --result=$OUT/square_image_cnn.json --commit=$SHA >> $OUT/square_image.log 2>&1
 tr '\r' '\n' < $OUT/square_image.log | grep -v -i warn | grep -v "^$" | grep -v "^robosuite:\|^train:" | tail -8
