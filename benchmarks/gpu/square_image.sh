@@ -12,7 +12,7 @@
 # Usage: [INT8=1] [BATCH=N] bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
 SHA=$1; STEPS=${2:-30000}; LIMIT=${3:-0}; ROOT=$PWD
 [[ $SHA =~ ^[0-9a-f]{7,40}$ && $STEPS =~ ^[0-9]+$ && $LIMIT =~ ^[0-9]+$ && ( -z $BATCH || $BATCH =~ ^[1-9][0-9]*$ ) ]] \
-  || { echo "usage: [BATCH=N] square_image.sh SHA [STEPS] [LIMIT_S] (got: $*, BATCH=$BATCH)"; exit 2; }
+  || { echo "usage: [INT8=1] [BATCH=N] square_image.sh SHA [STEPS] [LIMIT_S] (got: $*, BATCH=$BATCH)"; exit 2; }
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_min/*.whl \
   && export PYTHONPATH=/tmp/site:$ROOT PYTHONUNBUFFERED=1 || exit
 nvidia-smi --query-gpu=name --format=csv,noheader
