@@ -117,7 +117,10 @@ def test_ema_follows_the_power_schedule_through_train_steps():
     data, example = _keypoint_train_data()
     optimizer = training.make_optimizer(config)
     mesh = training.make_mesh()
-    state = training.create_train_state(policy, optimizer, jax.random.PRNGKey(0), example)
+    # On the mesh from the start, as dp_jax.train places it: the step's output shardings, so it compiles once.
+    state = training.replicate(
+        training.create_train_state(policy, optimizer, jax.random.PRNGKey(0), example), mesh
+    )
     step = training.make_train_step(policy, optimizer, config, mesh)
 
     state1, m1 = step(state, data)
@@ -145,12 +148,13 @@ def test_ema_every_n_steps_and_a_bf16_first_moment():
         config.train.steps_per_call, config.ema.every, config.optim.mu_dtype = 4, every, mu_dtype
         optimizer = training.make_optimizer(config)
         state0 = training.create_train_state(policy, optimizer, jax.random.PRNGKey(0), example)
+        state0 = training.replicate(state0, mesh)  # as the step's output is, so the step compiles once
         ema0 = jax.tree.map(np.asarray, state0.ema_params)  # the step-0 parameters (the state is donated)
         if every == 1:
             config.train.steps_per_call = 2
-            state = state0
+            state, step = state0, training.make_train_step(policy, optimizer, config, mesh)
             for k in (2, 4):
-                state, _ = training.make_train_step(policy, optimizer, config, mesh)(state, data)
+                state, _ = step(state, data)
                 params[k] = jax.tree.map(np.asarray, state.params)
             finals["every1"] = state
             continue
