@@ -237,9 +237,9 @@ def make_train_step(
     The batch is sharded over the mesh's "data" axis; the state keeps `shardings` (`state_shardings`; None: as
     given), so the same program runs on one device or many, replicated or FSDP-style. With None, place the state on
     the mesh first (`replicate`): one not yet on it comes back on it, and the second call compiles again. Every
-    device draws the same window indices from the replicated RNG and gathers only its own slice of the batch: the global batch and its
-    samples do not depend on the device count. The state's buffers are donated. metrics["loss"] is
-    (steps_per_call,).
+    device draws the same window indices from the replicated RNG and gathers only its own slice of the batch: the
+    global batch and its samples do not depend on the device count. The state's buffers are donated.
+    metrics["loss"] is (steps_per_call,).
     """
     batch_size, steps_per_call = config.train.batch_size, config.train.steps_per_call
     power, max_decay = config.ema.power, config.ema.max_decay
