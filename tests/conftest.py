@@ -1,6 +1,14 @@
 """Test-wide settings that must be in place before JAX starts."""
 
 import json
+import os
+import tempfile
+
+# One persistent compilation cache for the whole run, shared by both xdist workers and the commands the tests start
+# (they inherit the variable): many tests compile the same programs in separate processes (the smoke policies, the
+# MJX rollouts). It also keeps the tests' programs out of the user's ~/.cache/dp_jax. A value set by the caller
+# (an empty one turns the cache off) is kept.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "dp_jax_tests_xla"))
 
 import jax
 import numpy as np

@@ -20,6 +20,7 @@ def main(dataset: str) -> None:
     config = pusht.get_config("smoke")
     config.dataset.path = dataset
     config.train.batch_size = 16
+    config.policy.unet.down_dims = (16, 32)  # two levels: compiles ~25% faster than three
     config.train.steps_per_call = 4
     config.train.num_steps = config.train.log_every = config.train.checkpoint_every = 12
     data = datasets.load_training_data(config)

@@ -29,9 +29,9 @@ def _train_cmd(workdir, *overrides):
 
 
 def _run(cmd, timeout=300, **env):
-    return subprocess.run(
-        cmd, check=False, cwd=ROOT, env=dict(ENV, **env), capture_output=True, text=True, timeout=timeout
-    )
+    """Runs cmd with ENV updated by env; a variable given as None is removed."""
+    env = {k: v for k, v in dict(ENV, **env).items() if v is not None}
+    return subprocess.run(cmd, check=False, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
 
 
 def _finished_steps(workdir: Path) -> list[int]:
@@ -79,7 +79,7 @@ def test_smoke_train_is_killed_resumes_and_evaluates(tmp_path):
     (workdir / f"eval_{final}" / "results.json").unlink()
     mjx_written = (workdir / f"eval_{final}_pusht_mjx" / "results.json").stat().st_mtime_ns
     cmd = _train_cmd(workdir, "--config.train.num_steps=60", "--config.eval.at_end=true", envs)
-    r = _run(cmd, XDG_CACHE_HOME=str(tmp_path / "cache"))
+    r = _run(cmd, XDG_CACHE_HOME=str(tmp_path / "cache"), JAX_COMPILATION_CACHE_DIR=None)  # not conftest's cache
     assert r.returncode == 0, r.stderr[-2000:]
     assert any((tmp_path / "cache" / "dp_jax" / "xla").iterdir()), "nothing in the compilation cache"
     assert (
