@@ -20,6 +20,7 @@ row() {  # name tree flags [config overrides]
   echo "=== $1 at $SECONDS s, XLA_FLAGS=$3 ${4:+--set=$4}"
   (cd $2 && PYTHONPATH=/tmp/site:$PWD XLA_FLAGS=$3 timeout $((590 - SECONDS)) python benchmarks/train_throughput.py \
     --dataset_dir=$ROOT/.carry --variants=$VARIANTS --dtypes=bfloat16 --calls=3 ${4:+--set=$4} --out=$OUT/train_$1.json \
+    --commit=$SHA$([ $2 = $ROOT ] || echo "+$(basename $2)") \
     2>&1 | grep "ms/step\|Error")
 }
 for name in ${FLAGSETS:-default}; do
