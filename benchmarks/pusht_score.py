@@ -140,6 +140,8 @@ def main(argv):
         "max_train_episodes": config.dataset.max_train_episodes,  # 0: every episode but the validation ones
         "compute_dtype": config.policy.compute_dtype,
         "steps_per_call": config.train.steps_per_call,
+        "adam_mu_dtype": config.optim.mu_dtype,
+        "ema_every": config.ema.every,
         "eval_wall_s": sum(r["eval_wall_s"] for r in evals),
         **train.provenance(_COMMIT.value),
     }

@@ -68,6 +68,8 @@ def main(argv):
         "sampler": config.diffusion.sampler,
         "num_inference_steps": config.diffusion.num_inference_steps,
         "compute_dtype": config.policy.compute_dtype,
+        "adam_mu_dtype": config.optim.mu_dtype,
+        "ema_every": config.ema.every,
         **train.provenance(_COMMIT.value),
     }
     train.write_json_atomic(Path(_RESULT.value), result)

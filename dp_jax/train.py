@@ -181,16 +181,18 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
             elapsed = time.time() - t_compiled - paused_s if steady_steps else 0.0
             steady_time = elapsed
             rate = steady_steps / elapsed if elapsed else 0.0
-            bar.set_postfix(loss=f"{loss:.4f}", steps_per_s=f"{rate:.1f}")
             writer.add_scalar("train/loss", loss, step)
             writer.add_scalar("train/learning_rate", float(lr_schedule(step)), step)
             writer.add_scalar("train/steps_per_s", rate, step)
             t_pause = time.time()
             line = f"step {step}: loss {loss:.4f}"
+            postfix = {"loss": f"{loss:.4f}"}
             if val_loss is not None:
                 v = float(val_loss(state.ema_params, val_data, val_rng))
                 writer.add_scalar("val/loss_ema", v, step)
                 line += f", val loss (EMA) {v:.4f}"
+                postfix["val_loss_ema"] = f"{v:.4f}"
+            bar.set_postfix(postfix, steps_per_s=f"{rate:.1f}")
             if bar.disable:
                 print(f"{line}, {rate:.1f} steps/s", flush=True)
         t_pause = t_pause or time.time()
