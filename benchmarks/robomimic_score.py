@@ -56,6 +56,9 @@ def main(argv):
         "mean_score": evaluation["mean_score"],
         "n_episodes": evaluation["n_episodes"],
         "seeds": evaluation["seeds"],
+        "episode_success": evaluation["episode_success"],
+        # where the failures stop, for tasks with staged rewards (envs/robosuite_eval.py)
+        **{k: evaluation[k] for k in ("stage_names", "failed_stage_max_mean", "episode_stage_max") if k in evaluation},
         "evaluations": [{"step": k, "success_rate": v["success_rate"]} for k, v in evaluations.items()],
         "n_demos": demos["n_episodes"],
         "expert_success_rate": demos["expert_success_rate"],
@@ -73,7 +76,8 @@ def main(argv):
         **train.provenance(_COMMIT.value),
     }
     train.write_json_atomic(Path(_RESULT.value), result)
-    print(json.dumps({k: v for k, v in result.items() if k != "seeds"}, indent=2))
+    lists = ("seeds", "episode_success", "episode_stage_max")
+    print(json.dumps({k: v for k, v in result.items() if k not in lists}, indent=2))
 
 
 if __name__ == "__main__":

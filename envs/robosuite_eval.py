@@ -25,6 +25,14 @@ from envs.robosuite_setup import robosuite_python, worker_env
 REPO_ROOT = Path(__file__).resolve().parent.parent
 # Policy observation key -> robosuite observation key, where they differ (robomimic renamed object-state).
 OBS_NAMES = {"object": "object-state"}
+# robosuite env name prefix -> the names of its ``staged_rewards()`` terms (largest values 0.1, 0.35, 0.5, 0.7 for
+# NutAssembly and PickPlace: grasp is 0.35 while the gripper holds the object, lift and hover add height and
+# closeness to the target peg / bin).
+STAGE_NAMES = {
+    "NutAssembly": ("reach", "grasp", "lift", "hover"),
+    "PickPlace": ("reach", "grasp", "lift", "hover"),
+    "Stack": ("reach", "lift", "stack"),
+}
 
 
 def camera_names(obs_keys: Sequence[str]) -> list[str]:
@@ -129,12 +137,16 @@ def evaluate_robosuite(
       spec: the worker's env spec (see envs/robosuite_worker.py); its camera_names must match obs_keys' images.
       action_to_env: (..., Da) policy actions -> (..., 7 * n_arms) absolute env actions.
       video_path: an mp4 of the first ``video_episodes`` episodes, one after another (``spec["video_camera"]``).
+
+    For tasks with staged rewards the summary adds ``stage_names``, ``episode_stage_max`` (per episode, the largest
+    value of each term) and ``failed_stage_max_mean`` (their mean over the failed episodes: where failures stop).
     """
     from tqdm import tqdm
 
     workers = [Worker(python) for _ in range(min(n_workers, len(seeds)))]
     n = len(seeds)
     success, lengths = [False] * n, [0] * n
+    stage_max = [None] * n  # per episode: the largest staged rewards so far, if the task has them
     frames = [[] for _ in range(min(video_episodes, n))]  # per filmed episode
     running = {}  # worker index -> [episode index, the last To observations, steps taken]
     queued = iter(range(n))
@@ -169,6 +181,9 @@ def evaluate_robosuite(
                 slot[2] += len(reply["obs"])
                 if slot[0] < video_episodes:
                     frames[slot[0]].extend(reply["frames"])
+                if reply.get("stages") is not None:
+                    seen = stage_max[slot[0]]
+                    stage_max[slot[0]] = np.maximum(seen, reply["stages"]) if seen is not None else reply["stages"]
                 if reply["success"] or slot[2] >= max_steps:
                     success[slot[0]], lengths[slot[0]] = bool(reply["success"]), slot[2]
                     del running[i]
@@ -184,7 +199,7 @@ def evaluate_robosuite(
 
         write_video([fr for episode in frames for fr in episode], video_path, fps=20)
     rate = float(np.mean(success))
-    return {
+    summary = {
         "seeds": list(seeds),
         "mean_score": rate,
         "success_rate": rate,
@@ -193,3 +208,13 @@ def evaluate_robosuite(
         "episode_max_reward": [float(s) for s in success],
         "episode_steps": lengths,
     }
+    if all(m is not None for m in stage_max):
+        stages = np.asarray(stage_max, np.float64)  # (n, n_terms)
+        failed = stages[~np.asarray(success, bool)]
+        names = next((v for k, v in STAGE_NAMES.items() if spec.get("env_name", "").startswith(k)), None)
+        summary.update(
+            stage_names=list(names or (f"stage_{i}" for i in range(stages.shape[1]))),
+            episode_stage_max=np.round(stages, 4).tolist(),
+            failed_stage_max_mean=np.round(failed.mean(0), 4).tolist() if len(failed) else None,
+        )
+    return summary

@@ -7,7 +7,9 @@ of the protocol below; anything robosuite prints goes to stderr.
   ("make", spec, seed)        a fresh env seeded with ``seed`` (robosuite draws its initial state from it);
                               -> {"obs": {key: array}, "frame": (H, W, 3) uint8 | None}
   ("step", actions, render)   run the (k, action_dim) absolute actions, stopping early at success;
-                              -> {"obs": [per-step obs], "success": bool, "frames": [...], "state": (S,)}
+                              -> {"obs": [per-step obs], "success": bool, "frames": [...], "state": (S,),
+                                  "stages": the chunk's largest staged rewards (robosuite's ``staged_rewards()``;
+                                  Square and Can: reach, grasp, lift, hover), or None for tasks without them}
   ("state",)                  -> the flattened MuJoCo state (robosuite's ``sim.get_state().flatten()``)
   ("privileged",)             -> object / robot poses for scripted experts, see ``privileged``
   ("close",)                  exit
@@ -109,16 +111,26 @@ def serve(inp, out) -> None:
             reply = {"obs": _obs(env.reset()), "frame": _frame(env, spec)}
         elif op == "step":
             actions, render = request[1], request[2]
-            obs, frames, success = [], [], False
+            obs, frames, success, stages = [], [], False, None
+            staged = getattr(env, "staged_rewards", None)  # the tasks with a staged reward (Square, Can, Stack)
             for action in actions:
                 raw, _, _, _ = env.step(np.asarray(action, np.float64))
                 obs.append(_obs(raw))
                 if render:
                     frames.append(_frame(env, spec))
+                if staged is not None:
+                    now = np.asarray(staged(), np.float64)
+                    stages = now if stages is None else np.maximum(stages, now)
                 if env._check_success():
                     success = True
                     break
-            reply = {"obs": obs, "success": success, "frames": frames, "state": env.sim.get_state().flatten()}
+            reply = {
+                "obs": obs,
+                "success": success,
+                "frames": frames,
+                "state": env.sim.get_state().flatten(),
+                "stages": None if stages is None else stages.tolist(),
+            }
         elif op == "state":
             reply = env.sim.get_state().flatten()
         elif op == "privileged":

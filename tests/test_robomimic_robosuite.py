@@ -63,6 +63,11 @@ def test_robosuite_lowdim_episode_and_evaluate_command(tmp_path):
     result = json.loads((tmp_path / "run" / "eval_1" / "results.json").read_text())
     assert result["env"] == "robosuite" and result["n_episodes"] == 1 and result["seeds"] == [100_000]
     assert result["episode_steps"] == [config.eval.max_steps] and result["success_rate"] == 0.0
+    # Square's staged rewards (robosuite's NutAssembly.staged_rewards): reach in (0, 0.1], grasp 0 or 0.35.
+    assert result["stage_names"] == ["reach", "grasp", "lift", "hover"]
+    [(reach, grasp, lift, hover)] = result["episode_stage_max"]
+    assert 0.0 < reach <= 0.1 and grasp in (0.0, 0.35) and 0.0 <= lift <= 0.5 and 0.0 <= hover <= 0.7
+    assert result["failed_stage_max_mean"] == result["episode_stage_max"][0]
     assert (tmp_path / "run" / "eval_1" / "rollouts.mp4").stat().st_size > 0
 
 
@@ -125,7 +130,10 @@ def test_evaluation_gives_a_finished_workers_slot_to_the_next_seed(monkeypatch):
             self.steps += len(args[0])
             done = self.seed % 2 == 0 and self.steps >= 8 * (self.seed % 5 + 1)
             obs = {"robot0_eef_pos": np.full(3, self.seed, np.float32)}
-            return {"obs": [obs] * len(args[0]), "frames": [], "success": done}
+            # staged rewards that peak (seed / 10) in the second chunk and fall after it
+            peak = self.seed / 10 if self.steps == 16 else self.seed / 100
+            stages = [peak, 0.35 * (self.steps == 16), 0.0, 0.0]
+            return {"obs": [obs] * len(args[0]), "frames": [], "success": done, "stages": stages}
 
         def close(self):
             pass
@@ -145,5 +153,11 @@ def test_evaluation_gives_a_finished_workers_slot_to_the_next_seed(monkeypatch):
     )
     lengths = [8 * (s % 5 + 1) if s % 2 == 0 else 40 for s in seeds]
     assert result["episode_success"] == [s % 2 == 0 for s in seeds] and result["episode_steps"] == lengths
+    # Per episode the largest staged rewards over its chunks; seed 0's only chunk is its first (8 steps).
+    expected = [[s / 10, 0.35, 0.0, 0.0] if lengths[s] >= 16 else [s / 100, 0.0, 0.0, 0.0] for s in seeds]
+    np.testing.assert_allclose(result["episode_stage_max"], expected)
+    failed = [expected[s] for s in seeds if s % 2]
+    np.testing.assert_allclose(result["failed_stage_max_mean"], np.mean(failed, axis=0), atol=1e-4)
+    assert result["stage_names"] == ["stage_0", "stage_1", "stage_2", "stage_3"]  # the spec names no env
     rounds = sum(max(lengths[r : r + 3]) // 8 for r in range(0, 10, 3))  # policy calls of 3-episode rounds
     assert len(calls) < rounds and sum(map(len, calls)) == sum(lengths) // 8
