@@ -27,6 +27,7 @@ _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file and varia
 _WORKDIR = flags.DEFINE_string("workdir", None, "Training directory.", required=True)
 _RESULT = flags.DEFINE_string("result", None, "Result JSON to write.", required=True)
 _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
+STAGE_KEYS = ("stage_names", "failed_stage_max_mean", "episode_stage_max")  # of the evaluation, where present
 
 
 def main(argv):
@@ -58,7 +59,7 @@ def main(argv):
         "seeds": evaluation["seeds"],
         "episode_success": evaluation["episode_success"],
         # where the failures stop, for tasks with staged rewards (envs/robosuite_eval.py)
-        **{k: evaluation[k] for k in ("stage_names", "failed_stage_max_mean", "episode_stage_max") if k in evaluation},
+        **{k: evaluation[k] for k in STAGE_KEYS if k in evaluation},
         "evaluations": [{"step": k, "success_rate": v["success_rate"]} for k, v in evaluations.items()],
         "n_demos": demos["n_episodes"],
         "expert_success_rate": demos["expert_success_rate"],

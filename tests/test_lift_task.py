@@ -193,10 +193,11 @@ def test_embedded_default_trains_evaluates_and_writes_a_video(demos, tmp_path):
         f"--workdir={workdir}",
     ]
     env = dict(os.environ, DP_JAX_PROGRESS="1")  # progress bars, as in a GPU run's log
-    r = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600, env=env)
+    r = subprocess.run(cmd, check=False, cwd=root, capture_output=True, text=True, timeout=600, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     # The bar carries the validation loss of the EMA weights, so a log of bars holds its curve.
-    assert re.search(r"train: 100%.*loss=\d\.\d{4}, val_loss_ema=\d+\.\d{4}, steps_per_s=", r.stderr), r.stderr[-2000:]
+    bar = r"train: 100%.*loss=\d\.\d{4}, val_loss_ema=\d+\.\d{4}, steps_per_s="
+    assert re.search(bar, r.stderr), r.stderr[-2000:]
     assert "expert success rate" not in r.stdout + r.stderr, "the existing demos must be reused"
     result = json.loads((workdir / "eval_10" / "results.json").read_text())
     assert result["env"] == "lift_mjx" and result["n_episodes"] == 2

@@ -2,7 +2,8 @@
 # Square image (two 84x84 views) end to end on the GPU machine: 200 scripted demos rendered there (EGL, 16 worker
 # processes, one BLAS thread each), trained (bf16) and evaluated once, at the end, in robosuite; the run's whole log is
 # $OUT/square_image.log, whose progress bars carry the training and validation (EMA) losses every 500 steps. No
-# video: the GPU image lacks imageio-ffmpeg (~30 MB more to carry). Carry: .gl .whl_min .carry_rs .carry_sq (63 MB; .gl: the libEGL debs; .carry_sq: the demos
+# video: the GPU image lacks imageio-ffmpeg (~30 MB more to carry); the result's failed_stage_max_mean says where the
+# failed episodes stopped. Carry: .gl .whl_min .carry_rs .carry_sq (63 MB; .gl: the libEGL debs; .carry_sq: the demos
 # simulated without images on the development machine, so that only their rendering runs here; without it the demos
 # are simulated and rendered here, 201 s in session 16). The demos are written uncompressed (1.9 GB in /tmp): on the
 # development CPU that saved ~20 s of gzip writing and up to ~40 s of reading (benchmarks/NOTES.md, session 17).
