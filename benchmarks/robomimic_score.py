@@ -8,13 +8,20 @@ the expert's summary (episodes kept, expert success rate) beside them as ``<file
 result. Evaluations during training (``--config.eval.every_steps``) are listed under ``evaluations``;
 ``success_rate`` is the final one's. The final policy is evaluated on ``config.eval.num_episodes`` test inits (50,
 seeds from 100000) in robosuite worker processes (``envs.robosuite_setup.robosuite_python()``: ``$DP_JAX_ROBOSUITE_PYTHON`` or ``.robosuite/``).
+
+Under a job time limit (``--deadline_s``, with ``--config.train.time_limit_s`` stopping training before it), a
+final evaluation that would not end in time (``--eval_s``) is not started: the same command again restores the
+trained policy and evaluates only.
 """
 
 from __future__ import annotations
 
 import json
 import sys
+import time
 from pathlib import Path
+
+STARTED = time.time()  # before the heavy imports below: --deadline_s counts from here
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -27,6 +34,8 @@ _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file and varia
 _WORKDIR = flags.DEFINE_string("workdir", None, "Training directory.", required=True)
 _RESULT = flags.DEFINE_string("result", None, "Result JSON to write.", required=True)
 _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
+_DEADLINE = flags.DEFINE_integer("deadline_s", 0, "Seconds from this command's start by which it must end (0: none).")
+_EVAL_S = flags.DEFINE_integer("eval_s", 240, "Seconds the final evaluation is expected to take (with --deadline_s).")
 STAGE_KEYS = ("stage_names", "failed_stage_max_mean", "episode_stage_max")  # of the evaluation, where present
 
 
@@ -40,9 +49,16 @@ def main(argv):
     config.eval.at_end = True
     config.eval.video_episodes = 0
     workdir = Path(_WORKDIR.value)
-    summary = train.train_and_evaluate(config, workdir)
+    eval_by = STARTED + _DEADLINE.value - _EVAL_S.value if _DEADLINE.value else None
+    summary = train.train_and_evaluate(config, workdir, final_eval_by=eval_by)
     if summary["train_steps"] < config.train.num_steps:  # stopped by config.train.time_limit_s
         print(f"stopped at step {summary['train_steps']}: run the same command again to go on; no result written")
+        return
+    if summary.get("final_eval_postponed"):
+        print(
+            f"trained to step {summary['train_steps']}; the evaluation (~{_EVAL_S.value} s) would not end within "
+            f"--deadline_s={_DEADLINE.value}: run the same command again to evaluate; no result written"
+        )
         return
     steps = sorted({int(d.name.split("_")[1]) for d in workdir.glob("eval_*") if d.name.split("_")[1].isdigit()})
     evaluations = {}

@@ -69,8 +69,17 @@ def previous_runs_wall_s(summary_path: Path, start_step: int) -> float:
     return float(previous.get("total_train_wall_s", previous["train_wall_s"]))
 
 
-def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -> dict:
-    """Trains (resuming if workdir has a checkpoint), checkpoints, evaluates periodically. Returns the summary."""
+def train_and_evaluate(
+    config: ml_collections.ConfigDict, workdir: str | Path, final_eval_by: float | None = None
+) -> dict:
+    """Trains (resuming if workdir has a checkpoint), checkpoints, evaluates periodically. Returns the summary.
+
+    The summary (train_summary.json) is written when training ends, before the final evaluation, so a run stopped
+    during that evaluation keeps it; the same command then only evaluates. final_eval_by: the latest
+    ``time.time()`` at which the final evaluation may start (a job's deadline less the evaluation's expected
+    duration); past it the evaluation is left to the next run of the same command, and the summary says
+    ``"final_eval_postponed": true``.
+    """
     workdir = Path(workdir)
     t_start = time.time()
     mesh = training.make_mesh(config.train.get("num_devices", 0))
@@ -143,10 +152,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
                 flush=True,
             )
 
-    if step >= t.num_steps:
+    if step >= t.num_steps:  # e.g. a run stopped during its final evaluation, which the end of this one finishes
         print(f"{workdir}: already trained to step {step} (config.train.num_steps={t.num_steps})")
-        if final_eval:
-            evaluate_at(step, missing_only=True)  # a run stopped during its final evaluation: this finishes it
     print(
         f"{policy.net.denoiser.__class__.__name__}: {n_params / 1e6:.2f}M parameters; "
         f"{data.n_train_windows} training windows from {data.n_train_episodes} episodes; "
@@ -198,8 +205,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
         t_pause = t_pause or time.time()
         if step % t.checkpoint_every == 0 or step >= t.num_steps:
             ckpt.save(step, state, config_json, meta_json)
-        periodic = config.eval.every_steps and step % config.eval.every_steps == 0
-        if periodic or (step >= t.num_steps and final_eval):
+        if config.eval.every_steps and step % config.eval.every_steps == 0 and step < t.num_steps:
             evaluate_at(step)
         paused_s += time.time() - t_pause
         if time_limit_s and step < t.num_steps and time.time() - t_start >= time_limit_s:
@@ -208,15 +214,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
             print(f"time limit of {time_limit_s:g}s reached at step {step}; the same command resumes", flush=True)
             break
     bar.close()
-    writer.close()
     ckpt.close()
 
+    summary_path = workdir / "train_summary.json"
+    stored = json.loads(summary_path.read_text()) if step == start_step and summary_path.exists() else {}
     train_wall_s = time.time() - t_start
-    summary = {
+    summary = stored if stored.get("train_steps") == step else {
         "train_steps": step,
         "resumed_from_step": start_step,
         "train_wall_s": train_wall_s,
-        "total_train_wall_s": train_wall_s + previous_runs_wall_s(workdir / "train_summary.json", start_step),
+        "total_train_wall_s": train_wall_s + previous_runs_wall_s(summary_path, start_step),
         "steady_steps_per_s": steady_steps / steady_time if steady_time else None,
         "samples_per_s": steady_steps * t.batch_size / steady_time if steady_time else None,
         "n_params": int(n_params),
@@ -224,11 +231,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
         "n_devices": mesh.size,
         "jax_version": jax.__version__,
     }
-    write_json_atomic(workdir / "train_summary.json", summary)
-    print(
-        f"checkpoints: {workdir / 'checkpoints'}\ntensorboard: {workdir / 'tb'}\n"
-        f"summary: {workdir / 'train_summary.json'}"
-    )
+    if summary is not stored:
+        write_json_atomic(summary_path, summary)
+    print(f"checkpoints: {workdir / 'checkpoints'}\ntensorboard: {workdir / 'tb'}\nsummary: {summary_path}")
+    if step >= t.num_steps and final_eval:
+        if final_eval_by is not None and time.time() > final_eval_by:
+            print(f"final evaluation of step {step} postponed (no time left): the same command runs it", flush=True)
+            summary = dict(summary, final_eval_postponed=True)
+        else:
+            evaluate_at(step, missing_only=True)  # missing_only: a resumed final evaluation keeps what it has
+    writer.close()
     return summary
 
 

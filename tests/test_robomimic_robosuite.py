@@ -109,10 +109,11 @@ def test_training_checks_the_robosuite_worker_before_its_first_step(tmp_path):
     assert not (tmp_path / "run" / "checkpoints").exists()
 
 
-def test_evaluation_gives_a_finished_workers_slot_to_the_next_seed(monkeypatch):
+def test_evaluation_gives_a_finished_workers_slot_to_the_next_seed(monkeypatch, capsys):
     """evaluate_robosuite with stand-in workers: an episode of seed s lasts 8 * (s % 5 + 1) steps and succeeds for
     even s, else runs to max_steps; results come back in seed order, and a worker whose episode ends starts the next
-    seed at once, so the policy is called fewer times than rounds of n_workers episodes would need."""
+    seed at once, so the policy is called fewer times than rounds of n_workers episodes would need. The progress
+    bar counts the successes."""
     from envs import robosuite_eval
 
     class FakeWorker:
@@ -149,8 +150,10 @@ def test_evaluation_gives_a_finished_workers_slot_to_the_next_seed(monkeypatch):
     monkeypatch.setattr(robosuite_eval, "Worker", FakeWorker)
     seeds = list(range(10))
     result = robosuite_eval.evaluate_robosuite(
-        policy_fn, seeds, {}, ("robot0_eef_pos",), 2, 8, 40, lambda a: a[..., :7], n_workers=3
+        policy_fn, seeds, {}, ("robot0_eef_pos",), 2, 8, 40, lambda a: a[..., :7], n_workers=3, progress=True
     )
+    last_bar = capsys.readouterr().err.split("\r")[-1]
+    assert "10/10" in last_bar and "success=5/10" in last_bar, last_bar
     lengths = [8 * (s % 5 + 1) if s % 2 == 0 else 40 for s in seeds]
     assert result["episode_success"] == [s % 2 == 0 for s in seeds] and result["episode_steps"] == lengths
     # Per episode the largest staged rewards over its chunks; seed 0's only chunk is its first (8 steps).

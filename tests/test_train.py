@@ -11,6 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from configs import pusht
+from dp_jax import train
+
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ROOT / ".." / "shared" / "data" / "pusht" / "pusht_small.zarr"
 ENV = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
@@ -88,6 +91,18 @@ def test_smoke_train_is_killed_resumes_and_evaluates(tmp_path):
     )
     assert json.loads((workdir / f"eval_{final}" / "results.json").read_text())["n_episodes"] == 2
     assert (workdir / f"eval_{final}_pusht_mjx" / "results.json").stat().st_mtime_ns == mjx_written
+    assert json.loads((workdir / "train_summary.json").read_text()) == summary, "the training run's summary is kept"
+
+    # 2c. With no time left for the final evaluation (final_eval_by passed), a run leaves it to the next one and
+    #     its summary says so; the training run's summary file is left as it was.
+    (workdir / f"eval_{final}" / "results.json").unlink()
+    config = pusht.get_config("smoke")
+    config.dataset.path, config.train.num_steps, config.eval.at_end = str(SMALL), 60, True
+    config.eval.envs = ("pusht_gym", "pusht_mjx")
+    postponed = train.train_and_evaluate(config, workdir, final_eval_by=0.0)
+    assert postponed == dict(summary, final_eval_postponed=True)
+    assert not (workdir / f"eval_{final}" / "results.json").exists()
+    assert json.loads((workdir / "train_summary.json").read_text()) == summary
 
     # 3. The evaluation command loads the checkpoint without the config file and rolls out in gym-pusht.
     r = _run([sys.executable, "-m", "dp_jax.evaluate", f"--workdir={workdir}", "--num_episodes=2"])

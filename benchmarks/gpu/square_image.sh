@@ -7,11 +7,16 @@
 # simulated without images on the development machine, so that only their rendering runs here; without it the demos
 # are simulated and rendered here, 201 s in session 16). The demos are written uncompressed (1.9 GB in /tmp): on the
 # development CPU that saved ~20 s of gzip writing and up to ~40 s of reading (benchmarks/NOTES.md, session 17).
-# With LIMIT_S > 0 training checkpoints and stops after LIMIT_S s (less if the demos leave less of the call's 590 s);
-# the same command issued within the machine's idle window resumes it (/tmp survives while the machine is warm).
+# With LIMIT_S > 0 training checkpoints and stops after LIMIT_S s (at most until the call's 555 s mark); the same
+# command issued within the machine's idle window resumes it (/tmp survives while the machine is warm). The final
+# evaluation (~230 s with 16 workers: 175 s of episodes in session 24, plus starting the workers and compiling) starts
+# only if it can end inside the call; otherwise the next call evaluates only. Session 24 lost a 70k-step result when
+# the timeout struck as its evaluation ended.
 # BATCH=N trains at batch N instead of the config's 64 (the paper's): at 128 the two-view step is modeled 1.7x the
 # samples per second (benchmarks/NOTES.md, session 14), so half the steps see as many epochs in ~60% of the time.
-# Usage: [INT8=1] [BATCH=N] bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
+# EXTRA="--config.key=value ..." adds config overrides, e.g. the object state as a diagnostic input:
+# EXTRA="--config.policy.lowdim_keys=('object','robot0_eef_pos','robot0_eef_quat','robot0_gripper_qpos')".
+# Usage: [INT8=1] [BATCH=N] [EXTRA=...] bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
 SHA=$1; STEPS=${2:-30000}; LIMIT=${3:-0}; ROOT=$PWD
 [[ $SHA =~ ^[0-9a-f]{7,40}$ && $STEPS =~ ^[0-9]+$ && $LIMIT =~ ^[0-9]+$ && ( -z $BATCH || $BATCH =~ ^[1-9][0-9]*$ ) ]] \
   || { echo "usage: [INT8=1] [BATCH=N] square_image.sh SHA [STEPS] [LIMIT_S] (got: $*, BATCH=$BATCH)"; exit 2; }
@@ -31,8 +36,8 @@ echo "=== demos done at $SECONDS s"
 timeout $((590 - SECONDS)) python benchmarks/robomimic_score.py --config=configs/square.py:image \
   --config.dataset.path=/tmp/sqimg/demos.hdf5 --config.train.num_steps=$STEPS --config.train.time_limit_s=$LIMIT \
   --config.eval.every_steps=0 --config.train.checkpoint_every=$((STEPS / 2)) ${BATCH:+--config.train.batch_size=$BATCH} \
-  --config.policy.compute_dtype=bfloat16 --config.eval.robosuite.n_workers=16 \
-  --workdir=/tmp/sqimg/w --result=$OUT/square_image_cnn.json --commit=$SHA >> $OUT/square_image.log 2>&1
+  --config.policy.compute_dtype=bfloat16 --config.eval.robosuite.n_workers=16 --deadline_s=$((585 - SECONDS)) \
+  --eval_s=230 $EXTRA --workdir=/tmp/sqimg/w --result=$OUT/square_image_cnn.json --commit=$SHA >> $OUT/square_image.log 2>&1
 tr '\r' '\n' < $OUT/square_image.log | grep -v -i warn | grep -v "^$" | grep -v "^robosuite:\|^train:" | tail -8
 for bar in train robosuite; do tr '\r' '\n' < $OUT/square_image.log | grep "^$bar:" | tail -1; done
 cp /tmp/sqimg/w/train_summary.json $OUT/ 2>/dev/null
