@@ -34,8 +34,10 @@ _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file and varia
 _WORKDIR = flags.DEFINE_string("workdir", None, "Training directory.", required=True)
 _RESULT = flags.DEFINE_string("result", None, "Result JSON to write.", required=True)
 _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
-_DEADLINE = flags.DEFINE_integer("deadline_s", 0, "Seconds from this command's start by which it must end (0: none).")
-_EVAL_S = flags.DEFINE_integer("eval_s", 240, "Seconds the final evaluation is expected to take (with --deadline_s).")
+_DEADLINE = flags.DEFINE_integer(
+    "deadline_s", 0, "Seconds from the start by which the command must end (0: none)."
+)
+_EVAL_S = flags.DEFINE_integer("eval_s", 240, "Seconds the final evaluation takes (with --deadline_s).")
 STAGE_KEYS = ("stage_names", "failed_stage_max_mean", "episode_stage_max")  # of the evaluation, where present
 
 

@@ -8,6 +8,7 @@ trained in several runs under a job time limit. Writes to DIR:
   checkpoints/<step>/   orbax checkpoints (params, EMA params, optimizer state, step, RNG) + config and stats JSON
   tb/                   TensorBoard scalars (loss, learning rate, validation loss, rollout scores)
   train_summary.json    steps, wall-clock and throughput of the run; total_train_wall_s adds up the resumed runs
+                        (written when training ends, before the final evaluation)
   eval_<step>/          rollout results and a video, when periodic evaluation is on (eval_<step>_<env>/ for the
                         second and later simulators of config.eval.envs)
 """
@@ -218,25 +219,29 @@ def train_and_evaluate(
 
     summary_path = workdir / "train_summary.json"
     stored = json.loads(summary_path.read_text()) if step == start_step and summary_path.exists() else {}
-    train_wall_s = time.time() - t_start
-    summary = stored if stored.get("train_steps") == step else {
-        "train_steps": step,
-        "resumed_from_step": start_step,
-        "train_wall_s": train_wall_s,
-        "total_train_wall_s": train_wall_s + previous_runs_wall_s(summary_path, start_step),
-        "steady_steps_per_s": steady_steps / steady_time if steady_time else None,
-        "samples_per_s": steady_steps * t.batch_size / steady_time if steady_time else None,
-        "n_params": int(n_params),
-        "device": jax.devices()[0].device_kind,
-        "n_devices": mesh.size,
-        "jax_version": jax.__version__,
-    }
-    if summary is not stored:
+    if stored.get("train_steps") == step:  # trained by an earlier run: keep that run's summary
+        summary = stored
+    else:
+        train_wall_s = time.time() - t_start
+        summary = {
+            "train_steps": step,
+            "resumed_from_step": start_step,
+            "train_wall_s": train_wall_s,
+            "total_train_wall_s": train_wall_s + previous_runs_wall_s(summary_path, start_step),
+            "steady_steps_per_s": steady_steps / steady_time if steady_time else None,
+            "samples_per_s": steady_steps * t.batch_size / steady_time if steady_time else None,
+            "n_params": int(n_params),
+            "device": jax.devices()[0].device_kind,
+            "n_devices": mesh.size,
+            "jax_version": jax.__version__,
+        }
         write_json_atomic(summary_path, summary)
     print(f"checkpoints: {workdir / 'checkpoints'}\ntensorboard: {workdir / 'tb'}\nsummary: {summary_path}")
     if step >= t.num_steps and final_eval:
         if final_eval_by is not None and time.time() > final_eval_by:
-            print(f"final evaluation of step {step} postponed (no time left): the same command runs it", flush=True)
+            print(
+                f"final evaluation of step {step} postponed (no time left): the same command runs it", flush=True
+            )
             summary = dict(summary, final_eval_postponed=True)
         else:
             evaluate_at(step, missing_only=True)  # missing_only: a resumed final evaluation keeps what it has
