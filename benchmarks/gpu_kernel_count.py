@@ -2,7 +2,7 @@ r"""Kernels XLA emits for an H100, counted on a machine without a GPU (deviceles
 
   python3 -m venv /tmp/cudavenv && /tmp/cudavenv/bin/pip install -e ".[cuda]" h5py   # tested: jax[cuda12]==0.10.2
   /tmp/cudavenv/bin/python benchmarks/gpu_kernel_count.py --dataset_dir=.carry --variants=keypoint,image,two_view \
-      [--nodenoise] [--out=benchmarks/results/gpu_kernel_counts.json]
+      [--nodenoise] [--stack_views] [--out=benchmarks/results/gpu_kernel_counts.json]
 
 The CUDA plugin goes in its own virtual environment: no GPU or driver is needed to compile, but in the dev
 environment it would make every JAX process probe for a GPU. At small batch a step's time on the GPU follows its
@@ -33,6 +33,7 @@ sys.path[:0] = [str(Path(__file__).resolve().parents[1]), str(Path(__file__).res
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from absl import app, flags
 from jax.experimental import topologies
 from jax.sharding import NamedSharding
@@ -41,12 +42,15 @@ from trace_summary import MODEL, kernel_model
 from train_throughput import _COMMIT, _DTYPES, _OUT, _VARIANTS, variant_config
 
 from configs import square
-from dp_jax import datasets, train, training
+from dp_jax import datasets, normalizer, train, training
 from dp_jax.models.unet1d import ConditionalUnet1D, int8_conv_kernels
 from dp_jax.policy import DiffusionPolicy
 
 _DENOISE = flags.DEFINE_bool(
     "denoise", True, "Also count one batch-1 denoising step of the two-view U-Net (bf16 and int8 kernels)."
+)
+_STACK_VIEWS = flags.DEFINE_bool(
+    "stack_views", False, "Count two_view and the batch-1 policy call also with config.policy.stack_views."
 )
 
 # An H100 SXM as XLA's GPU compiler sees it (stream_executor GpuTargetConfig, text format).
@@ -82,10 +86,12 @@ def on_mesh(tree, mesh):
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), tree)
 
 
-def train_step_hlo(variant: str, dtype: str, mesh) -> str:
+def train_step_hlo(variant: str, dtype: str, mesh, stack_views: bool = False) -> str:
     with tempfile.TemporaryDirectory() as tmp:
         config = variant_config(variant, dtype, tmp)
         config.train.steps_per_call = 1
+        if stack_views:
+            config.policy.stack_views = True
         data = datasets.load_training_data(config)
     policy = DiffusionPolicy.from_config(config, data.stats, data.action_dim)
     optimizer = training.make_optimizer(config)
@@ -120,6 +126,27 @@ def denoise_step_hlo(mesh, int8: bool = False) -> str:
     return jax.jit(step).lower(*abstract).compile().as_text()
 
 
+def policy_call_hlo(mesh, stack_views: bool) -> str:
+    """The whole batch-1 call of the two-view 96x96 (84x84 crops) bf16 DDIM-16 policy: encoders, FiLMs and sampler
+    loop, as `dp_jax.export` exports it (infer_latency.py times it); its loop body is counted once."""
+    config = square.get_config("image")
+    config.policy.crop_shape, config.policy.compute_dtype = (84, 84), "bfloat16"
+    config.policy.stack_views = stack_views
+    lowdim = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
+    stats = {
+        k: normalizer.fit_limits(np.linspace(-1, 1, 2 * d).reshape(2, d))
+        for k, d in {**lowdim, "action": 10}.items()
+    }
+    policy = DiffusionPolicy.from_config(config, stats, 10)
+    obs = {k: jax.ShapeDtypeStruct((1, 2, 96, 96, 3), jnp.uint8) for k in config.policy.image_keys}
+    obs.update({k: jax.ShapeDtypeStruct((1, 2, d), jnp.float32) for k, d in lowdim.items()})
+    params = jax.eval_shape(policy.init, jax.random.PRNGKey(0), obs)
+    params = jax.tree.map(lambda p: jax.ShapeDtypeStruct(p.shape, jnp.bfloat16), params)  # as exported
+    call = lambda p, o, key: policy.predict_action(p, o, key, "ddim", 16)["action"]
+    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    return jax.jit(call).lower(*on_mesh((params, obs, key), mesh)).compile().as_text()
+
+
 def row(what: str, dtype: str, hlo: str) -> dict:
     return {"what": what, "dtype": dtype, **kernel_model(hlo)}
 
@@ -141,6 +168,13 @@ def main(argv):
         for dtype in _DTYPES.value:
             rows.append(row(f"train step {variant}", dtype, train_step_hlo(variant, dtype, mesh)))
             print_row(rows[-1])
+            if _STACK_VIEWS.value and variant == "two_view":
+                rows.append(row("train step two_view stacked", dtype, train_step_hlo(variant, dtype, mesh, True)))
+                print_row(rows[-1])
+    for stack_views in (False, True) if _STACK_VIEWS.value else ():
+        what = "policy call two_view b=1" + (" stacked" if stack_views else "")
+        rows.append(row(what, "bfloat16", policy_call_hlo(mesh, stack_views)))
+        print_row(rows[-1])
     if _DENOISE.value:
         rows.append(row("denoise step two_view b=1", "bfloat16", denoise_step_hlo(mesh)))
         print_row(rows[-1])
