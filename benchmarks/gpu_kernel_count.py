@@ -33,16 +33,16 @@ sys.path[:0] = [str(Path(__file__).resolve().parents[1]), str(Path(__file__).res
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from absl import app, flags
 from jax.experimental import topologies
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 from trace_summary import MODEL, kernel_model
 from train_throughput import _COMMIT, _DTYPES, _OUT, _VARIANTS, variant_config
+from two_view_policy import two_view_policy
 
 from configs import square
-from dp_jax import datasets, normalizer, train, training
+from dp_jax import datasets, train, training
 from dp_jax.models.unet1d import ConditionalUnet1D, int8_conv_kernels
 from dp_jax.policy import DiffusionPolicy
 
@@ -127,19 +127,10 @@ def denoise_step_hlo(mesh, int8: bool = False) -> str:
 
 
 def policy_call_hlo(mesh, stack_views: bool) -> str:
-    """The whole batch-1 call of the two-view 96x96 (84x84 crops) bf16 DDIM-16 policy: encoders, FiLMs and sampler
-    loop, as `dp_jax.export` exports it (infer_latency.py times it); its loop body is counted once."""
-    config = square.get_config("image")
-    config.policy.crop_shape, config.policy.compute_dtype = (84, 84), "bfloat16"
-    config.policy.stack_views = stack_views
-    lowdim = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
-    stats = {
-        k: normalizer.fit_limits(np.linspace(-1, 1, 2 * d).reshape(2, d))
-        for k, d in {**lowdim, "action": 10}.items()
-    }
-    policy = DiffusionPolicy.from_config(config, stats, 10)
-    obs = {k: jax.ShapeDtypeStruct((1, 2, 96, 96, 3), jnp.uint8) for k in config.policy.image_keys}
-    obs.update({k: jax.ShapeDtypeStruct((1, 2, d), jnp.float32) for k, d in lowdim.items()})
+    """The whole batch-1 call of the two-view 96x96 bf16 DDIM-16 policy that infer_latency.py times: encoders,
+    FiLMs and sampler loop, as `dp_jax.export` exports it; its loop body is counted once."""
+    policy, obs_spec, n_obs = two_view_policy((96, 96), "bfloat16", stack_views)
+    obs = {k: jax.ShapeDtypeStruct((1, n_obs, *s), d) for k, (s, d) in obs_spec.items()}
     params = jax.eval_shape(policy.init, jax.random.PRNGKey(0), obs)
     params = jax.tree.map(lambda p: jax.ShapeDtypeStruct(p.shape, jnp.bfloat16), params)  # as exported
     call = lambda p, o, key: policy.predict_action(p, o, key, "ddim", 16)["action"]

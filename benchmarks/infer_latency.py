@@ -31,11 +31,10 @@ import jax
 import numpy as np
 from absl import flags
 from trace_summary import kinds_line, trace_summary
+from two_view_policy import CROPS, two_view_policy
 
-from configs import square
-from dp_jax import cli, normalizer, train
+from dp_jax import cli, train
 from dp_jax.export import write_artifact
-from dp_jax.policy import DiffusionPolicy
 from dp_jax.runtime import ExportedPolicy
 
 _CALLS = flags.DEFINE_integer("calls", 300, "Timed batch-1 calls per setting (after 5 warm-up calls).")
@@ -57,27 +56,13 @@ _MERGE_INTO = flags.DEFINE_string(
     "merge_into", None, "IN:OUT: copy the deploy_latency.json at IN to OUT with the DDIM-16 figures added."
 )
 
-CROPS = {(96, 96): (84, 84), (240, 320): (216, 288), (84, 84): (76, 76)}
-LOWDIM = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
-ACTION_DIM = 10
-
 
 def make_policy(size: tuple[int, int], dtype: str, stack_views: bool = False):
-    """(policy, params, obs_spec) for two views of ``size`` with fresh weights."""
-    config = square.get_config("image")
-    config.policy.crop_shape = CROPS[size]
-    config.policy.compute_dtype = dtype
-    config.policy.stack_views = stack_views
-    rng = np.random.default_rng(0)
-    stats = {k: normalizer.fit_limits(rng.normal(size=(64, d))) for k, d in LOWDIM.items()}
-    stats["action"] = normalizer.fit_limits(rng.normal(size=(64, ACTION_DIM)))
-    policy = DiffusionPolicy.from_config(config, stats, ACTION_DIM)
-    obs_spec = {k: ((*size, 3), "uint8") for k in config.policy.image_keys}
-    obs_spec.update({k: ((d,), "float32") for k, d in LOWDIM.items()})
-    obs_spec = {k: obs_spec[k] for k in policy.obs_keys}
-    example = {k: np.zeros((1, config.n_obs_steps, *s), d) for k, (s, d) in obs_spec.items()}
+    """(policy, params, obs_spec, To) for two views of ``size`` with fresh weights."""
+    policy, obs_spec, n_obs_steps = two_view_policy(size, dtype, stack_views)
+    example = {k: np.zeros((1, n_obs_steps, *s), d) for k, (s, d) in obs_spec.items()}
     params = jax.jit(policy.init)(jax.random.PRNGKey(0), example)
-    return policy, params, obs_spec, config.n_obs_steps
+    return policy, params, obs_spec, n_obs_steps
 
 
 def random_obs(obs_spec: dict, batch: int, n_obs_steps: int, rng) -> dict:

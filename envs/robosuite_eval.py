@@ -152,7 +152,6 @@ def evaluate_robosuite(
     queued = iter(range(n))
     # the bar's postfix counts the successes so far, so a log cut off mid-evaluation still tells the score
     bar = tqdm(total=n, desc="robosuite", unit="episode", disable=not progress)
-    done, wins = 0, 0
 
     def start(idle):  # the next episodes on the idle workers: every env made at once, then their first frames
         begun = list(zip(idle, queued))
@@ -190,9 +189,7 @@ def evaluate_robosuite(
                     success[slot[0]], lengths[slot[0]] = bool(reply["success"]), slot[2]
                     del running[i]
                     finished.append(i)
-                    done += 1
-                    wins += success[slot[0]]
-                    bar.set_postfix_str(f"success={wins}/{done}", refresh=False)
+                    bar.set_postfix_str(f"success={sum(success)}/{bar.n + 1}", refresh=False)
                     bar.update(1)
             start(finished)
     finally:

@@ -1,0 +1,32 @@
+"""The two-view image CNN policy that the inference figures (#5, #6) are about, with no weights yet: the robomimic
+image CNN of configs/square.py:image (two ResNet-18 views, eef pose + gripper, the 512/1024/2048 U-Net, 10-dim
+actions). Shared by infer_latency.py (which times it) and gpu_kernel_count.py (which counts its kernels); it defines
+no flags, so both can import it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from configs import square
+from dp_jax import normalizer
+from dp_jax.policy import DiffusionPolicy
+
+CROPS = {(96, 96): (84, 84), (240, 320): (216, 288), (84, 84): (76, 76)}  # camera size -> center crop
+LOWDIM = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
+ACTION_DIM = 10
+
+
+def two_view_policy(size: tuple[int, int], dtype: str, stack_views: bool = False):
+    """(policy, obs_spec {key: (shape, dtype name)} in policy.obs_keys order, To) for two views of ``size`` (H, W);
+    normalizer statistics are arbitrary (latency does not depend on them)."""
+    config = square.get_config("image")
+    config.policy.crop_shape = CROPS[size]
+    config.policy.compute_dtype = dtype
+    config.policy.stack_views = stack_views
+    rng = np.random.default_rng(0)
+    stats = {k: normalizer.fit_limits(rng.normal(size=(64, d))) for k, d in LOWDIM.items()}
+    stats["action"] = normalizer.fit_limits(rng.normal(size=(64, ACTION_DIM)))
+    policy = DiffusionPolicy.from_config(config, stats, ACTION_DIM)
+    obs_spec = {k: ((*size, 3), "uint8") for k in config.policy.image_keys}
+    obs_spec.update({k: ((d,), "float32") for k, d in LOWDIM.items()})
+    return policy, {k: obs_spec[k] for k in policy.obs_keys}, config.n_obs_steps
