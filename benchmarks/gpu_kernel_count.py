@@ -2,7 +2,7 @@ r"""Kernels XLA emits for an H100, counted on a machine without a GPU (deviceles
 
   python3 -m venv /tmp/cudavenv && /tmp/cudavenv/bin/pip install -e ".[cuda]" h5py   # tested: jax[cuda12]==0.10.2
   /tmp/cudavenv/bin/python benchmarks/gpu_kernel_count.py --dataset_dir=.carry --variants=keypoint,image,two_view \
-      [--nodenoise] [--stack_views] [--out=benchmarks/results/gpu_kernel_counts.json]
+      [--nodenoise] [--policy_call] [--out=benchmarks/results/gpu_kernel_counts.json]
 
 The CUDA plugin goes in its own virtual environment: no GPU or driver is needed to compile, but in the dev
 environment it would make every JAX process probe for a GPU. At small batch a step's time on the GPU follows its
@@ -11,8 +11,10 @@ GPU run. Each row compiles one bf16 training step of a benchmarks/train_throughp
 for an H100 described by TARGET_CONFIG and counts the kernels in the optimized HLO: every fusion, library call
 (cuBLAS, cuDNN) and copy outside fused computations, loop bodies counted once. Two last rows count one denoising
 step of the two-view image U-Net at batch 1 (every FiLM precomputed, as the exported policy runs it), with bf16
-and with int8 conv kernels (--nodenoise skips both). Without a device there is no autotuning, so GEMM tilings
-(split-K or not) are XLA's defaults: one denoising step counted 131 kernels here and ~133 in an H100 trace.
+and with int8 conv kernels (--nodenoise skips both); --policy_call adds the policy's whole batch-1 call as
+`dp_jax.export` exports it (encoders, FiLMs, the sampler loop's body once). Without a device there is no
+autotuning, so GEMM tilings (split-K or not) are XLA's defaults: one denoising step counted 131 kernels here and ~133
+in an H100 trace.
 
 Each row also carries a model of the step's time on an H100 (trace_summary.kernel_model): every launch takes the
 longest of its bytes at the copy bandwidth, its dot FLOPs at the bf16 matrix rate and a fixed cost per launch
@@ -49,8 +51,8 @@ from dp_jax.policy import DiffusionPolicy
 _DENOISE = flags.DEFINE_bool(
     "denoise", True, "Also count one batch-1 denoising step of the two-view U-Net (bf16 and int8 kernels)."
 )
-_STACK_VIEWS = flags.DEFINE_bool(
-    "stack_views", False, "Count two_view and the batch-1 policy call also with config.policy.stack_views."
+_POLICY_CALL = flags.DEFINE_bool(
+    "policy_call", False, "Also count the whole batch-1 call of the two-view bf16 DDIM-16 policy."
 )
 
 # An H100 SXM as XLA's GPU compiler sees it (stream_executor GpuTargetConfig, text format).
@@ -86,12 +88,10 @@ def on_mesh(tree, mesh):
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), tree)
 
 
-def train_step_hlo(variant: str, dtype: str, mesh, stack_views: bool = False) -> str:
+def train_step_hlo(variant: str, dtype: str, mesh) -> str:
     with tempfile.TemporaryDirectory() as tmp:
         config = variant_config(variant, dtype, tmp)
         config.train.steps_per_call = 1
-        if stack_views:
-            config.policy.stack_views = True
         data = datasets.load_training_data(config)
     policy = DiffusionPolicy.from_config(config, data.stats, data.action_dim)
     optimizer = training.make_optimizer(config)
@@ -126,10 +126,10 @@ def denoise_step_hlo(mesh, int8: bool = False) -> str:
     return jax.jit(step).lower(*abstract).compile().as_text()
 
 
-def policy_call_hlo(mesh, stack_views: bool) -> str:
+def policy_call_hlo(mesh) -> str:
     """The whole batch-1 call of the two-view 96x96 bf16 DDIM-16 policy that infer_latency.py times: encoders,
     FiLMs and sampler loop, as `dp_jax.export` exports it; its loop body is counted once."""
-    policy, obs_spec, n_obs = two_view_policy((96, 96), "bfloat16", stack_views)
+    policy, obs_spec, n_obs = two_view_policy((96, 96), "bfloat16")
     obs = {k: jax.ShapeDtypeStruct((1, n_obs, *s), d) for k, (s, d) in obs_spec.items()}
     params = jax.eval_shape(policy.init, jax.random.PRNGKey(0), obs)
     params = jax.tree.map(lambda p: jax.ShapeDtypeStruct(p.shape, jnp.bfloat16), params)  # as exported
@@ -159,12 +159,8 @@ def main(argv):
         for dtype in _DTYPES.value:
             rows.append(row(f"train step {variant}", dtype, train_step_hlo(variant, dtype, mesh)))
             print_row(rows[-1])
-            if _STACK_VIEWS.value and variant == "two_view":
-                rows.append(row("train step two_view stacked", dtype, train_step_hlo(variant, dtype, mesh, True)))
-                print_row(rows[-1])
-    for stack_views in (False, True) if _STACK_VIEWS.value else ():
-        what = "policy call two_view b=1" + (" stacked" if stack_views else "")
-        rows.append(row(what, "bfloat16", policy_call_hlo(mesh, stack_views)))
+    if _POLICY_CALL.value:
+        rows.append(row("policy call two_view b=1", "bfloat16", policy_call_hlo(mesh)))
         print_row(rows[-1])
     if _DENOISE.value:
         rows.append(row("denoise step two_view b=1", "bfloat16", denoise_step_hlo(mesh)))

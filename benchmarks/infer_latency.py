@@ -43,11 +43,6 @@ _DTYPES = flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "Compute dtypes (
 _UNROLLS = flags.DEFINE_list("unrolls", ["1"], "Denoising steps per sampler-loop iteration (16: no loop).")
 _QUANTIZE = flags.DEFINE_list("quantize", ["none"], "Weight formats: none (kernels in the compute dtype), int8.")
 _SIZES = flags.DEFINE_list("sizes", ["96x96", "240x320"], "Camera image sizes HxW.")
-_STACK_VIEWS = flags.DEFINE_list(
-    "stack_views",
-    ["false"],
-    "config.policy.stack_views settings: false (a ResNet call per view), true (one vmapped).",
-)
 _THROUGHPUT_BATCH = flags.DEFINE_integer("throughput_batch", 256, "Batch of the throughput call; 0 skips it.")
 _TRACE = flags.DEFINE_bool("trace", False, "Profile 3 batch-1 calls per setting; list the top kernels.")
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
@@ -57,9 +52,9 @@ _MERGE_INTO = flags.DEFINE_string(
 )
 
 
-def make_policy(size: tuple[int, int], dtype: str, stack_views: bool = False):
+def make_policy(size: tuple[int, int], dtype: str):
     """(policy, params, obs_spec, To) for two views of ``size`` with fresh weights."""
-    policy, obs_spec, n_obs_steps = two_view_policy(size, dtype, stack_views)
+    policy, obs_spec, n_obs_steps = two_view_policy(size, dtype)
     example = {k: np.zeros((1, n_obs_steps, *s), d) for k, (s, d) in obs_spec.items()}
     params = jax.jit(policy.init)(jax.random.PRNGKey(0), example)
     return policy, params, obs_spec, n_obs_steps
@@ -102,7 +97,6 @@ def summarize(rows: list[dict], platform: str) -> tuple[dict, dict]:
             best[f"{prefix}_{name}_ddim16_dtype"] = r["compute_dtype"]
             best[f"{prefix}_{name}_ddim16_unroll"] = r["unroll"]
             best[f"{prefix}_{name}_ddim16_quantize"] = r["quantize"]
-            best[f"{prefix}_{name}_ddim16_stack_views"] = r["stack_views"]
     result = {
         **train.provenance(_COMMIT.value),
         "platform": platform,
@@ -130,16 +124,13 @@ def write_results(rows: list[dict], platform: str) -> dict:
 
 def main(argv):
     del argv
-    if set(_STACK_VIEWS.value) - {"false", "true"}:
-        raise ValueError(f"--stack_views={','.join(_STACK_VIEWS.value)}: each setting must be false or true")
     platform = {"gpu": "cuda"}.get(jax.default_backend(), jax.default_backend())  # jax.export names
     rows = []
     rng = np.random.default_rng(1)
     for size_str in _SIZES.value:
         size = tuple(int(v) for v in size_str.split("x"))
-        for dtype, stack in itertools.product(_DTYPES.value, _STACK_VIEWS.value):
-            stack_views = {"false": False, "true": True}[stack]
-            policy, params, obs_spec, n_obs = make_policy(size, dtype, stack_views)
+        for dtype in _DTYPES.value:
+            policy, params, obs_spec, n_obs = make_policy(size, dtype)
             n_params = sum(x.size for x in jax.tree.leaves(params))
             for setting, unroll, quantize in itertools.product(
                 _SAMPLERS.value, map(int, _UNROLLS.value), _QUANTIZE.value
@@ -156,7 +147,6 @@ def main(argv):
                         "image_size": list(size),
                         "crop": list(CROPS[size]),
                         "views": 2,
-                        "stack_views": stack_views,
                         "compute_dtype": dtype,
                         "sampler": sampler,
                         "steps": steps,
@@ -192,7 +182,7 @@ def main(argv):
                 rows.append(row)
                 write_results(rows, platform)  # a run cut short keeps its rows
                 print(
-                    f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d} {quantize:4s} stack_views {stack:5s}: "
+                    f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d} {quantize:4s}: "
                     f"p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
                     + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else ""),
                     flush=True,

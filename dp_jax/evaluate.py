@@ -287,6 +287,10 @@ def main(argv):
     if not f.workdir:
         raise app.UsageError("--workdir is required")
     policy, params, config, step = load_policy(f.workdir, f.checkpoint)
+    if f.workers is not None:
+        if f.workers < 1 or resolve_env(config, f.env) != "robosuite":
+            raise ValueError(f"--workers={f.workers}: a count >= 1 of robosuite env processes (robomimic tasks)")
+        config.eval.robosuite.n_workers = f.workers
     quantize = f.quantize or None
     out = Path(f.out or Path(f.workdir) / (f"eval_{step}" + (f"_{quantize}" if quantize else "")))
     r = evaluate_policy(
@@ -322,4 +326,7 @@ if __name__ == "__main__":
     flags.DEFINE_enum("env", None, list(ENVS), "Simulator (default: the task's reference simulator).")
     flags.DEFINE_integer("latency_steps", 0, "Simulated observation latency in control steps (JAX envs only).")
     flags.DEFINE_enum("quantize", "", ["", "int8"], "int8: U-Net conv kernels in int8, as export makes them.")
+    flags.DEFINE_integer(
+        "workers", None, "robosuite env processes (default: the config's eval.robosuite.n_workers)."
+    )
     cli.run(main)

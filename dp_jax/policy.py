@@ -37,9 +37,6 @@ DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 class PolicyNet(nn.Module):
     """Observation encoders (one ResNet-18 per camera view) and the denoiser.
 
-    With stack_views the views' ResNets are one ``nn.vmap``-ed module whose parameters carry a leading view axis
-    (V, ...): still a separate network per view, computed as one batch of grouped convolutions, which for two views
-    halves the encoders' GPU kernels (benchmarks/NOTES.md, session 24). All views must then have one shape.
     The U-Net takes the observation features flattened over To as one global condition (B, To*F); the transformer
     takes them as To condition tokens (B, To, F).
     """
@@ -48,20 +45,9 @@ class PolicyNet(nn.Module):
     image_keys: tuple[str, ...] = ()
     lowdim_keys: tuple[str, ...] = ()
     dtype: Any = jnp.float32
-    stack_views: bool = False
 
     def setup(self):
-        if self.stack_views:
-            stacked = nn.vmap(
-                ResNet18Encoder,
-                variable_axes={"params": 0, "intermediates": 0},
-                split_rngs={"params": True},
-                in_axes=0,
-                out_axes=0,
-            )
-            self.view_encoders = stacked(dtype=self.dtype)
-        else:
-            self.encoders = {k: ResNet18Encoder(dtype=self.dtype) for k in self.image_keys}
+        self.encoders = {k: ResNet18Encoder(dtype=self.dtype) for k in self.image_keys}
 
     @property
     def flat_condition(self) -> bool:
@@ -69,16 +55,11 @@ class PolicyNet(nn.Module):
 
     def encode(self, obs: Mapping[str, jax.Array]) -> jax.Array:
         """Normalized observations {key: (B, To, ...)} -> condition (B, To*F) or (B, To, F)."""
-        b, t = next(iter(obs.values())).shape[:2]
-        flat = [obs[k].reshape(b * t, *obs[k].shape[2:]) for k in self.image_keys]  # (B*To, H, W, C) per view
-        if self.stack_views and flat:
-            if len({x.shape for x in flat}) > 1:
-                shapes = {k: x.shape[1:] for k, x in zip(self.image_keys, flat)}
-                raise ValueError(f"config.policy.stack_views needs views of one shape; these are {shapes}")
-            views = self.view_encoders(jnp.stack(flat))  # (V, B*To, F)
-        else:
-            views = [self.encoders[k](x) for k, x in zip(self.image_keys, flat)]
-        features = [v.reshape(b, t, -1) for v in views]
+        features = []
+        for k in self.image_keys:
+            images = obs[k]
+            b, t = images.shape[:2]
+            features.append(self.encoders[k](images.reshape(b * t, *images.shape[2:])).reshape(b, t, -1))
         features += [obs[k].astype(self.dtype) for k in self.lowdim_keys]
         cond = jnp.concatenate(features, axis=-1)
         return cond.reshape(cond.shape[0], -1) if self.flat_condition else cond
@@ -144,11 +125,7 @@ class DiffusionPolicy:
                 f"config.policy.backbone: unknown backbone {p.backbone!r} (use 'unet' or 'transformer')"
             )
         net = PolicyNet(
-            denoiser=denoiser,
-            image_keys=tuple(p.image_keys),
-            lowdim_keys=tuple(p.lowdim_keys),
-            dtype=dtype,
-            stack_views=p.get("stack_views", False),
+            denoiser=denoiser, image_keys=tuple(p.image_keys), lowdim_keys=tuple(p.lowdim_keys), dtype=dtype
         )
         d = config.diffusion
         return cls(

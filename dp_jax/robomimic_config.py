@@ -87,9 +87,6 @@ def make_config(task: str, variant: str) -> ml_collections.ConfigDict:
     c.policy.image_keys = IMAGE_KEYS if image else ()
     c.policy.lowdim_keys = ROBOT_KEYS if image else ("object",) + ROBOT_KEYS
     c.policy.crop_shape = (76, 76)  # random crop in training, center crop in evaluation
-    # True: both views' ResNets as one vmapped module (the same math; parameters stacked (2, ...)), for fewer GPU
-    # kernels: 943 against 1251 per two-view training step, counted for an H100 (benchmarks/NOTES.md, session 24).
-    c.policy.stack_views = False
     c.policy.unet = ml_collections.ConfigDict()
     c.policy.unet.down_dims = (512, 1024, 2048) if image else (256, 512, 1024)
     c.policy.unet.kernel_size = 5

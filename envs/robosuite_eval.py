@@ -209,6 +209,7 @@ def evaluate_robosuite(
         "episode_success": [bool(s) for s in success],
         "episode_max_reward": [float(s) for s in success],
         "episode_steps": lengths,
+        "n_workers": len(workers),  # the first n_workers episodes start together, in lock-step
     }
     if all(m is not None for m in stage_max):
         stages = np.asarray(stage_max, np.float64)  # (n, n_terms)

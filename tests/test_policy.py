@@ -101,37 +101,6 @@ def test_image_observations_are_cropped_and_scaled_to_unit_range():
     assert policy.predict_action(params, obs, jax.random.PRNGKey(1))["action"].shape == (2, TA, 2)
 
 
-def test_stacked_view_encoders_equal_one_network_per_view():
-    """stack_views runs the views' ResNets as one vmapped module: with each view's parameters stacked along a
-    leading axis, the condition equals that of separate encoders exactly; views of two shapes are refused."""
-    from dp_jax.models.unet1d import ConditionalUnet1D
-    from dp_jax.policy import PolicyNet
-
-    keys = ("agentview_image", "robot0_eye_in_hand_image")
-    unet = ConditionalUnet1D((16, 32, 64), 5, 8, 16)
-    separate = PolicyNet(unet, keys, ("robot0_eef_pos",))
-    stacked = PolicyNet(unet, keys, ("robot0_eef_pos",), stack_views=True)
-    rng = np.random.default_rng(0)
-    obs = {k: jnp.asarray(rng.normal(size=(3, TO, 16, 16, 3)), jnp.float32) for k in keys}
-    obs["robot0_eef_pos"] = jnp.asarray(rng.normal(size=(3, TO, 3)), jnp.float32)
-    x, t = jnp.zeros((3, TP, 10)), jnp.zeros((3,), jnp.int32)
-    params = jax.jit(separate.init)(jax.random.PRNGKey(0), obs, x, t)["params"]
-    as_stacked = {
-        "denoiser": params["denoiser"],
-        "view_encoders": jax.tree.map(lambda *a: jnp.stack(a), *[params[f"encoders_{k}"] for k in keys]),
-    }
-    abstract = jax.eval_shape(stacked.init, jax.random.PRNGKey(0), obs, x, t)["params"]
-    assert jax.tree.map(jnp.shape, as_stacked) == jax.tree.map(jnp.shape, abstract)
-    encode = lambda net, p, o: net.apply({"params": p}, o, method=PolicyNet.encode)
-    want = jax.jit(encode, static_argnums=0)(separate, params, obs)
-    got = jax.jit(encode, static_argnums=0)(stacked, as_stacked, obs)
-    assert got.shape == (3, TO * (2 * 64 + 3))
-    np.testing.assert_array_equal(got, want)
-    small = dict(obs, robot0_eye_in_hand_image=obs["robot0_eye_in_hand_image"][:, :, :12, :12])
-    with pytest.raises(ValueError, match="stack_views needs views of one shape"):
-        jax.eval_shape(lambda p, o: encode(stacked, p, o), as_stacked, small)
-
-
 def _keypoint_train_data(n=64):
     rng = np.random.default_rng(1)
     arrays = {

@@ -53,7 +53,14 @@ def test_robosuite_lowdim_episode_and_evaluate_command(tmp_path):
     # One short episode through the evaluation command, with a rollout video (offscreen rendering).
     env = dict(os.environ, DP_JAX_ROBOSUITE_PYTHON=PYTHON)
     out = subprocess.run(
-        [sys.executable, "-m", "dp_jax.evaluate", f"--workdir={tmp_path / 'run'}", "--num_episodes=1"],
+        [
+            sys.executable,
+            "-m",
+            "dp_jax.evaluate",
+            f"--workdir={tmp_path / 'run'}",
+            "--num_episodes=1",
+            "--workers=1",
+        ],
         check=False,
         capture_output=True,
         text=True,
@@ -62,6 +69,7 @@ def test_robosuite_lowdim_episode_and_evaluate_command(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     result = json.loads((tmp_path / "run" / "eval_1" / "results.json").read_text())
     assert result["env"] == "robosuite" and result["n_episodes"] == 1 and result["seeds"] == [100_000]
+    assert result["n_workers"] == 1
     assert result["episode_steps"] == [config.eval.max_steps] and result["success_rate"] == 0.0
     # Square's staged rewards (robosuite's NutAssembly.staged_rewards): reach in (0, 0.1], grasp 0 or 0.35.
     assert result["stage_names"] == ["reach", "grasp", "lift", "hover"]

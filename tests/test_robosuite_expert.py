@@ -182,3 +182,22 @@ def test_images_from_takes_no_simulation_options(tmp_path):
     assert run.returncode == 2 and "--n, --seed do not apply" in run.stderr.strip().splitlines()[-1]
     run = _make_demos("--task=lift", f"--images_from={tmp_path / 'none.hdf5'}", f"--out={tmp_path / 'o.hdf5'}")
     assert run.returncode == 2 and "none.hdf5: no such file" in run.stderr.strip().splitlines()[-1]
+
+
+@pytest.mark.robosuite
+@pytest.mark.render
+@pytest.mark.usefixtures("robosuite_interpreter")
+def test_render_check_compares_first_and_later_envs(tmp_path):
+    """benchmarks/robosuite_render_check.py: two envs made together, then again one at a time, give the same camera
+    images (seeded envs), and the demos' rendering of the recorded states differs from them only by the one physics
+    step (measured here: at most 4 levels at reset, means below 0.2)."""
+    out = tmp_path / "check.json"
+    cmd = [PYTHON, str(REPO_ROOT / "benchmarks" / "robosuite_render_check.py"), "--workers=2", "--steps=3"]
+    run = subprocess.run([*cmd, f"--out={out}"], check=False, capture_output=True, text=True, cwd=REPO_ROOT)
+    assert run.returncode == 0, run.stderr[-2000:]
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["process"], r["seed"]) for r in rows] == [(0, 100000), (1, 100001)]
+    for r in rows:
+        for cam in ("agentview_image", "robot0_eye_in_hand_image"):
+            assert r[f"first_{cam}_max"] == 0, (r["seed"], cam)
+            assert r[f"rendered_{cam}_max_at_reset"] <= 8 and r[f"rendered_{cam}_mean"] < 1.5, (r["seed"], cam)

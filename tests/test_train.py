@@ -120,6 +120,8 @@ def test_smoke_train_is_killed_resumes_and_evaluates(tmp_path):
     quantized = json.loads((workdir / f"eval_{step}_int8" / "results.json").read_text())
     assert quantized["quantize"] == "int8" and result["quantize"] is None
     assert quantized["seeds"] == result["seeds"] and 0.0 <= quantized["mean_score"] <= 1.0
+    line = _one_line_error(_run([*eval_cmd, "--workers=4"]))  # worker processes are robosuite's alone
+    assert "--workers=4" in line and "robosuite" in line
 
     # 3b. Resuming with another network shape is one line naming the checkpoint, which is left as it was.
     line = _one_line_error(

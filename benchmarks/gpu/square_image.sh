@@ -16,7 +16,7 @@
 # samples per second (benchmarks/NOTES.md, session 14), so half the steps see as many epochs in ~60% of the time.
 # EXTRA="--config.key=value ..." adds config overrides, e.g. the object state as a diagnostic input:
 # EXTRA="--config.policy.lowdim_keys=('object','robot0_eef_pos','robot0_eef_quat','robot0_gripper_qpos')".
-# Usage: [INT8=1] [BATCH=N] [EXTRA=...] bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
+# Usage: [INT8=1] [WORKERS2=N] [BATCH=N] [EXTRA=...] bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
 SHA=$1; STEPS=${2:-30000}; LIMIT=${3:-0}; ROOT=$PWD
 [[ $SHA =~ ^[0-9a-f]{7,40}$ && $STEPS =~ ^[0-9]+$ && $LIMIT =~ ^[0-9]+$ && ( -z $BATCH || $BATCH =~ ^[1-9][0-9]*$ ) ]] \
   || { echo "usage: [INT8=1] [BATCH=N] square_image.sh SHA [STEPS] [LIMIT_S] (got: $*, BATCH=$BATCH)"; exit 2; }
@@ -31,6 +31,10 @@ demos() { python tools/make_demos.py --task=square --workers=16 --compression=no
 [ -f /tmp/sqimg/demos.hdf5 ] || demos --n=200 --images --seed=1000  # no carried demos, or rendering them failed
 cp /tmp/sqimg/demos.json $OUT/square_image_demos.json
 echo "=== demos done at $SECONDS s"
+# Once per machine (~40 s): do camera images depend on how the env started? (benchmarks/robosuite_render_check.py)
+[ -f /tmp/sqimg/render_check.json ] || timeout 150 $DP_JAX_ROBOSUITE_PYTHON benchmarks/robosuite_render_check.py \
+  --out=/tmp/sqimg/render_check.json 2>&1 | grep -v "^\[robosuite" | tail -17
+cp /tmp/sqimg/render_check.json $OUT/ 2>/dev/null
 # Training must checkpoint (~15 s for 4 GB) before the call's 590 s timeout, however long the demos took.
 [ $LIMIT -gt 0 ] && LIMIT=$(( LIMIT < 555 - SECONDS ? LIMIT : 555 - SECONDS ))
 timeout $((590 - SECONDS)) python benchmarks/robomimic_score.py --config=configs/square.py:image \
@@ -41,6 +45,19 @@ timeout $((590 - SECONDS)) python benchmarks/robomimic_score.py --config=configs
 tr '\r' '\n' < $OUT/square_image.log | grep -v -i warn | grep -v "^$" | grep -v "^robosuite:\|^train:" | tail -8
 for bar in train robosuite; do tr '\r' '\n' < $OUT/square_image.log | grep "^$bar:" | tail -1; done
 cp /tmp/sqimg/w/train_summary.json $OUT/ 2>/dev/null
+# WORKERS2=N: once the result is written, the same checkpoint and test inits again with N worker processes (8: ~300 s),
+# so that another set of episodes starts together in the first round; a call without the time for it says so, and the
+# same command again runs it (training and the first evaluation are found done).
+if [ -n "$WORKERS2" ] && [ -f $OUT/square_image_cnn.json ]; then
+  E2=/tmp/sqimg/eval_w$WORKERS2
+  if [ ! -f $E2/results.json ] && [ $SECONDS -lt 270 ]; then
+    timeout $((590 - SECONDS)) python -m dp_jax.evaluate --workdir=/tmp/sqimg/w --video_episodes=0 --workers=$WORKERS2 \
+      --out=$E2 >> $OUT/square_image.log 2>&1
+  fi
+  [ -f $E2/results.json ] && cp $E2/results.json $OUT/square_image_eval_w$WORKERS2.json \
+    || echo "WORKERS2=$WORKERS2: no time left in this call for the second evaluation; run the same command again"
+  tr '\r' '\n' < $OUT/square_image.log | grep "^robosuite:" | tail -1
+fi
 # INT8=1: once the result is written, the same 50 test inits again with int8 U-Net kernels (export --quantize=int8)
 # in what is left of the call (~130 s needed); the same command again finds the run trained and evaluated.
 if [ "${INT8:-0}" = 1 ] && [ -f $OUT/square_image_cnn.json ]; then
