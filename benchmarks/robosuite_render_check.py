@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
+import queue
 import sys
 from pathlib import Path
 
@@ -104,7 +105,17 @@ def main(argv=None) -> None:
     ]
     for proc in procs:
         proc.start()
-    rows = sorted((results.get() for _ in procs), key=lambda r: r["process"])
+    rows = []
+    while len(rows) < len(procs):
+        try:
+            rows.append(results.get(timeout=5))
+        except queue.Empty:
+            failed = [i for i, proc in enumerate(procs) if proc.exitcode not in (None, 0)]
+            if failed:
+                for proc in procs:
+                    proc.terminate()
+                sys.exit(f"robosuite_render_check: process {failed[0]} failed (its traceback is above)")
+    rows.sort(key=lambda r: r["process"])
     for proc in procs:
         proc.join()
     short = {"agentview_image": "agent", "robot0_eye_in_hand_image": "hand"}
