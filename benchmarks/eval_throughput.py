@@ -18,14 +18,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-from absl import app, flags  # noqa: E402
+import jax
+import numpy as np
+from absl import app, flags
 
-from configs import pusht  # noqa: E402
-from dp_jax import normalizer, rollout, train  # noqa: E402
-from dp_jax.evaluate import make_policy_fn  # noqa: E402
-from dp_jax.policy import DiffusionPolicy  # noqa: E402
+from configs import pusht
+from dp_jax import normalizer, rollout, train
+from dp_jax.evaluate import PolicyFn
+from dp_jax.policy import DiffusionPolicy
 
 _EPISODES = flags.DEFINE_integer("episodes", 1024, "MJX episodes, all in one program.")
 _STEPS = flags.DEFINE_integer("steps", 300, "Env steps per episode.")
@@ -70,7 +70,7 @@ def main(argv):
     env_steps = _EPISODES.value * _STEPS.value
 
     ref_seeds = seeds[: _REFERENCE_EPISODES.value]
-    policy_fn = make_policy_fn(policy, params, len(ref_seeds), jax.random.PRNGKey(3))
+    policy_fn = PolicyFn(policy, params, len(ref_seeds), jax.random.PRNGKey(3))
     policy_fn(
         {"obs": np.zeros((len(ref_seeds), config.n_obs_steps, 20), np.float32)}
     )  # compile outside the timing

@@ -86,6 +86,8 @@ def main(argv):
         "train_wall_s": summary["total_train_wall_s"],
         "samples_per_s": summary["samples_per_s"],
         "eval_wall_s": evaluation.get("eval_wall_s"),
+        "n_workers": evaluation.get("n_workers"),
+        "first_call_drift": evaluation.get("first_call_drift"),  # 0.0: the first policy call recomputes the same
         "batch_size": config.train.batch_size,
         "sampler": config.diffusion.sampler,
         "num_inference_steps": config.diffusion.num_inference_steps,

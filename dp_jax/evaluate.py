@@ -51,25 +51,38 @@ def load_policy(
     return policy, state.ema_params, config, step
 
 
-def make_policy_fn(policy: DiffusionPolicy, params, batch_size: int, rng: jax.Array, **sampler_kwargs):
+class PolicyFn:
     """A numpy-in, numpy-out policy for simulators: obs {key: (n, To, ...)} -> actions (n, Ta, Da).
 
-    Batches are padded to batch_size so the compiled sampler is reused as episodes finish.
+    Batches are padded to batch_size so the compiled sampler is reused as episodes finish. Call i samples with
+    ``fold_in(rng, i)``. The first call's inputs and actions are kept for :meth:`first_call_drift`.
     """
-    predict = jax.jit(lambda p, o, r: policy.predict_action(p, o, r, **sampler_kwargs)["action"])
-    calls = [0]
 
-    def policy_fn(obs: dict) -> np.ndarray:
+    def __init__(self, policy: DiffusionPolicy, params, batch_size: int, rng: jax.Array, **sampler_kwargs):
+        self._predict = jax.jit(lambda p, o, r: policy.predict_action(p, o, r, **sampler_kwargs)["action"])
+        self._params, self._batch_size, self._rng = params, batch_size, rng
+        self._calls = 0
+        self._first = None  # (padded obs, key, actions) of the first call
+
+    def __call__(self, obs: dict) -> np.ndarray:
         n = next(iter(obs.values())).shape[0]
-        padded = {
-            k: np.concatenate([v, np.repeat(v[-1:], batch_size - n, axis=0)]) if n < batch_size else v
-            for k, v in obs.items()
-        }
-        key = jax.random.fold_in(rng, calls[0])
-        calls[0] += 1
-        return np.asarray(predict(params, padded, key))[:n]
+        b = self._batch_size
+        padded = {k: np.concatenate([v, np.repeat(v[-1:], b - n, axis=0)]) if n < b else v for k, v in obs.items()}
+        key = jax.random.fold_in(self._rng, self._calls)
+        self._calls += 1
+        actions = np.asarray(self._predict(self._params, padded, key))
+        if self._first is None:
+            self._first = (padded, key, actions)
+        return actions[:n]
 
-    return policy_fn
+    def first_call_drift(self) -> float | None:
+        """The largest absolute difference (policy units) between the first call's actions and the same call made
+        again now; None before any call. 0.0 for a deterministic compiled sampler, as it should be: anything else
+        means the first call, which every episode of the first round acts on, did not compute what later ones do."""
+        if self._first is None:
+            return None
+        padded, key, actions = self._first
+        return float(np.abs(np.asarray(self._predict(self._params, padded, key)) - actions).max())
 
 
 ROBOMIMIC_TASKS = ("lift", "can", "square")
@@ -162,7 +175,7 @@ def evaluate_policy(
             raise ValueError("--latency_steps is only simulated in the JAX environments (--env=pusht_mjx)")
         from envs import pusht_reference  # the simulator is imported only here: dp_jax itself needs none
 
-        policy_fn = make_policy_fn(policy, params, num_episodes, jax.random.PRNGKey(seed), **kwargs)
+        policy_fn = PolicyFn(policy, params, num_episodes, jax.random.PRNGKey(seed), **kwargs)
         result = pusht_reference.evaluate_pusht(
             policy_fn,
             seeds,
@@ -174,6 +187,7 @@ def evaluate_policy(
             video_episodes=video_episodes,
             progress=sys.stderr.isatty() or os.environ.get("DP_JAX_PROGRESS") == "1",
         )
+        result["first_call_drift"] = policy_fn.first_call_drift()
     elif env == "robosuite":
         if latency_steps:
             raise ValueError("--latency_steps is only simulated in the JAX environments")
@@ -221,9 +235,9 @@ def _evaluate_in_robosuite(policy, params, config, seeds, seed, video_episodes, 
     obs_keys = tuple(config.policy.image_keys) + tuple(config.policy.lowdim_keys)
     spec = robosuite_spec(config, video_episodes)
     n_workers = min(r.n_workers, len(seeds))
-    policy_fn = make_policy_fn(policy, params, n_workers, jax.random.PRNGKey(seed), **sampler_kwargs)
+    policy_fn = PolicyFn(policy, params, n_workers, jax.random.PRNGKey(seed), **sampler_kwargs)
     to_env = robomimic.rot6d_to_abs_actions if config.dataset.abs_action else np.asarray
-    return robosuite_eval.evaluate_robosuite(
+    result = robosuite_eval.evaluate_robosuite(
         policy_fn,
         seeds,
         spec,
@@ -238,6 +252,7 @@ def _evaluate_in_robosuite(policy, params, config, seeds, seed, video_episodes, 
         video_episodes=video_episodes,
         progress=sys.stderr.isatty() or os.environ.get("DP_JAX_PROGRESS") == "1",
     )
+    return dict(result, first_call_drift=policy_fn.first_call_drift())
 
 
 def _evaluate_in_jax(

@@ -69,7 +69,7 @@ def test_robosuite_lowdim_episode_and_evaluate_command(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     result = json.loads((tmp_path / "run" / "eval_1" / "results.json").read_text())
     assert result["env"] == "robosuite" and result["n_episodes"] == 1 and result["seeds"] == [100_000]
-    assert result["n_workers"] == 1
+    assert result["n_workers"] == 1 and result["first_call_drift"] == 0.0
     assert result["episode_steps"] == [config.eval.max_steps] and result["success_rate"] == 0.0
     # Square's staged rewards (robosuite's NutAssembly.staged_rewards): reach in (0, 0.1], grasp 0 or 0.35.
     assert result["stage_names"] == ["reach", "grasp", "lift", "hover"]

@@ -112,6 +112,7 @@ def test_smoke_train_is_killed_resumes_and_evaluates(tmp_path):
     assert result["n_episodes"] == 2 and result["seeds"] == [100000, 100001]
     assert 0.0 <= result["mean_score"] <= 1.0
     assert result["mean_score"] == pytest.approx(sum(result["episode_max_reward"]) / 2)
+    assert result["first_call_drift"] == 0.0  # the first policy call, made again after the rollouts, is the same
     assert (workdir / f"eval_{step}" / "rollouts.mp4").stat().st_size > 1000
     # The same episodes with int8 U-Net kernels (as `dp_jax.export --quantize=int8` exports them), kept apart.
     eval_cmd = [sys.executable, "-m", "dp_jax.evaluate", f"--workdir={workdir}", "--num_episodes=2"]
