@@ -43,6 +43,7 @@ _DTYPES = flags.DEFINE_list("dtypes", ["float32", "bfloat16"], "Compute dtypes (
 _UNROLLS = flags.DEFINE_list("unrolls", ["1"], "Denoising steps per sampler-loop iteration (16: no loop).")
 _QUANTIZE = flags.DEFINE_list("quantize", ["none"], "Weight formats: none (kernels in the compute dtype), int8.")
 _SIZES = flags.DEFINE_list("sizes", ["96x96", "240x320"], "Camera image sizes HxW.")
+_CONV_IMPLS = flags.DEFINE_list("conv_impls", ["im2col"], "U-Net convolution impls (im2col, shift_add).")
 _THROUGHPUT_BATCH = flags.DEFINE_integer("throughput_batch", 256, "Batch of the throughput call; 0 skips it.")
 _TRACE = flags.DEFINE_bool("trace", False, "Profile 3 batch-1 calls per setting; list the top kernels.")
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
@@ -52,9 +53,9 @@ _MERGE_INTO = flags.DEFINE_string(
 )
 
 
-def make_policy(size: tuple[int, int], dtype: str):
+def make_policy(size: tuple[int, int], dtype: str, conv_impl: str):
     """(policy, params, obs_spec, To) for two views of ``size`` with fresh weights."""
-    policy, obs_spec, n_obs_steps = two_view_policy(size, dtype)
+    policy, obs_spec, n_obs_steps = two_view_policy(size, dtype, conv_impl)
     example = {k: np.zeros((1, n_obs_steps, *s), d) for k, (s, d) in obs_spec.items()}
     params = jax.jit(policy.init)(jax.random.PRNGKey(0), example)
     return policy, params, obs_spec, n_obs_steps
@@ -97,6 +98,7 @@ def summarize(rows: list[dict], platform: str) -> tuple[dict, dict]:
             best[f"{prefix}_{name}_ddim16_dtype"] = r["compute_dtype"]
             best[f"{prefix}_{name}_ddim16_unroll"] = r["unroll"]
             best[f"{prefix}_{name}_ddim16_quantize"] = r["quantize"]
+            best[f"{prefix}_{name}_ddim16_conv_impl"] = r["conv_impl"]
     result = {
         **train.provenance(_COMMIT.value),
         "platform": platform,
@@ -129,8 +131,8 @@ def main(argv):
     rng = np.random.default_rng(1)
     for size_str in _SIZES.value:
         size = tuple(int(v) for v in size_str.split("x"))
-        for dtype in _DTYPES.value:
-            policy, params, obs_spec, n_obs = make_policy(size, dtype)
+        for dtype, conv_impl in itertools.product(_DTYPES.value, _CONV_IMPLS.value):
+            policy, params, obs_spec, n_obs = make_policy(size, dtype, conv_impl)
             n_params = sum(x.size for x in jax.tree.leaves(params))
             for setting, unroll, quantize in itertools.product(
                 _SAMPLERS.value, map(int, _UNROLLS.value), _QUANTIZE.value
@@ -148,6 +150,7 @@ def main(argv):
                         "crop": list(CROPS[size]),
                         "views": 2,
                         "compute_dtype": dtype,
+                        "conv_impl": conv_impl,
                         "sampler": sampler,
                         "steps": steps,
                         "unroll": unroll,
@@ -182,7 +185,7 @@ def main(argv):
                 rows.append(row)
                 write_results(rows, platform)  # a run cut short keeps its rows
                 print(
-                    f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d} {quantize:4s}: "
+                    f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d} {quantize:4s} {conv_impl:9s}: "
                     f"p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
                     + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else ""),
                     flush=True,

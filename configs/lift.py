@@ -64,6 +64,7 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
     c.policy.unet.kernel_size = 5
     c.policy.unet.n_groups = 8
     c.policy.unet.diffusion_step_embed_dim = 256
+    c.policy.unet.conv_impl = "im2col"  # or "shift_add" (configs/pusht.py says why it is off)
     c.policy.transformer = ml_collections.ConfigDict()
     c.policy.transformer.n_layer = 8
     c.policy.transformer.n_head = 4

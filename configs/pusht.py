@@ -64,6 +64,9 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
     c.policy.unet.kernel_size = 5
     c.policy.unet.n_groups = 8
     c.policy.unet.diffusion_step_embed_dim = 128 if obs_type == "image" else 256
+    # How the U-Net's convolutions become GEMMs ("im2col" or "shift_add", dp_jax.models.unet1d.correlate1d): the
+    # same arithmetic, different GPU kernels; "shift_add" stays off until timed on a GPU (benchmarks/NOTES.md).
+    c.policy.unet.conv_impl = "im2col"
     c.policy.transformer = ml_collections.ConfigDict()
     c.policy.transformer.n_layer = 8
     c.policy.transformer.n_head = 4

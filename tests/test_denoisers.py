@@ -14,7 +14,7 @@ import optax
 import pytest
 
 from dp_jax.models.transformer import TransformerDenoiser, weight_decay_mask
-from dp_jax.models.unet1d import ConditionalUnet1D, Conv1d, ConvTranspose1d, sinusoidal_embedding
+from dp_jax.models.unet1d import CONV_IMPLS, ConditionalUnet1D, Conv1d, ConvTranspose1d, sinusoidal_embedding
 
 # The CPU test box compiles RBG keys much faster than threefry; model init is
 # jitted for the same reason (one compile instead of one per parameter shape).
@@ -151,6 +151,19 @@ def test_unet_precomputed_films_give_the_same_output(small_unet, dtype):
     np.testing.assert_array_equal(np.asarray(hoisted, np.float32), np.asarray(direct, np.float32))
 
 
+def test_unet_conv_impls_compute_the_same(small_unet):
+    """shift_add moves each convolution's shifts from the GEMM's input to its output: the same network and
+    parameters, the same outputs up to float32 rounding; an unknown impl is refused by name."""
+    model, params, sample, cond, apply = small_unet
+    t = jnp.array([3, 90])
+    shifted = jax.jit(model.clone(conv_impl="shift_add").apply)(params, sample, t, cond)
+    np.testing.assert_allclose(
+        np.asarray(shifted), np.asarray(apply(params, sample, t, cond)), rtol=1e-5, atol=1e-5
+    )
+    with pytest.raises(ValueError, match="conv impl 'fft'"):
+        model.clone(conv_impl="fft").apply(params, sample, t, cond)
+
+
 def test_unet_bf16_compute_keeps_f32_params():
     model = ConditionalUnet1D(down_dims=(16, 32), kernel_size=3, diffusion_step_embed_dim=16, dtype=jnp.bfloat16)
     args = jnp.ones((1, 4, 2)), jnp.ones((1,)), jnp.ones((1, 3))
@@ -167,11 +180,12 @@ def numpy_conv1d(x, w, b, stride):
     return np.stack([np.einsum("bjc,jco->bo", xp[:, t * stride : t * stride + k], w) for t in range(t_out)], 1) + b
 
 
+@pytest.mark.parametrize("conv_impl", CONV_IMPLS)
 @pytest.mark.parametrize("kernel_size, stride, length", [(5, 1, 7), (3, 2, 8), (3, 2, 7), (1, 1, 4)])
-def test_conv1d_matches_torch_padding(kernel_size, stride, length):
+def test_conv1d_matches_torch_padding(kernel_size, stride, length, conv_impl):
     # (3, 2, 8) also distinguishes this from Flax 'SAME', which would pad (0, 1).
     x = RNG.normal(size=(2, length, 3)).astype(np.float32)
-    layer = Conv1d(4, kernel_size, stride=stride)
+    layer = Conv1d(4, kernel_size, stride=stride, conv_impl=conv_impl)
     params = layer.init(KEY, x)
     p = params["params"]
     bias = RNG.normal(size=4).astype(np.float32)  # init bias is zero; make it matter
@@ -196,9 +210,10 @@ def numpy_conv_transpose1d(x, w, b, stride, padding):
     return y
 
 
-def test_conv_transpose1d_matches_torch():
+@pytest.mark.parametrize("conv_impl", CONV_IMPLS)
+def test_conv_transpose1d_matches_torch(conv_impl):
     x = RNG.normal(size=(2, 5, 3)).astype(np.float32)
-    layer = ConvTranspose1d(4, kernel_size=4, stride=2, padding=1)
+    layer = ConvTranspose1d(4, kernel_size=4, stride=2, padding=1, conv_impl=conv_impl)
     params = layer.init(KEY, x)
     kernel = params["params"]["kernel"]
     assert kernel.shape == (4, 3, 4) and n_params(params) == conv(3, 4, 4)
@@ -234,7 +249,7 @@ def test_transformer_param_count_pusht_lowdim():
 T, TO, DA, DC = 6, 3, 3, 4
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def small_transformer(causal_attn=True):
     """(model, params, sample, cond, jitted apply); causal_attn only changes masks, so params are shared."""
     model = TransformerDenoiser(horizon=T, n_obs_steps=TO, n_layer=2, n_head=2, n_emb=16, causal_attn=causal_attn)

@@ -12,6 +12,7 @@ output channel beside it (``kernel_scale``); the convolution then multiplies its
 output by that scale.
 """
 
+import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -72,17 +73,39 @@ def int8_conv_kernels(denoiser_params: dict) -> dict:
     return out
 
 
-def correlate1d(x: jax.Array, kernel: jax.Array, stride: int = 1) -> jax.Array:
-    """Unpadded 1-D cross-correlation as one matrix product over k shifted views of x (im2col).
+CONV_IMPLS = ("im2col", "shift_add")
 
-    x: (B, T, C_in), kernel: (k, C_in, C_out) -> (B, (T - k) // stride + 1, C_out); y[t] = sum_j x[t*s + j] @ w[j].
-    One GEMM of depth k*C_in instead of a convolution call: on short sequences (T <= 16 here) XLA's convolution
-    path is much slower (3.9x on a 2-core CPU for the smoke U-Net step; see benchmarks/NOTES.md).
-    """
+
+def tap_products(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """x (B, T, C_in) times each tap of kernel (k, C_in, C_out) -> (k, B, T, C_out), as one GEMM batched over the
+    taps, which reads the kernel in its stored layout (a (C_in, k*C_out) matrix would be a transposed copy)."""
     k = kernel.shape[0]
-    t_out = (x.shape[1] - k) // stride + 1
-    cols = jnp.concatenate([x[:, j : j + stride * (t_out - 1) + 1 : stride] for j in range(k)], axis=-1)
-    return cols @ kernel.reshape(-1, kernel.shape[-1])
+    return jnp.einsum("kbtc,kco->kbto", jnp.broadcast_to(x, (k, *x.shape)), kernel)
+
+
+def correlate1d(x: jax.Array, kernel: jax.Array, stride: int = 1, impl: str = "im2col", pad: int = 0) -> jax.Array:
+    """1-D cross-correlation of x zero-padded by ``pad`` on both ends of T, as one matrix product.
+
+    x: (B, T, C_in), kernel: (k, C_in, C_out) -> (B, (T + 2*pad - k) // stride + 1, C_out);
+    y[t] = sum_j xp[t*s + j] @ w[j] with xp the padded x. One GEMM instead of a convolution call: on short sequences
+    (T <= 16 here) XLA's convolution path is much slower (3.9x on a 2-core CPU for the smoke U-Net step; see
+    benchmarks/NOTES.md). impl "im2col": the k shifted views of xp side by side (B, T', k*C_in) times the stacked
+    kernel; "shift_add": x times each tap (`tap_products`), then each tap's output padded, shifted by j and summed.
+    The same sums in another order: "shift_add" moves the padding and shifting from the GEMM's input (a kernel of
+    their own on a GPU) to its output, where XLA fuses them into one elementwise pass.
+    """
+    if impl not in CONV_IMPLS:
+        raise ValueError(f"conv impl {impl!r}: expected one of {', '.join(CONV_IMPLS)}")
+    k, c_out = kernel.shape[0], kernel.shape[-1]
+    t_out = (x.shape[1] + 2 * pad - k) // stride + 1
+    span = stride * (t_out - 1) + 1  # padded positions from the first to the last one a tap reads
+    edges = ((0, 0), (pad, pad), (0, 0))
+    if impl == "im2col" or k == 1:
+        xp = jnp.pad(x, edges)
+        cols = jnp.concatenate([xp[:, j : j + span : stride] for j in range(k)], axis=-1)
+        return cols @ kernel.reshape(-1, c_out)
+    taps = tap_products(x, kernel)
+    return sum(jnp.pad(taps[j], edges)[:, j : j + span : stride] for j in range(k))
 
 
 class Conv1d(nn.Module):
@@ -96,14 +119,14 @@ class Conv1d(nn.Module):
     kernel_size: int
     stride: int = 1
     dtype: Dtype = jnp.float32
+    conv_impl: str = "im2col"  # see correlate1d
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kernel = self.param("kernel", torch_kernel_init, (self.kernel_size, x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
-        pad = self.kernel_size // 2
-        y = correlate1d(jnp.pad(x, ((0, 0), (pad, pad), (0, 0))), kernel, self.stride)
+        y = correlate1d(x, kernel, self.stride, self.conv_impl, pad=self.kernel_size // 2)
         return _scale_and_bias(self, y, bias)
 
 
@@ -124,6 +147,7 @@ class ConvTranspose1d(nn.Module):
     stride: int = 2
     padding: int = 1
     dtype: Dtype = jnp.float32
+    conv_impl: str = "im2col"  # "shift_add": each tap's output placed at its positions (correlate1d's taps)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -134,12 +158,20 @@ class ConvTranspose1d(nn.Module):
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
         batch, length, channels = x.shape
+        if self.conv_impl == "shift_add":  # tap j of input i lands on position i*stride + j, then trim padding
+            k = self.kernel_size
+            taps, zero = tap_products(x, kernel), jnp.zeros((), x.dtype)
+            full = sum(
+                jax.lax.pad(taps[j], zero, ((0, 0, 0), (j, k - 1 - j, self.stride - 1), (0, 0, 0)))
+                for j in range(k)
+            )  # (B, (T - 1) * stride + k, features)
+            return _scale_and_bias(self, full[:, self.padding : full.shape[1] - self.padding], bias)
         dilated = (
             jnp.zeros((batch, (length - 1) * self.stride + 1, channels), x.dtype).at[:, :: self.stride].set(x)
         )
         edge = self.kernel_size - 1 - self.padding
         dilated = jnp.pad(dilated, ((0, 0), (edge, edge), (0, 0)))
-        return _scale_and_bias(self, correlate1d(dilated, jnp.flip(kernel, axis=0)), bias)
+        return _scale_and_bias(self, correlate1d(dilated, jnp.flip(kernel, axis=0), impl=self.conv_impl), bias)
 
 
 class Conv1dBlock(nn.Module):
@@ -149,10 +181,11 @@ class Conv1dBlock(nn.Module):
     kernel_size: int
     n_groups: int = 8
     dtype: Dtype = jnp.float32
+    conv_impl: str = "im2col"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        x = Conv1d(self.features, self.kernel_size, dtype=self.dtype)(x)
+        x = Conv1d(self.features, self.kernel_size, dtype=self.dtype, conv_impl=self.conv_impl)(x)
         # epsilon matches torch.nn.GroupNorm (Flax's default is 1e-6).
         x = nn.GroupNorm(num_groups=self.n_groups, epsilon=1e-5, dtype=self.dtype)(x)
         return jax.nn.mish(x)
@@ -170,18 +203,22 @@ class ConditionalResidualBlock1D(nn.Module):
     kernel_size: int = 3
     n_groups: int = 8
     dtype: Dtype = jnp.float32
+    conv_impl: str = "im2col"
 
     @nn.compact
     def __call__(self, x: jax.Array, cond: jax.Array | None, film: jax.Array | None = None) -> jax.Array:
         """film: (B, 2 * features) precomputed ``cond_encoder(mish(cond))`` (then cond is not read), or None."""
-        h = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype, name="block0")(x)
+        conv_block = functools.partial(
+            Conv1dBlock, self.features, self.kernel_size, self.n_groups, self.dtype, self.conv_impl
+        )
+        h = conv_block(name="block0")(x)
         if film is None:
             film = nn.Dense(
                 2 * self.features, dtype=self.dtype, kernel_init=torch_kernel_init, name="cond_encoder"
             )(jax.nn.mish(cond))
         scale, bias = jnp.split(film[:, None, :], 2, axis=-1)
         h = scale * h + bias
-        h = Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype, name="block1")(h)
+        h = conv_block(name="block1")(h)
         if x.shape[-1] != self.features:
             x = Conv1d(self.features, 1, dtype=self.dtype, name="residual_conv")(x)
         return h + x
@@ -207,6 +244,7 @@ class ConditionalUnet1D(nn.Module):
     n_groups: int = 8
     diffusion_step_embed_dim: int = 256
     dtype: Dtype = jnp.float32
+    conv_impl: str = "im2col"  # how the k-tap convolutions become GEMMs, see correlate1d
 
     def residual_blocks(self) -> list[tuple[str, int]]:
         """(name, channels) of every residual block, in call order."""
@@ -279,7 +317,9 @@ class ConditionalUnet1D(nn.Module):
             films = {}
 
         def res_block(features, name):
-            block = ConditionalResidualBlock1D(features, self.kernel_size, self.n_groups, self.dtype, name=name)
+            block = ConditionalResidualBlock1D(
+                features, self.kernel_size, self.n_groups, self.dtype, self.conv_impl, name=name
+            )
             return lambda x: block(x, cond, films.get(name))
 
         x = sample.astype(self.dtype)
@@ -289,7 +329,7 @@ class ConditionalUnet1D(nn.Module):
             x = res_block(dim, f"down{i}_res1")(x)
             skips.append(x)
             if i < n_down:
-                x = Conv1d(dim, 3, stride=2, dtype=self.dtype, name=f"down{i}_downsample")(x)
+                x = Conv1d(dim, 3, 2, self.dtype, self.conv_impl, name=f"down{i}_downsample")(x)
 
         x = res_block(self.down_dims[-1], "mid_res0")(x)
         x = res_block(self.down_dims[-1], "mid_res1")(x)
@@ -298,7 +338,9 @@ class ConditionalUnet1D(nn.Module):
             x = jnp.concatenate([x, skips.pop()], axis=-1)
             x = res_block(dim, f"up{i}_res0")(x)
             x = res_block(dim, f"up{i}_res1")(x)
-            x = ConvTranspose1d(dim, 4, 2, 1, dtype=self.dtype, name=f"up{i}_upsample")(x)
+            x = ConvTranspose1d(dim, 4, 2, 1, self.dtype, self.conv_impl, name=f"up{i}_upsample")(x)
 
-        x = Conv1dBlock(self.down_dims[0], self.kernel_size, self.n_groups, self.dtype, name="final_block")(x)
+        x = Conv1dBlock(
+            self.down_dims[0], self.kernel_size, self.n_groups, self.dtype, self.conv_impl, name="final_block"
+        )(x)
         return Conv1d(action_dim, 1, dtype=self.dtype, name="final_conv")(x)
