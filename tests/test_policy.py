@@ -225,3 +225,11 @@ def test_evaluation_without_a_video_encoder_keeps_its_results(tmp_path, monkeypa
     assert not (tmp_path / "rollouts.mp4").exists()
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["n_episodes"] == 1 and saved["mean_score"] == result["mean_score"]
+
+
+def test_unknown_conv_impl_is_refused_naming_the_key():
+    config = _config()
+    config.policy.unet.conv_impl = "fft"
+    stats = {"obs": normalizer.fit_limits(np.zeros((4, 20))), "action": normalizer.fit_limits(np.zeros((4, 2)))}
+    with pytest.raises(ValueError, match=r"config.policy.unet.conv_impl='fft': expected one of im2col, shift_add"):
+        DiffusionPolicy.from_config(config, stats, action_dim=2)
