@@ -16,6 +16,9 @@ of the protocol below; anything robosuite prints goes to stderr.
 
 spec: {"env_name", "robots", "camera_names", "image_size", "control_freq", "video_camera", "video_size"};
 an empty camera_names list makes a low-dim env without any rendering (no OpenGL needed).
+With DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV=1 a process makes, resets and closes one env before its first real one, so
+no episode runs on the first env (and first offscreen rendering context) of a process: a diagnostic for the
+evaluation's first round, whose episodes start together in fresh processes (benchmarks/GPU.md, session 26).
 Control: OSC_POSE with absolute position + axis-angle targets in the world frame (robomimic's
 ``control_delta=False``), gripper in [-1, 1].
 """
@@ -107,6 +110,10 @@ def serve(inp, out) -> None:
             if env is not None:
                 env.close()
             spec, seed = request[1], request[2]
+            if env is None and os.environ.get("DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV") == "1":
+                discarded = make_env(spec, seed)
+                discarded.reset()
+                discarded.close()
             env = make_env(spec, seed)
             reply = {"obs": _obs(env.reset()), "frame": _frame(env, spec)}
         elif op == "step":

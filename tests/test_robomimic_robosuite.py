@@ -172,3 +172,32 @@ def test_evaluation_gives_a_finished_workers_slot_to_the_next_seed(monkeypatch, 
     assert result["stage_names"] == ["stage_0", "stage_1", "stage_2", "stage_3"]  # the spec names no env
     rounds = sum(max(lengths[r : r + 3]) // 8 for r in range(0, 10, 3))  # policy calls of 3-episode rounds
     assert len(calls) < rounds and sum(map(len, calls)) == sum(lengths) // 8
+
+
+@pytest.mark.robosuite
+@pytest.mark.usefixtures("robosuite_interpreter")
+def test_worker_that_discards_its_first_env_starts_the_same_episode(monkeypatch):
+    from envs.robosuite_eval import Worker
+
+    spec = {
+        "env_name": "NutAssemblySquare",
+        "robots": ["Panda"],
+        "camera_names": ["agentview"],
+        "image_size": 32,
+        "control_freq": 20,
+    }
+    replies = []
+    for discard in ("0", "1"):
+        monkeypatch.setenv("DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV", discard)
+        worker = Worker(PYTHON)
+        try:
+            worker.send("make", spec, 100_000)
+            replies.append(worker.receive()["obs"])
+            worker.send("state")
+            replies[-1]["state"] = worker.receive()
+        finally:
+            worker.close()
+    plain, discarded = replies
+    assert plain.keys() == discarded.keys() and plain["agentview_image"].shape == (32, 32, 3)
+    for key in plain:
+        np.testing.assert_array_equal(plain[key], discarded[key], err_msg=key)
