@@ -19,14 +19,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-from absl import app, flags  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl import app, flags
 
-from configs import pusht  # noqa: E402
-from dp_jax import normalizer  # noqa: E402
-from dp_jax.policy import DiffusionPolicy  # noqa: E402
+from configs import pusht
+from dp_jax import normalizer
+from dp_jax.policy import DiffusionPolicy
 
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
 

@@ -17,10 +17,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from absl import flags  # noqa: E402
-from ml_collections import config_flags  # noqa: E402
+from absl import flags
+from ml_collections import config_flags
 
-from dp_jax import cli, evaluate, train  # noqa: E402
+from dp_jax import cli, evaluate, train
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file and variant.", lock_config=False)
 _WORKDIR = flags.DEFINE_string("workdir", None, "Training directory.", required=True)

@@ -10,7 +10,8 @@ Shapes: K train steps, N inference steps, B batch, T horizon, D action dim. Ever
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import flax.struct
 import jax

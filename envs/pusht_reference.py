@@ -31,28 +31,28 @@ from __future__ import annotations
 import os
 import tempfile
 from collections import deque
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # pygame draws on off-screen surfaces only
 
 __all__ = [
-    "PAPER_TEST_SEEDS",
-    "BLOCK_KEYPOINTS_LOCAL",
     "BLOCK_COG_LOCAL",
-    "reference_initial_state",
-    "reset_pose_after_reference_reset",
+    "BLOCK_KEYPOINTS_LOCAL",
+    "PAPER_TEST_SEEDS",
     "block_keypoints",
+    "evaluate_pusht",
+    "get_image_obs",
+    "get_keypoint_obs",
+    "get_state",
     "keypoint_obs_from_state",
     "make_env",
+    "reference_initial_state",
+    "reset_pose_after_reference_reset",
     "reset_to_reference_state",
     "set_exact_state",
-    "get_state",
-    "get_keypoint_obs",
-    "get_image_obs",
-    "evaluate_pusht",
     "write_video",
 ]
 

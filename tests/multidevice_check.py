@@ -26,7 +26,7 @@ def main(dataset: str) -> None:
     data = datasets.load_training_data(config)
     policy = DiffusionPolicy.from_config(config, data.stats, data.action_dim)
     optimizer = training.make_optimizer(config)
-    init = lambda r: training.create_train_state(policy, optimizer, r, data.example_obs)  # noqa: E731
+    init = lambda r: training.create_train_state(policy, optimizer, r, data.example_obs)
     abstract = jax.eval_shape(init, jax.random.PRNGKey(0))
 
     def run(n_devices: int, shard: bool):

@@ -238,7 +238,7 @@ def _gaussian_sampler_moments(method, n, mu, s=STD):
     return m, np.sqrt(var_x)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _sampled(method, n, modes=tuple(MODES.tolist()), weights=tuple(WEIGHTS.tolist())):
     sched = diffusion.make_schedule()
     eps_fn = _mixture_eps(sched, jnp.asarray(modes), jnp.asarray(weights))

@@ -12,7 +12,7 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 import gym_pusht  # noqa: F401
 
-from envs.pusht_reference import (  # noqa: E402
+from envs.pusht_reference import (
     BLOCK_KEYPOINTS_LOCAL,
     PAPER_TEST_SEEDS,
     block_keypoints,

@@ -91,7 +91,9 @@ def test_smoke_train_is_killed_resumes_and_evaluates(tmp_path):
     )
     assert json.loads((workdir / f"eval_{final}" / "results.json").read_text())["n_episodes"] == 2
     assert (workdir / f"eval_{final}_pusht_mjx" / "results.json").stat().st_mtime_ns == mjx_written
-    assert json.loads((workdir / "train_summary.json").read_text()) == summary, "the training run's summary is kept"
+    assert json.loads((workdir / "train_summary.json").read_text()) == summary, (
+        "the training run's summary is kept"
+    )
 
     # 2c. With no time left for the final evaluation (final_eval_by passed), a run leaves it to the next one and
     #     its summary says so; the training run's summary file is left as it was.

@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 from tqdm.auto import tqdm
 
-import dp_jax  # noqa: E402
+import dp_jax
 from envs.pusht_mjx import physics as P
 
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "pusht" / "pusht_cchi_v7_replay.zarr"

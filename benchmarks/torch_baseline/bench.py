@@ -47,7 +47,7 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from benchmarks.torch_baseline.models import (  # noqa: E402
+from benchmarks.torch_baseline.models import (
     ConditionalUnet1D,
     ResNet18Encoder,
     Schedule,

@@ -10,7 +10,7 @@ Parameters are always float32; ``dtype`` only sets the compute dtype.
 """
 
 from functools import partial
-from typing import Any, Optional
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -24,11 +24,11 @@ Dtype = Any
 _normal_init = nn.initializers.normal(stddev=0.02)
 
 
-def _dense(features: int, dtype: Dtype, name: Optional[str] = None) -> nn.Dense:
+def _dense(features: int, dtype: Dtype, name: str | None = None) -> nn.Dense:
     return nn.Dense(features, dtype=dtype, kernel_init=_normal_init, bias_init=nn.initializers.zeros, name=name)
 
 
-def _layer_norm(dtype: Dtype, name: Optional[str] = None) -> nn.LayerNorm:
+def _layer_norm(dtype: Dtype, name: str | None = None) -> nn.LayerNorm:
     # epsilon matches torch.nn.LayerNorm (Flax's default is 1e-6).
     return nn.LayerNorm(epsilon=1e-5, dtype=dtype, name=name)
 
@@ -46,7 +46,7 @@ class MultiHeadAttention(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jax.Array, context: jax.Array, mask: Optional[jax.Array], train: bool) -> jax.Array:
+    def __call__(self, x: jax.Array, context: jax.Array, mask: jax.Array | None, train: bool) -> jax.Array:
         """
         Args:
           x: (B, Tq, E) queries.
@@ -95,8 +95,8 @@ class DecoderLayer(nn.Module):
         self,
         x: jax.Array,
         memory: jax.Array,
-        tgt_mask: Optional[jax.Array],
-        memory_mask: Optional[jax.Array],
+        tgt_mask: jax.Array | None,
+        memory_mask: jax.Array | None,
         train: bool,
     ) -> jax.Array:
         embed = x.shape[-1]
