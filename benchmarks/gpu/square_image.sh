@@ -16,6 +16,8 @@
 # samples per second (benchmarks/NOTES.md, session 14), so half the steps see as many epochs in ~60% of the time.
 # EXTRA="--config.key=value ..." adds config overrides, e.g. the object state as a diagnostic input:
 # EXTRA="--config.policy.lowdim_keys=('object','robot0_eef_pos','robot0_eef_quat','robot0_gripper_qpos')".
+# DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV=1 (envs/robosuite_worker.py) makes every evaluation worker throw away its first env,
+# e.g. for the WORKERS2 evaluation once the first one is done (benchmarks/GPU.md, next runs, item 1).
 # Usage: [INT8=1] [WORKERS2=N] [BATCH=N] [EXTRA=...] bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
 SHA=$1; STEPS=${2:-30000}; LIMIT=${3:-0}; ROOT=$PWD
 [[ $SHA =~ ^[0-9a-f]{7,40}$ && $STEPS =~ ^[0-9]+$ && $LIMIT =~ ^[0-9]+$ && ( -z $BATCH || $BATCH =~ ^[1-9][0-9]*$ ) ]] \
@@ -31,9 +33,8 @@ demos() { python tools/make_demos.py --task=square --workers=16 --compression=no
 [ -f /tmp/sqimg/demos.hdf5 ] || demos --n=200 --images --seed=1000  # no carried demos, or rendering them failed
 cp /tmp/sqimg/demos.json $OUT/square_image_demos.json
 echo "=== demos done at $SECONDS s"
-# Once per machine (~40 s): do camera images depend on how the env started? (benchmarks/robosuite_render_check.py)
-[ -f /tmp/sqimg/render_check.json ] || timeout 150 $DP_JAX_ROBOSUITE_PYTHON benchmarks/robosuite_render_check.py \
-  --out=/tmp/sqimg/render_check.json 2>&1 | grep -v "^\[robosuite" | tail -17
+# Once per machine (~40 s): do camera images depend on how the env started? (benchmarks/gpu/render_check.sh)
+[ -f /tmp/sqimg/render_check.json ] || bash benchmarks/gpu/render_check.sh /tmp/sqimg/render_check.json
 cp /tmp/sqimg/render_check.json $OUT/ 2>/dev/null
 # Training must checkpoint (~15 s for 4 GB) before the call's 590 s timeout, however long the demos took.
 [ $LIMIT -gt 0 ] && LIMIT=$(( LIMIT < 555 - SECONDS ? LIMIT : 555 - SECONDS ))
