@@ -179,11 +179,12 @@ def test_evaluation_gives_a_finished_workers_slot_to_the_next_seed(monkeypatch, 
 def test_worker_that_discards_its_first_env_starts_the_same_episode(monkeypatch):
     from envs.robosuite_eval import Worker
 
+    # No cameras, so no OpenGL in CI; the seeding that the throw-away env must not disturb is the same either way.
     spec = {
         "env_name": "NutAssemblySquare",
         "robots": ["Panda"],
-        "camera_names": ["agentview"],
-        "image_size": 32,
+        "camera_names": [],
+        "image_size": 84,
         "control_freq": 20,
     }
     replies = []
@@ -198,6 +199,6 @@ def test_worker_that_discards_its_first_env_starts_the_same_episode(monkeypatch)
         finally:
             worker.close()
     plain, discarded = replies
-    assert plain.keys() == discarded.keys() and plain["agentview_image"].shape == (32, 32, 3)
+    assert plain.keys() == discarded.keys() and plain["object-state"].shape == (14,)
     for key in plain:
         np.testing.assert_array_equal(plain[key], discarded[key], err_msg=key)
