@@ -22,12 +22,12 @@ def _config(variant="smoke", backbone="unet"):
     return c
 
 
-def _keypoint_policy(backbone="unet"):
+def _keypoint_policy(backbone="unet", config=None):
     rng = np.random.default_rng(0)
     obs = rng.uniform(0, 512, (100, 20)).astype(np.float32)
     act = rng.uniform(20, 500, (100, 2)).astype(np.float32)
     stats = {"obs": normalizer.fit_limits(obs), "action": normalizer.fit_limits(act)}
-    policy = DiffusionPolicy.from_config(_config(backbone=backbone), stats, action_dim=2)
+    policy = DiffusionPolicy.from_config(config or _config(backbone=backbone), stats, action_dim=2)
     example = {"obs": jnp.asarray(obs[:TO][None])}
     return policy, policy.init(jax.random.PRNGKey(0), example), act
 
@@ -138,7 +138,9 @@ def test_ema_follows_the_power_schedule_through_train_steps():
 
 
 def test_ema_every_n_steps_and_a_bf16_first_moment():
-    policy, _, _ = _keypoint_policy()
+    small = _config()
+    small.policy.unet.down_dims = (16, 32)  # two U-Net levels: 61 s instead of 72 s alone on the 2-core CPU
+    policy, _, _ = _keypoint_policy(config=small)
     data, example = _keypoint_train_data()
     mesh = training.make_mesh()
     finals = {}
