@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import tempfile
 
 # One persistent compilation cache for the whole run, shared by both xdist workers and the commands the tests start
@@ -13,6 +14,17 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettemp
 import jax
 import numpy as np
 import pytest
+
+
+def pytest_configure(config):
+    """The CPU suite is compile-bound: with LLVM's backend at -O0 the EMA test compiles its three training steps in
+    32 s instead of 60 s. Bitwise checks compare programs compiled alike (a command a test starts inherits the flag);
+    the realtime tests, which time the policy against the control period, keep the optimized backend. Set before any
+    test starts JAX's backend."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    selects_realtime = re.search(r"(?<!not )\brealtime\b", config.option.markexpr or "")
+    if not selects_realtime and "xla_backend_optimization_level" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=0".strip()
 
 
 @pytest.fixture(scope="session")

@@ -14,7 +14,11 @@ from dp_jax import distributed
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ROOT / ".." / "shared" / "data" / "pusht" / "pusht_small.zarr"
-EIGHT_CPU_DEVICES = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+EIGHT_CPU_DEVICES = dict(
+    os.environ,
+    XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=8".strip(),
+    JAX_PLATFORMS="cpu",
+)
 
 
 @pytest.fixture(scope="module")
