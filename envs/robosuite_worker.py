@@ -16,9 +16,13 @@ of the protocol below; anything robosuite prints goes to stderr.
 
 spec: {"env_name", "robots", "camera_names", "image_size", "control_freq", "video_camera", "video_size"};
 an empty camera_names list makes a low-dim env without any rendering (no OpenGL needed).
-With DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV=1 a process makes, resets and closes one env before its first real one, so
-no episode runs on the first env (and first offscreen rendering context) of a process: a diagnostic for the
-evaluation's first round, whose episodes start together in fresh processes (benchmarks/GPU.md, session 26).
+A process makes, resets and closes one env before its first real one, so that no episode runs on the first env (and
+first offscreen rendering context) of a process. That is how the demos' images are rendered: ``render_states``
+(envs/robosuite_expert.py) loads each recorded model with ``reset_from_xml_string``, which closes the process's
+first env, context included, before any frame. In an evaluation without it, the first round (one episode per
+worker, all started together in fresh processes) would be the only episodes rendered in a first context; on the
+GPU machine one such round failed 14 of 16 episodes while the rest succeeded 32 of 34 (benchmarks/GPU.md,
+session 25). DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV=0 turns it off (for the A/B; ~1-2 s less per worker).
 Control: OSC_POSE with absolute position + axis-angle targets in the world frame (robomimic's
 ``control_delta=False``), gripper in [-1, 1].
 """
@@ -110,7 +114,7 @@ def serve(inp, out) -> None:
             if env is not None:
                 env.close()
             spec, seed = request[1], request[2]
-            if env is None and os.environ.get("DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV") == "1":
+            if env is None and os.environ.get("DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV", "1") != "0":
                 discarded = make_env(spec, seed)
                 discarded.reset()
                 discarded.close()

@@ -188,8 +188,11 @@ def test_worker_that_discards_its_first_env_starts_the_same_episode(monkeypatch)
         "control_freq": 20,
     }
     replies = []
-    for discard in ("0", "1"):
-        monkeypatch.setenv("DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV", discard)
+    for discard in ("0", None):  # off, then the default (on)
+        if discard is None:
+            monkeypatch.delenv("DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV", raising=False)
+        else:
+            monkeypatch.setenv("DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV", discard)
         worker = Worker(PYTHON)
         try:
             worker.send("make", spec, 100_000)

@@ -16,8 +16,8 @@
 # samples per second (benchmarks/NOTES.md, session 14), so half the steps see as many epochs in ~60% of the time.
 # EXTRA="--config.key=value ..." adds config overrides, e.g. the object state as a diagnostic input:
 # EXTRA="--config.policy.lowdim_keys=('object','robot0_eef_pos','robot0_eef_quat','robot0_gripper_qpos')".
-# DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV=1 (envs/robosuite_worker.py) makes every evaluation worker throw away its first env,
-# e.g. for the WORKERS2 evaluation once the first one is done (benchmarks/GPU.md, next runs, item 1).
+# Every evaluation worker throws away its first env, as the demos' rendering does (envs/robosuite_worker.py);
+# DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV=0 keeps it, e.g. for the WORKERS2 evaluation (benchmarks/GPU.md, next runs, item 1).
 # Usage: [INT8=1] [WORKERS2=N] [BATCH=N] [EXTRA=...] bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
 SHA=$1; STEPS=${2:-30000}; LIMIT=${3:-0}; ROOT=$PWD
 [[ $SHA =~ ^[0-9a-f]{7,40}$ && $STEPS =~ ^[0-9]+$ && $LIMIT =~ ^[0-9]+$ && ( -z $BATCH || $BATCH =~ ^[1-9][0-9]*$ ) ]] \
