@@ -22,7 +22,7 @@ first offscreen rendering context) of a process. That is how the demos' images a
 first env, context included, before any frame. In an evaluation without it, the first round (one episode per
 worker, all started together in fresh processes) would be the only episodes rendered in a first context; on the
 GPU machine one such round failed 14 of 16 episodes while the rest succeeded 32 of 34 (benchmarks/GPU.md,
-session 25). DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV=0 turns it off (for the A/B; ~1-2 s less per worker).
+session 25). DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV=0 turns it off (for the A/B; one make and reset fewer per worker).
 Control: OSC_POSE with absolute position + axis-angle targets in the world frame (robomimic's
 ``control_delta=False``), gripper in [-1, 1].
 """
