@@ -187,21 +187,21 @@ def test_worker_that_discards_its_first_env_starts_the_same_episode(monkeypatch)
         "image_size": 84,
         "control_freq": 20,
     }
-    replies = []
-    for discard in ("0", None):  # off, then the default (on)
-        if discard is None:
-            monkeypatch.delenv("DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV", raising=False)
-        else:
-            monkeypatch.setenv("DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV", discard)
+
+    def first_obs_and_state() -> dict:
         worker = Worker(PYTHON)
         try:
             worker.send("make", spec, 100_000)
-            replies.append(worker.receive()["obs"])
+            reply = worker.receive()["obs"]
             worker.send("state")
-            replies[-1]["state"] = worker.receive()
+            return dict(reply, state=worker.receive())
         finally:
             worker.close()
-    plain, discarded = replies
+
+    monkeypatch.setenv("DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV", "0")
+    plain = first_obs_and_state()
+    monkeypatch.delenv("DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV")  # the default: the first env is thrown away
+    discarded = first_obs_and_state()
     assert plain.keys() == discarded.keys() and plain["object-state"].shape == (14,)
     for key in plain:
         np.testing.assert_array_equal(plain[key], discarded[key], err_msg=key)
