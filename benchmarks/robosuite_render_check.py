@@ -67,7 +67,7 @@ def record(seed: int, steps: int) -> dict:
     return out
 
 
-def worker(index: int, seed: int, steps: int, start_together, one_at_a_time, results) -> None:
+def worker(index: int, seed: int, steps: int, start_together, one_at_a_time, results, keep_frames: bool) -> None:
     from envs.robosuite_expert import render_states
 
     start_together.wait()
@@ -83,6 +83,12 @@ def worker(index: int, seed: int, steps: int, start_together, one_at_a_time, res
             row[f"{name}_{k}_max_at_reset"] = int(diff[0].max())
             row[f"{name}_{k}_max"] = int(diff.max())
             row[f"{name}_{k}_mean"] = float(diff.mean())
+    for name, frames in (("first", first), ("later", later), ("rendered", rendered)):
+        for k in CAMERAS:  # the mean pixel level of each frame: tells a blank or frozen image from a moved arm
+            row[f"{name}_{k}_frame_means"] = [round(float(m), 2) for m in frames[k].mean(axis=(1, 2, 3))]
+    if keep_frames:
+        row["frames"] = {f"{n}/{k}": f[k] for n, f in (("first", first), ("later", later), ("rendered", rendered))
+                         for k in CAMERAS}
     results.put(row)
 
 
@@ -92,6 +98,7 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=20, help="control steps recorded after reset (default 20)")
     p.add_argument("--first_seed", type=int, default=100000, help="seed of process 0 (default 100000)")
     p.add_argument("--out", default=None, help="JSON of the per-process differences")
+    p.add_argument("--frames", default=None, help="npz of process 0's images, {first,later,rendered}/<camera>")
     args = p.parse_args(argv)
     if args.workers < 1 or args.steps < 0:
         p.error(f"--workers={args.workers} must be >= 1 and --steps={args.steps} >= 0")
@@ -99,7 +106,8 @@ def main(argv=None) -> None:
     start_together, one_at_a_time, results = ctx.Barrier(args.workers), ctx.Lock(), ctx.Queue()
     procs = [
         ctx.Process(
-            target=worker, args=(i, args.first_seed + i, args.steps, start_together, one_at_a_time, results)
+            target=worker,
+            args=(i, args.first_seed + i, args.steps, start_together, one_at_a_time, results, bool(args.frames) and i == 0),
         )
         for i in range(args.workers)
     ]
@@ -116,6 +124,10 @@ def main(argv=None) -> None:
                     proc.terminate()
                 sys.exit(f"robosuite_render_check: process {failed[0]} failed (its traceback is above)")
     rows.sort(key=lambda r: r["process"])
+    if args.frames:
+        tmp = Path(args.frames).with_suffix(".tmp.npz")
+        np.savez_compressed(tmp, **rows[0].pop("frames"))
+        tmp.replace(args.frames)
     for proc in procs:
         proc.join()
     short = {"agentview_image": "agent", "robot0_eye_in_hand_image": "hand"}
