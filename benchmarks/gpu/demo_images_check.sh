@@ -12,4 +12,4 @@ python tools/make_demos.py --task=square --workers=${WORKERS:-16} --compression=
   --out=/tmp/sqimg/demos.hdf5 --images_from=.carry_sq/square_lowdim.hdf5 2>&1 | tr '\r' '\n' | grep -v "^\[robosuite" | tail -2
 cp /tmp/sqimg/demos.json $OUT/square_image_demos.json
 echo "=== demos done at $SECONDS s"
-$DP_JAX_ROBOSUITE_PYTHON tools/check_images.py /tmp/sqimg/demos.hdf5 --out=$OUT/demo_images_check.json; echo "done at $SECONDS s (check exit $?)"
+python tools/check_images.py /tmp/sqimg/demos.hdf5 --out=$OUT/demo_images_check.json; echo "done at $SECONDS s (check exit $?)"
