@@ -6,8 +6,8 @@ benchmarks/robosuite_render_check.py found noise frames (an offscreen buffer rea
 difference ~75 levels against ~4 for a rendered scene) in every env that 16 processes made at the same instant on the
 GPU machine (session 28), but not with 1 or 4 processes, nor in the demos rendered there. This runs the evaluation
 itself (envs.robosuite_eval.evaluate_robosuite, Square with the policy's two 84x84 cameras) with a policy that holds
-the gripper over its starting position and measures every frame the policy is given (tools/check_images.py's
-roughness). Prints and writes, per policy call, the largest roughness and the number of frames above --threshold.
+the gripper over its starting position. Prints and writes the evaluation's count of noise frames and, per policy
+call, the largest roughness (envs.robosuite_eval.roughness) of the frames the policy was given.
 """
 
 from __future__ import annotations
@@ -21,8 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from envs.robosuite_eval import evaluate_robosuite  # noqa: E402
-from tools.check_images import roughness  # noqa: E402
+from envs.robosuite_eval import NOISE_LEVELS, evaluate_robosuite, roughness
 
 SPEC = {
     "env_name": "NutAssemblySquare",
@@ -40,28 +39,41 @@ def main(argv=None) -> None:
     p.add_argument("--workers", type=int, default=16, help="worker processes (default 16, as the evaluation)")
     p.add_argument("--episodes", type=int, default=32, help="episodes, seeds from 100000 (default 32: two rounds)")
     p.add_argument("--steps", type=int, default=40, help="control steps per episode (default 40)")
-    p.add_argument("--threshold", type=float, default=30.0, help="noise above this roughness (default 30)")
     p.add_argument("--out", type=Path, default=None, help="JSON report")
     args = p.parse_args(argv)
     calls = []
 
     def hold(obs):  # obs: {key: (n, To, ...)} -> (n, Ta, 7) absolute actions: stay where the gripper is
-        r = np.stack([roughness(obs[k].reshape(-1, *obs[k].shape[2:])) for k in CAMERAS])
-        calls.append({"n": int(obs[CAMERAS[0]].shape[0]), "max": round(float(r.max()), 1),
-                      "noisy": int((r > args.threshold).sum())})
+        calls.append(round(float(max(roughness(obs[k]).max() for k in CAMERAS)), 1))
         pos = obs["robot0_eef_pos"][:, -1]
         action = np.concatenate([pos, np.broadcast_to(DOWN, pos.shape), -np.ones((len(pos), 1))], axis=1)
         return np.repeat(action[:, None], 8, axis=1)
 
-    evaluate_robosuite(
-        hold, list(range(100000, 100000 + args.episodes)), SPEC, [*CAMERAS, "robot0_eef_pos"], n_obs_steps=2,
-        n_action_steps=8, max_steps=args.steps, action_to_env=lambda a: a, n_workers=args.workers, progress=True,
+    summary = evaluate_robosuite(
+        hold,
+        list(range(100000, 100000 + args.episodes)),
+        SPEC,
+        [*CAMERAS, "robot0_eef_pos"],
+        n_obs_steps=2,
+        n_action_steps=8,
+        max_steps=args.steps,
+        action_to_env=lambda a: a,
+        n_workers=args.workers,
+        progress=True,
     )
-    noisy = sum(c["noisy"] for c in calls)
-    print(f"{len(calls)} policy calls, {noisy} noisy frames; largest roughness per call: {[c['max'] for c in calls]}")
+    noisy, episodes = summary["noisy_frames"], summary["noisy_episodes"]
+    print(
+        f"{noisy} noise frames (above {NOISE_LEVELS:g} levels) in episodes {episodes}; largest roughness per call: {calls}"
+    )
     if args.out:
-        args.out.write_text(json.dumps({"spec": SPEC, "workers": args.workers, "threshold": args.threshold,
-                                        "noisy_frames": noisy, "calls": calls}, indent=1))
+        report = {
+            "spec": SPEC,
+            "workers": args.workers,
+            "noisy_frames": noisy,
+            "noisy_episodes": episodes,
+            "max_roughness_per_call": calls,
+        }
+        args.out.write_text(json.dumps(report, indent=1))
 
 
 if __name__ == "__main__":

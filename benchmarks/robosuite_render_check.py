@@ -87,8 +87,11 @@ def worker(index: int, seed: int, steps: int, start_together, one_at_a_time, res
         for k in CAMERAS:  # the mean pixel level of each frame: tells a blank or frozen image from a moved arm
             row[f"{name}_{k}_frame_means"] = [round(float(m), 2) for m in frames[k].mean(axis=(1, 2, 3))]
     if keep_frames:
-        row["frames"] = {f"{n}/{k}": f[k] for n, f in (("first", first), ("later", later), ("rendered", rendered))
-                         for k in CAMERAS}
+        row["frames"] = {
+            f"{n}/{k}": f[k]
+            for n, f in (("first", first), ("later", later), ("rendered", rendered))
+            for k in CAMERAS
+        }
     results.put(row)
 
 
@@ -107,7 +110,15 @@ def main(argv=None) -> None:
     procs = [
         ctx.Process(
             target=worker,
-            args=(i, args.first_seed + i, args.steps, start_together, one_at_a_time, results, bool(args.frames) and i == 0),
+            args=(
+                i,
+                args.first_seed + i,
+                args.steps,
+                start_together,
+                one_at_a_time,
+                results,
+                bool(args.frames) and i == 0,
+            ),
         )
         for i in range(args.workers)
     ]

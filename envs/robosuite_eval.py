@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 import pickle
 import subprocess
+import sys
 import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -33,6 +34,17 @@ STAGE_NAMES = {
     "PickPlace": ("reach", "grasp", "lift", "hover"),
     "Stack": ("reach", "lift", "stack"),
 }
+
+
+# A camera frame whose mean adjacent-pixel difference exceeds this many levels (0-255) is noise, not a scene: rendered
+# 84x84 Square views measure ~4, offscreen buffers read back undrawn ~75 (benchmarks/GPU.md, session 28).
+NOISE_LEVELS = 30.0
+
+
+def roughness(frames: np.ndarray) -> np.ndarray:
+    """Mean absolute difference of horizontally adjacent pixels. frames: (..., H, W, C) uint8 -> (...) levels."""
+    f = frames.astype(np.int16)
+    return np.abs(f[..., :, 1:, :] - f[..., :, :-1, :]).mean(axis=(-3, -2, -1))
 
 
 def camera_names(obs_keys: Sequence[str]) -> list[str]:
@@ -138,6 +150,9 @@ def evaluate_robosuite(
       action_to_env: (..., Da) policy actions -> (..., 7 * n_arms) absolute env actions.
       video_path: an mp4 of the first ``video_episodes`` episodes, one after another (``spec["video_camera"]``).
 
+    The summary's ``noisy_frames`` counts the camera frames given to the policy that were noise rather than a scene
+    (``roughness`` above ``NOISE_LEVELS``: an offscreen buffer read back undrawn, seen on the GPU machine's EGL
+    when 16 fresh processes rendered at once) and ``noisy_episodes`` lists their episodes; a warning says so.
     For tasks with staged rewards the summary adds ``stage_names``, ``episode_stage_max`` (per episode, the largest
     value of each term) and ``failed_stage_max_mean`` (their mean over the failed episodes: where failures stop).
     """
@@ -148,6 +163,14 @@ def evaluate_robosuite(
     success, lengths = [False] * n, [0] * n
     stage_max = [None] * n  # per episode: the largest staged rewards so far, if the task has them
     frames = [[] for _ in range(min(video_episodes, n))]  # per filmed episode
+    image_keys = [k for k in obs_keys if k.endswith("_image")]
+    noisy = [0] * n  # per episode: camera frames that were noise
+
+    def policy_obs(raw, e):  # the policy's keys of one robosuite observation, its noise frames counted
+        o = _policy_obs(raw, obs_keys)
+        noisy[e] += sum(int(roughness(o[k]) > NOISE_LEVELS) for k in image_keys)
+        return o
+
     running = {}  # worker index -> [episode index, the last To observations, steps taken]
     queued = iter(range(n))
     # the bar's postfix counts the successes so far, so a log cut off mid-evaluation still tells the score
@@ -161,7 +184,7 @@ def evaluate_robosuite(
             )
         for i, e in begun:
             reply = workers[i].receive()
-            running[i] = [e, [_policy_obs(reply["obs"], obs_keys)] * n_obs_steps, 0]
+            running[i] = [e, [policy_obs(reply["obs"], e)] * n_obs_steps, 0]
             if e < video_episodes:
                 frames[e].append(reply["frame"])
 
@@ -178,7 +201,7 @@ def evaluate_robosuite(
             for i in order:
                 reply = workers[i].receive()
                 slot = running[i]
-                slot[1] = (slot[1] + [_policy_obs(o, obs_keys) for o in reply["obs"]])[-n_obs_steps:]
+                slot[1] = (slot[1] + [policy_obs(o, slot[0]) for o in reply["obs"]])[-n_obs_steps:]
                 slot[2] += len(reply["obs"])
                 if slot[0] < video_episodes:
                     frames[slot[0]].extend(reply["frames"])
@@ -210,7 +233,16 @@ def evaluate_robosuite(
         "episode_max_reward": [float(s) for s in success],
         "episode_steps": lengths,
         "n_workers": len(workers),  # the first n_workers episodes start together, in lock-step
+        "noisy_frames": sum(noisy),
+        "noisy_episodes": [e for e in range(n) if noisy[e]],
     }
+    if sum(noisy):
+        print(
+            f"warning: {sum(noisy)} camera frames in {len(summary['noisy_episodes'])} episodes (first: episode "
+            f"{summary['noisy_episodes'][0]}) were noise, not a rendered scene: the offscreen rendering failed "
+            "there, so those episodes do not score the policy",
+            file=sys.stderr,
+        )
     if all(m is not None for m in stage_max):
         stages = np.asarray(stage_max, np.float64)  # (n, n_terms)
         failed = stages[~np.asarray(success, bool)]

@@ -205,3 +205,100 @@ def test_worker_that_discards_its_first_env_starts_the_same_episode(monkeypatch)
     assert plain.keys() == discarded.keys() and plain["object-state"].shape == (14,)
     for key in plain:
         np.testing.assert_array_equal(plain[key], discarded[key], err_msg=key)
+
+
+def test_roughness_of_known_images():
+    """Mean |difference| of horizontally adjacent pixels, against images whose value is known by construction."""
+    from envs.robosuite_eval import NOISE_LEVELS, roughness
+
+    ramp = np.broadcast_to((3 * np.arange(84, dtype=np.uint8))[None, :, None], (84, 84, 3))  # +3 per column
+    stripes = np.broadcast_to((255 * (np.arange(84) % 2)).astype(np.uint8)[None, :, None], (84, 84, 3))
+    np.testing.assert_allclose(
+        roughness(np.stack([np.full((84, 84, 3), 7, np.uint8), ramp, stripes])), [0, 3, 255]
+    )
+    # Uniform noise: E|U - V| for independent uniform integers 0..255 is (256**2 - 1) / (3 * 256) = 85.3; over
+    # 84 * 83 * 3 differences (std ~60 each, neighbours correlated) the mean is within ~3 levels of it.
+    noise = np.random.default_rng(0).integers(0, 256, (84, 84, 3), dtype=np.uint8)
+    assert abs(float(roughness(noise)) - (256**2 - 1) / (3 * 256)) < 3.0 and roughness(noise) > NOISE_LEVELS
+
+
+def test_evaluation_counts_noise_frames(monkeypatch, capsys):
+    """evaluate_robosuite with stand-in workers whose camera frames are noise on seed 1's second and third steps: the
+    summary counts those camera frames and names the episode, and a warning says so."""
+    from envs import robosuite_eval
+
+    scene = np.broadcast_to(np.arange(84, dtype=np.uint8)[None, :, None], (84, 84, 3))  # roughness 1
+    noise = np.random.default_rng(0).integers(0, 256, (84, 84, 3), dtype=np.uint8)
+
+    class FakeWorker:
+        def __init__(self, python=None):
+            self.seed, self.steps = None, 0
+
+        def obs(self):
+            bad = self.seed == 1 and self.steps in (2, 3)
+            return {"agentview_image": noise if bad else scene, "robot0_eef_pos": np.zeros(3, np.float32)}
+
+        def send(self, *request):
+            self.request = request
+
+        def receive(self):
+            kind, *args = self.request
+            if kind == "make":
+                self.seed, self.steps = args[1], 0
+                return {"obs": self.obs(), "frame": None}
+            obs = []
+            for _ in args[0]:
+                self.steps += 1
+                obs.append(self.obs())
+            return {"obs": obs, "frames": [], "success": False, "stages": None}
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(robosuite_eval, "Worker", FakeWorker)
+    result = robosuite_eval.evaluate_robosuite(
+        lambda obs: np.zeros((len(obs["robot0_eef_pos"]), 4, 7)),
+        [0, 1, 2],
+        {},
+        ("agentview_image", "robot0_eef_pos"),
+        2,
+        4,
+        8,
+        lambda a: a,
+        n_workers=2,
+    )
+    assert result["noisy_frames"] == 2 and result["noisy_episodes"] == [1]
+    assert "warning: 2 camera frames in 1 episodes (first: episode 1) were noise" in capsys.readouterr().err
+
+
+def test_check_images_flags_noise_frames_and_rejects_other_files(tmp_path):
+    """tools/check_images.py on files the test writes: the noise frame is found (demo, step), the exit code is 1, a
+    clean file exits 0, and a file that is not a robomimic image dataset gets one line naming it."""
+    import h5py
+
+    clean, noisy, lowdim = tmp_path / "clean.hdf5", tmp_path / "noisy.hdf5", tmp_path / "lowdim.hdf5"
+    scene = np.broadcast_to(np.arange(84, dtype=np.uint8)[None, :, None], (5, 84, 84, 3)).copy()
+    for path, bad in ((clean, None), (noisy, ("demo_10", 3))):
+        with h5py.File(path, "w") as f:
+            for demo in ("demo_2", "demo_10"):
+                frames = scene.copy()
+                if bad and demo == bad[0]:
+                    frames[bad[1]] = np.random.default_rng(0).integers(0, 256, (84, 84, 3))
+                f[f"data/{demo}/obs/agentview_image"] = frames
+                f[f"data/{demo}/obs/robot0_eef_pos"] = np.zeros((5, 3), np.float32)
+    with h5py.File(lowdim, "w") as f:
+        f["data/demo_0/obs/robot0_eef_pos"] = np.zeros((5, 3), np.float32)
+
+    def run(*args):
+        return subprocess.run(
+            [sys.executable, "tools/check_images.py", *map(str, args)], check=False, capture_output=True, text=True
+        )
+
+    assert run(clean).returncode == 0
+    flagged = run(noisy, "--out", tmp_path / "report.json")
+    assert flagged.returncode == 1 and "1 of 10 frames flagged, in 1 demos" in flagged.stdout
+    report = json.loads((tmp_path / "report.json").read_text())["cameras"]["agentview_image"]
+    assert report["first"][0][:2] == ["demo_10", 3] and report["first"][0][2] > 80
+    rejected = run(lowdim)
+    assert rejected.returncode == 1 and rejected.stderr.strip().count("\n") == 0
+    assert "lowdim.hdf5: no camera observations" in rejected.stderr

@@ -19,11 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-def roughness(frames: np.ndarray) -> np.ndarray:
-    """Mean absolute difference of horizontally adjacent pixels, per frame. frames: (T, H, W, C) uint8 -> (T,) levels."""
-    f = frames.astype(np.int16)
-    return np.abs(f[:, :, 1:] - f[:, :, :-1]).mean(axis=(1, 2, 3))
+from envs.robosuite_eval import NOISE_LEVELS, roughness
 
 
 def check(path: Path, threshold: float) -> dict:
@@ -55,7 +53,12 @@ def check(path: Path, threshold: float) -> dict:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("dataset", type=Path, help="robomimic-layout hdf5 file")
-    p.add_argument("--threshold", type=float, default=30.0, help="flag above this many levels (default 30)")
+    p.add_argument(
+        "--threshold",
+        type=float,
+        default=NOISE_LEVELS,
+        help=f"flag above this many levels (default {NOISE_LEVELS:g})",
+    )
     p.add_argument("--out", type=Path, default=None, help="JSON report")
     args = p.parse_args(argv)
     if not args.dataset.is_file():
@@ -65,10 +68,14 @@ def main(argv=None) -> None:
     except (ValueError, OSError) as e:
         sys.exit(f"check_images: {e}")
     for key, e in report.items():
-        print(f"{key}: {e['flagged']} of {e['frames']} frames flagged, in {e['demos_flagged']} demos; first: {e['first']}")
+        print(
+            f"{key}: {e['flagged']} of {e['frames']} frames flagged, in {e['demos_flagged']} demos; first: {e['first']}"
+        )
     if args.out:
         tmp = args.out.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"dataset": str(args.dataset), "threshold": args.threshold, "cameras": report}, indent=1))
+        tmp.write_text(
+            json.dumps({"dataset": str(args.dataset), "threshold": args.threshold, "cameras": report}, indent=1)
+        )
         tmp.replace(args.out)
     sys.exit(1 if any(e["flagged"] for e in report.values()) else 0)
 
