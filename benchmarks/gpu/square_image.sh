@@ -17,8 +17,8 @@
 # EXTRA="--config.key=value ..." adds config overrides, e.g. the object state as a diagnostic input:
 # EXTRA="--config.policy.lowdim_keys=('object','robot0_eef_pos','robot0_eef_quat','robot0_gripper_qpos')".
 # Every evaluation worker throws away its first env, as the demos' rendering does (envs/robosuite_worker.py);
-# DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV=0 keeps it, e.g. for the WORKERS2 evaluation (benchmarks/GPU.md, next runs, item 1).
-# Usage: [INT8=1] [WORKERS2=N] [BATCH=N] [EXTRA=...] bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
+# DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV=0 keeps it (session 28's A/B: the same 50 episodes on a warm machine).
+# Usage: [INT8=1] [WORKERS2=N] [BATCH=N] [EXTRA=...] [RENDER_CHECK=1] bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
 SHA=$1; STEPS=${2:-30000}; LIMIT=${3:-0}; ROOT=$PWD
 [[ $SHA =~ ^[0-9a-f]{7,40}$ && $STEPS =~ ^[0-9]+$ && $LIMIT =~ ^[0-9]+$ && ( -z $BATCH || $BATCH =~ ^[1-9][0-9]*$ ) ]] \
   || { echo "usage: [INT8=1] [BATCH=N] square_image.sh SHA [STEPS] [LIMIT_S] (got: $*, BATCH=$BATCH)"; exit 2; }
@@ -32,10 +32,20 @@ demos() { python tools/make_demos.py --task=square --workers=16 --compression=no
 [ -f /tmp/sqimg/demos.hdf5 ] || [ ! -f .carry_sq/square_lowdim.hdf5 ] || demos --images_from=.carry_sq/square_lowdim.hdf5
 [ -f /tmp/sqimg/demos.hdf5 ] || demos --n=200 --images --seed=1000  # no carried demos, or rendering them failed
 cp /tmp/sqimg/demos.json $OUT/square_image_demos.json
+# Once per set of demos (~3 s): no noise frame in them (tools/check_images.py; none in session 28's)
+[ -f /tmp/sqimg/demo_images_check.json ] || python tools/check_images.py /tmp/sqimg/demos.hdf5 \
+  --out=/tmp/sqimg/demo_images_check.json | sed 's/; first: \[\]//'
+cp /tmp/sqimg/demo_images_check.json $OUT/
 echo "=== demos done at $SECONDS s"
-# Once per machine (~40 s): do camera images depend on how the env started? (benchmarks/gpu/render_check.sh)
-[ -f /tmp/sqimg/render_check.json ] || bash benchmarks/gpu/render_check.sh /tmp/sqimg/render_check.json
-cp /tmp/sqimg/render_check.json $OUT/ 2>/dev/null
+# RENDER_CHECK=1, once per machine (~40 s): do camera images depend on how the env started? (render_check.sh)
+[ "${RENDER_CHECK:-0}" = 1 ] && { [ -f /tmp/sqimg/render_check.json ] \
+  || bash benchmarks/gpu/render_check.sh /tmp/sqimg/render_check.json; cp /tmp/sqimg/render_check*.* $OUT/; }
+# A call that only evaluates first makes 16 robosuite envs at once and measures their frames (~25 s,
+# benchmarks/robosuite_eval_image_check.py). In session 28 the first envs that 16 processes made together rendered
+# noise in each machine's first call, not in later calls (GPU.md); this takes such a round before the evaluation's.
+# The evaluation's own noisy_frames count says whether it saw any noise all the same.
+[ -d /tmp/sqimg/w/checkpoints/$STEPS ] && timeout 60 python benchmarks/robosuite_eval_image_check.py --episodes=16 \
+  --steps=16 --out=$OUT/eval_image_check.json 2>&1 | grep "noise frames"
 # Training must checkpoint (~15 s for 4 GB) before the call's 590 s timeout, however long the demos took.
 [ $LIMIT -gt 0 ] && LIMIT=$(( LIMIT < 555 - SECONDS ? LIMIT : 555 - SECONDS ))
 timeout $((590 - SECONDS)) python benchmarks/robomimic_score.py --config=configs/square.py:image \
