@@ -88,6 +88,9 @@ def main(argv):
         "eval_wall_s": evaluation.get("eval_wall_s"),
         "n_workers": evaluation.get("n_workers"),
         "first_call_drift": evaluation.get("first_call_drift"),  # 0.0: the first policy call recomputes the same
+        # camera frames that were noise, not a scene (envs/robosuite_eval.py); 0 unless the rendering failed
+        "noisy_frames": evaluation.get("noisy_frames"),
+        "noisy_episodes": evaluation.get("noisy_episodes"),
         "batch_size": config.train.batch_size,
         "sampler": config.diffusion.sampler,
         "num_inference_steps": config.diffusion.num_inference_steps,
@@ -97,7 +100,7 @@ def main(argv):
         **train.provenance(_COMMIT.value),
     }
     train.write_json_atomic(Path(_RESULT.value), result)
-    lists = ("seeds", "episode_success", "episode_stage_max")
+    lists = ("seeds", "episode_success", "episode_stage_max", "noisy_episodes")
     print(json.dumps({k: v for k, v in result.items() if k not in lists}, indent=2))
 
 
