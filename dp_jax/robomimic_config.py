@@ -93,7 +93,8 @@ def make_config(task: str, variant: str) -> ml_collections.ConfigDict:
     c.policy.unet.n_groups = 8
     c.policy.unet.diffusion_step_embed_dim = 128 if image else 256
     # How the U-Net's convolutions become GEMMs ("im2col" or "shift_add", dp_jax.models.unet1d.correlate1d): the
-    # same arithmetic, different GPU kernels; "shift_add" stays off until timed on a GPU (benchmarks/NOTES.md).
+    # same arithmetic, different GPU kernels. On an H100 shift_add made the bf16 two-view policy call 9% faster and
+    # the int8 one and the training step no faster (benchmarks/NOTES.md, session 28).
     c.policy.unet.conv_impl = "im2col"
     c.policy.transformer = ml_collections.ConfigDict()
     c.policy.transformer.n_layer = 8
