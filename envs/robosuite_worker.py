@@ -19,10 +19,11 @@ an empty camera_names list makes a low-dim env without any rendering (no OpenGL 
 A process makes, resets and closes one env before its first real one, so that no episode runs on the first env (and
 first offscreen rendering context) of a process. That is how the demos' images are rendered: ``render_states``
 (envs/robosuite_expert.py) loads each recorded model with ``reset_from_xml_string``, which closes the process's
-first env, context included, before any frame. In an evaluation without it, the first round (one episode per
-worker, all started together in fresh processes) would be the only episodes rendered in a first context; on the
-GPU machine one such round failed 14 of 16 episodes while the rest succeeded 32 of 34 (benchmarks/GPU.md,
-session 25). DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV=0 turns it off (for the A/B; one make and reset fewer per worker).
+first env, context included, before any frame. On the GPU machine (NVIDIA EGL) the first envs that 16 fresh
+processes made at once rendered noise after their reset frame, in a freshly started machine's first call, and not on
+a warm machine (benchmarks/NOTES.md, session 28); whether this throw-away prevents that was not separated from the
+machine having rendered once. The evaluation counts noise frames either way (envs/robosuite_eval.py).
+DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV=0 turns it off (for the A/B; one make and reset fewer per worker).
 Control: OSC_POSE with absolute position + axis-angle targets in the world frame (robomimic's
 ``control_delta=False``), gripper in [-1, 1].
 """
