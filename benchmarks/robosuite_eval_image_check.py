@@ -4,10 +4,12 @@ r"""Are the evaluation's camera images clean when 16 workers make their envs at 
 
 benchmarks/robosuite_render_check.py found noise frames (an offscreen buffer read back undrawn; mean adjacent-pixel
 difference ~75 levels against ~4 for a rendered scene) in every env that 16 processes made at the same instant on the
-GPU machine (session 28), but not with 1 or 4 processes, nor in the demos rendered there. This runs the evaluation
-itself (envs.robosuite_eval.evaluate_robosuite, Square with the policy's two 84x84 cameras) with a policy that holds
-the gripper over its starting position. Prints and writes the evaluation's count of noise frames and, per policy
-call, the largest roughness (envs.robosuite_eval.roughness) of the frames the policy was given.
+GPU machine, in a freshly started machine's first call (session 28), but not with 1 or 4 processes, nor in the demos
+rendered there. This runs the evaluation itself (envs.robosuite_eval.evaluate_robosuite, Square with the policy's two
+84x84 cameras) with a policy that holds the gripper over its starting position. The workers render noise frames again
+(envs/robosuite_worker.py); this prints and writes how many they rendered again (rerendered_frames), how many reached
+the policy as noise all the same (noisy_frames: 0 if rendering again cures it) and, per policy call, the largest
+roughness (envs.robosuite_worker.roughness) of the frames the policy was given.
 """
 
 from __future__ import annotations
@@ -21,7 +23,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from envs.robosuite_eval import NOISE_LEVELS, evaluate_robosuite, roughness
+from envs.robosuite_eval import evaluate_robosuite
+from envs.robosuite_worker import NOISE_LEVELS, roughness
 
 SPEC = {
     "env_name": "NutAssemblySquare",
@@ -61,14 +64,16 @@ def main(argv=None) -> None:
         n_workers=args.workers,
         progress=True,
     )
-    noisy, episodes = summary["noisy_frames"], summary["noisy_episodes"]
+    noisy, episodes, again = summary["noisy_frames"], summary["noisy_episodes"], summary["rerendered_frames"]
     print(
-        f"{noisy} noise frames (above {NOISE_LEVELS:g} levels) in episodes {episodes}; largest roughness per call: {calls}"
+        f"{again} frames rendered again; {noisy} noise frames (above {NOISE_LEVELS:g} levels) reached the policy, in "
+        f"episodes {episodes}; largest roughness per call: {calls}"
     )
     if args.out:
         report = {
             "spec": SPEC,
             "workers": args.workers,
+            "rerendered_frames": again,
             "noisy_frames": noisy,
             "noisy_episodes": episodes,
             "max_roughness_per_call": calls,

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from envs.robosuite_setup import robosuite_python, worker_env
+from envs.robosuite_worker import NOISE_LEVELS, roughness
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 # Policy observation key -> robosuite observation key, where they differ (robomimic renamed object-state).
@@ -34,17 +35,6 @@ STAGE_NAMES = {
     "PickPlace": ("reach", "grasp", "lift", "hover"),
     "Stack": ("reach", "lift", "stack"),
 }
-
-
-# A camera frame whose mean adjacent-pixel difference exceeds this many levels (0-255) is noise, not a scene: rendered
-# 84x84 Square views measure ~4, offscreen buffers read back undrawn ~75 (benchmarks/GPU.md, session 28).
-NOISE_LEVELS = 30.0
-
-
-def roughness(frames: np.ndarray) -> np.ndarray:
-    """Mean absolute difference of horizontally adjacent pixels. frames: (..., H, W, C) uint8 -> (...) levels."""
-    f = frames.astype(np.int16)
-    return np.abs(f[..., :, 1:, :] - f[..., :, :-1, :]).mean(axis=(-3, -2, -1))
 
 
 def camera_names(obs_keys: Sequence[str]) -> list[str]:
@@ -150,9 +140,9 @@ def evaluate_robosuite(
       action_to_env: (..., Da) policy actions -> (..., 7 * n_arms) absolute env actions.
       video_path: an mp4 of the first ``video_episodes`` episodes, one after another (``spec["video_camera"]``).
 
-    The summary's ``noisy_frames`` counts the camera frames given to the policy that were noise rather than a scene
-    (``roughness`` above ``NOISE_LEVELS``: an offscreen buffer read back undrawn, seen on the GPU machine's EGL
-    when 16 fresh processes rendered at once) and ``noisy_episodes`` lists their episodes; a warning says so.
+    The summary's ``rerendered_frames`` counts the camera frames the workers rendered again because they were noise
+    (envs/robosuite_worker.py), ``noisy_frames`` those given to the policy as noise all the same, and
+    ``noisy_episodes`` lists the latter's episodes, of which a warning tells.
     For tasks with staged rewards the summary adds ``stage_names``, ``episode_stage_max`` (per episode, the largest
     value of each term) and ``failed_stage_max_mean`` (their mean over the failed episodes: where failures stop).
     """
@@ -165,6 +155,7 @@ def evaluate_robosuite(
     frames = [[] for _ in range(min(video_episodes, n))]  # per filmed episode
     image_keys = [k for k in obs_keys if k.endswith("_image")]
     noisy = [0] * n  # per episode: camera frames that were noise
+    rerendered = [0] * n  # per episode: camera frames the worker rendered again
 
     def policy_obs(raw, e):  # the policy's keys of one robosuite observation, its noise frames counted
         o = _policy_obs(raw, obs_keys)
@@ -184,6 +175,7 @@ def evaluate_robosuite(
             )
         for i, e in begun:
             reply = workers[i].receive()
+            rerendered[e] += reply["rerendered"]
             running[i] = [e, [policy_obs(reply["obs"], e)] * n_obs_steps, 0]
             if e < video_episodes:
                 frames[e].append(reply["frame"])
@@ -201,6 +193,7 @@ def evaluate_robosuite(
             for i in order:
                 reply = workers[i].receive()
                 slot = running[i]
+                rerendered[slot[0]] += reply["rerendered"]
                 slot[1] = (slot[1] + [policy_obs(o, slot[0]) for o in reply["obs"]])[-n_obs_steps:]
                 slot[2] += len(reply["obs"])
                 if slot[0] < video_episodes:
@@ -233,6 +226,7 @@ def evaluate_robosuite(
         "episode_max_reward": [float(s) for s in success],
         "episode_steps": lengths,
         "n_workers": len(workers),  # the first n_workers episodes start together, in lock-step
+        "rerendered_frames": sum(rerendered),
         "noisy_frames": sum(noisy),
         "noisy_episodes": [e for e in range(n) if noisy[e]],
     }

@@ -5,9 +5,10 @@ numpy < 2; see envs/robosuite_eval.py). Requests and replies are pickled tuples 
 of the protocol below; anything robosuite prints goes to stderr.
 
   ("make", spec, seed)        a fresh env seeded with ``seed`` (robosuite draws its initial state from it);
-                              -> {"obs": {key: array}, "frame": (H, W, 3) uint8 | None}
+                              -> {"obs": {key: array}, "frame": (H, W, 3) uint8 | None, "rerendered": int}
   ("step", actions, render)   run the (k, action_dim) absolute actions, stopping early at success;
                               -> {"obs": [per-step obs], "success": bool, "frames": [...], "state": (S,),
+                                  "rerendered": camera frames rendered again over the chunk,
                                   "stages": the chunk's largest staged rewards (robosuite's ``staged_rewards()``;
                                   Square and Can: reach, grasp, lift, hover), or None for tasks without them}
   ("state",)                  -> the flattened MuJoCo state (robosuite's ``sim.get_state().flatten()``)
@@ -16,14 +17,11 @@ of the protocol below; anything robosuite prints goes to stderr.
 
 spec: {"env_name", "robots", "camera_names", "image_size", "control_freq", "video_camera", "video_size"};
 an empty camera_names list makes a low-dim env without any rendering (no OpenGL needed).
-A process makes, resets and closes one env before its first real one, so that no episode runs on the first env (and
-first offscreen rendering context) of a process. That is how the demos' images are rendered: ``render_states``
-(envs/robosuite_expert.py) loads each recorded model with ``reset_from_xml_string``, which closes the process's
-first env, context included, before any frame. On the GPU machine (NVIDIA EGL) the first envs that 16 fresh
-processes made at once rendered noise after their reset frame, in a freshly started machine's first call, and not on
-a warm machine (benchmarks/NOTES.md, session 28); whether this throw-away prevents that was not separated from the
-machine having rendered once. The evaluation counts noise frames either way (envs/robosuite_eval.py).
-DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV=0 turns it off (for the A/B; one make and reset fewer per worker).
+Camera frames that are noise rather than a scene (``roughness`` above ``NOISE_LEVELS``: an offscreen buffer read
+back undrawn) are rendered again, up to ``RERENDER_TRIES`` times, and the reply's ``rerendered`` counts them. On the
+GPU machine (NVIDIA EGL) the first envs that 16 processes made at once in a freshly started machine's first call
+returned noise after their reset frame, with or without a throw-away env made first, while the demos' rendering
+never did (benchmarks/NOTES.md, session 28). Whether rendering again cures it is not yet measured there.
 Control: OSC_POSE with absolute position + axis-angle targets in the world frame (robomimic's
 ``control_delta=False``), gripper in [-1, 1].
 """
@@ -66,8 +64,41 @@ def make_env(spec: dict, seed: int):
     )
 
 
-def _obs(raw: dict) -> dict:
-    return {k: np.asarray(v) for k, v in raw.items()}
+# A camera frame whose mean adjacent-pixel difference exceeds this many levels (0-255) is noise, not a scene: rendered
+# 84x84 Square views measure ~4, offscreen buffers read back undrawn ~75, uniform noise 85.3.
+NOISE_LEVELS = 30.0
+RERENDER_TRIES = 3
+
+
+def roughness(frames: np.ndarray) -> np.ndarray:
+    """Mean absolute difference of horizontally adjacent pixels. frames: (..., H, W, C) uint8 -> (...) levels."""
+    f = frames.astype(np.int16)
+    return np.abs(f[..., :, 1:, :] - f[..., :, :-1, :]).mean(axis=(-3, -2, -1))
+
+
+def render_camera(env, camera: str, size: int) -> np.ndarray:
+    """``camera``'s frame of the current state as robosuite's ``<camera>_image`` observation gives it (the sensor's
+    own render call and row order), without touching the observables' sampling: (size, size, 3) uint8."""
+    from robosuite import macros
+    from robosuite.utils.mjcf_utils import IMAGE_CONVENTION_MAPPING
+
+    frame = env.sim.render(camera_name=camera, width=size, height=size)
+    return np.ascontiguousarray(frame[:: IMAGE_CONVENTION_MAPPING[macros.IMAGE_CONVENTION]])
+
+
+def _obs(env, raw: dict, spec: dict) -> tuple[dict, int]:
+    """A robosuite observation as numpy arrays, its noise camera frames rendered again (``render_camera``) ->
+    (obs, frames rendered again). A frame still noise after ``RERENDER_TRIES`` renderings is returned as it is."""
+    obs = {k: np.asarray(v) for k, v in raw.items()}
+    rerendered = 0
+    for camera in spec["camera_names"]:
+        key = f"{camera}_image"
+        for _ in range(RERENDER_TRIES):
+            if roughness(obs[key]) <= NOISE_LEVELS:
+                break
+            obs[key] = render_camera(env, camera, spec["image_size"])
+            rerendered += 1
+    return obs, rerendered
 
 
 def _frame(env, spec: dict):
@@ -115,19 +146,18 @@ def serve(inp, out) -> None:
             if env is not None:
                 env.close()
             spec, seed = request[1], request[2]
-            if env is None and os.environ.get("DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV", "1") != "0":
-                discarded = make_env(spec, seed)
-                discarded.reset()
-                discarded.close()
             env = make_env(spec, seed)
-            reply = {"obs": _obs(env.reset()), "frame": _frame(env, spec)}
+            obs, rerendered = _obs(env, env.reset(), spec)
+            reply = {"obs": obs, "frame": _frame(env, spec), "rerendered": rerendered}
         elif op == "step":
             actions, render = request[1], request[2]
-            obs, frames, success, stages = [], [], False, None
+            obs, frames, success, stages, rerendered = [], [], False, None, 0
             staged = getattr(env, "staged_rewards", None)  # the tasks with a staged reward (Square, Can, Stack)
             for action in actions:
                 raw, _, _, _ = env.step(np.asarray(action, np.float64))
-                obs.append(_obs(raw))
+                step_obs, n = _obs(env, raw, spec)
+                obs.append(step_obs)
+                rerendered += n
                 if render:
                     frames.append(_frame(env, spec))
                 if staged is not None:
@@ -142,6 +172,7 @@ def serve(inp, out) -> None:
                 "frames": frames,
                 "state": env.sim.get_state().flatten(),
                 "stages": None if stages is None else stages.tolist(),
+                "rerendered": rerendered,
             }
         elif op == "state":
             reply = env.sim.get_state().flatten()

@@ -13,7 +13,7 @@ import pytest
 
 from dp_jax import checkpoint, evaluate, normalizer, robomimic_config, training
 from dp_jax.policy import DiffusionPolicy
-from envs.robosuite_setup import has_robosuite, robosuite_python
+from envs.robosuite_setup import has_robosuite, robosuite_python, worker_env
 
 PYTHON = robosuite_python()
 
@@ -135,14 +135,18 @@ def test_evaluation_gives_a_finished_workers_slot_to_the_next_seed(monkeypatch, 
             kind, *args = self.request
             if kind == "make":
                 self.seed, self.steps = args[1], 0
-                return {"obs": {"robot0_eef_pos": np.full(3, self.seed, np.float32)}, "frame": None}
+                return {
+                    "obs": {"robot0_eef_pos": np.full(3, self.seed, np.float32)},
+                    "frame": None,
+                    "rerendered": 0,
+                }
             self.steps += len(args[0])
             done = self.seed % 2 == 0 and self.steps >= 8 * (self.seed % 5 + 1)
             obs = {"robot0_eef_pos": np.full(3, self.seed, np.float32)}
             # staged rewards that peak (seed / 10) in the second chunk and fall after it
             peak = self.seed / 10 if self.steps == 16 else self.seed / 100
             stages = [peak, 0.35 * (self.steps == 16), 0.0, 0.0]
-            return {"obs": [obs] * len(args[0]), "frames": [], "success": done, "stages": stages}
+            return {"obs": [obs] * len(args[0]), "frames": [], "success": done, "stages": stages, "rerendered": 0}
 
         def close(self):
             pass
@@ -174,42 +178,72 @@ def test_evaluation_gives_a_finished_workers_slot_to_the_next_seed(monkeypatch, 
     assert len(calls) < rounds and sum(map(len, calls)) == sum(lengths) // 8
 
 
-@pytest.mark.robosuite
-@pytest.mark.usefixtures("robosuite_interpreter")
-def test_worker_that_discards_its_first_env_starts_the_same_episode(monkeypatch):
-    from envs.robosuite_eval import Worker
+def test_worker_renders_noise_frames_again(monkeypatch):
+    """The worker's observation: a noise camera frame is replaced by a fresh rendering of that camera (only that
+    camera's) and counted; a frame that stays noise is given up after RERENDER_TRIES renderings; clean frames and
+    low-dim envs cost no rendering."""
+    from envs import robosuite_worker
 
-    # No cameras, so no OpenGL in CI; the seeding that the throw-away env must not disturb is the same either way.
-    spec = {
-        "env_name": "NutAssemblySquare",
-        "robots": ["Panda"],
-        "camera_names": [],
-        "image_size": 84,
-        "control_freq": 20,
-    }
+    scene = np.broadcast_to(np.arange(84, dtype=np.uint8)[None, :, None], (84, 84, 3))  # roughness 1
+    noise = np.random.default_rng(0).integers(0, 256, (84, 84, 3), dtype=np.uint8)
+    spec = {"camera_names": ["agentview", "robot0_eye_in_hand"], "image_size": 84}
+    renders = []  # the frames successive renderings of the agentview camera return
 
-    def first_obs_and_state() -> dict:
-        worker = Worker(PYTHON)
-        try:
-            worker.send("make", spec, 100_000)
-            reply = worker.receive()["obs"]
-            worker.send("state")
-            return dict(reply, state=worker.receive())
-        finally:
-            worker.close()
+    def render_camera(env, camera, size):
+        assert camera == "agentview" and size == 84
+        return renders.pop(0)
 
-    monkeypatch.setenv("DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV", "0")
-    plain = first_obs_and_state()
-    monkeypatch.delenv("DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV")  # the default: the first env is thrown away
-    discarded = first_obs_and_state()
-    assert plain.keys() == discarded.keys() and plain["object-state"].shape == (14,)
-    for key in plain:
-        np.testing.assert_array_equal(plain[key], discarded[key], err_msg=key)
+    monkeypatch.setattr(robosuite_worker, "render_camera", render_camera)
+    raw = {"agentview_image": noise, "robot0_eye_in_hand_image": scene, "robot0_eef_pos": np.zeros(3)}
+    obs, n = robosuite_worker._obs(None, dict(raw, agentview_image=scene), spec)
+    assert n == 0
+    renders[:] = [noise, scene]  # the first rendering again is noise too, the second a scene
+    obs, n = robosuite_worker._obs(None, raw, spec)
+    assert n == 2 and not renders
+    np.testing.assert_array_equal(obs["agentview_image"], scene)
+    np.testing.assert_array_equal(obs["robot0_eye_in_hand_image"], scene)  # never rendered: the stub asserts so
+    renders[:] = [noise] * robosuite_worker.RERENDER_TRIES
+    obs, n = robosuite_worker._obs(None, raw, spec)
+    assert n == robosuite_worker.RERENDER_TRIES and not renders
+    np.testing.assert_array_equal(obs["agentview_image"], noise)
+    assert robosuite_worker._obs(None, {"robot0_eef_pos": np.zeros(3)}, {"camera_names": []})[1] == 0
+
+
+@pytest.mark.render
+def test_render_camera_gives_the_camera_observation(tmp_path):
+    """render_camera (the worker's rendering again) against robosuite's own camera observations, at the reset and
+    after steps that move the arm: the same pixels, and the observations after it unchanged (it leaves the
+    observables' sampling alone). Needs OpenGL; runs under the robosuite interpreter."""
+    script = tmp_path / "check.py"
+    script.write_text(
+        """
+import numpy as np
+from envs.robosuite_worker import make_env, render_camera
+spec = {"env_name": "NutAssemblySquare", "robots": ["Panda"], "camera_names": ["agentview", "robot0_eye_in_hand"],
+        "image_size": 84, "control_freq": 20}
+def episode(render):
+    env = make_env(spec, 100000)
+    obs, seen = env.reset(), []
+    action = np.r_[obs["robot0_eef_pos"] + [0.05, 0, 0], np.pi, 0, 0, -1.0]
+    for _ in range(4):
+        for camera in spec["camera_names"] if render else ():
+            assert np.array_equal(render_camera(env, camera, 84), obs[camera + "_image"]), camera
+        seen.append({k: np.array(v) for k, v in obs.items()})
+        obs = env.step(action)[0]
+    env.close()
+    return seen
+for plain, rendered in zip(episode(False), episode(True)):
+    assert all(np.array_equal(plain[k], rendered[k]) for k in plain)
+print("same")
+"""
+    )
+    run = subprocess.run([PYTHON, str(script)], check=False, capture_output=True, text=True, env=worker_env())
+    assert run.stdout.strip().endswith("same"), run.stderr[-2000:]
 
 
 def test_roughness_of_known_images():
     """Mean |difference| of horizontally adjacent pixels, against images whose value is known by construction."""
-    from envs.robosuite_eval import NOISE_LEVELS, roughness
+    from envs.robosuite_worker import NOISE_LEVELS, roughness
 
     ramp = np.broadcast_to((3 * np.arange(84, dtype=np.uint8))[None, :, None], (84, 84, 3))  # +3 per column
     stripes = np.broadcast_to((255 * (np.arange(84) % 2)).astype(np.uint8)[None, :, None], (84, 84, 3))
@@ -223,8 +257,9 @@ def test_roughness_of_known_images():
 
 
 def test_evaluation_counts_noise_frames(monkeypatch, capsys):
-    """evaluate_robosuite with stand-in workers whose camera frames are noise on seed 1's second and third steps: the
-    summary counts those camera frames and names the episode, and a warning says so."""
+    """evaluate_robosuite with stand-in workers whose camera frames are noise on seed 1's second and third steps (and
+    that say they rendered 5 frames again in seed 2's episode): the summary counts both, names the noisy episode, and a
+    warning says so."""
     from envs import robosuite_eval
 
     scene = np.broadcast_to(np.arange(84, dtype=np.uint8)[None, :, None], (84, 84, 3))  # roughness 1
@@ -245,12 +280,13 @@ def test_evaluation_counts_noise_frames(monkeypatch, capsys):
             kind, *args = self.request
             if kind == "make":
                 self.seed, self.steps = args[1], 0
-                return {"obs": self.obs(), "frame": None}
+                return {"obs": self.obs(), "frame": None, "rerendered": 0}
             obs = []
             for _ in args[0]:
                 self.steps += 1
                 obs.append(self.obs())
-            return {"obs": obs, "frames": [], "success": False, "stages": None}
+            again = 5 if self.seed == 2 and self.steps == 4 else 0
+            return {"obs": obs, "frames": [], "success": False, "stages": None, "rerendered": again}
 
         def close(self):
             pass
@@ -267,7 +303,7 @@ def test_evaluation_counts_noise_frames(monkeypatch, capsys):
         lambda a: a,
         n_workers=2,
     )
-    assert result["noisy_frames"] == 2 and result["noisy_episodes"] == [1]
+    assert result["noisy_frames"] == 2 and result["noisy_episodes"] == [1] and result["rerendered_frames"] == 5
     assert "warning: 2 camera frames in 1 episodes (first: episode 1) were noise" in capsys.readouterr().err
 
 

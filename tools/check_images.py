@@ -21,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from envs.robosuite_eval import NOISE_LEVELS, roughness
+from envs.robosuite_worker import NOISE_LEVELS, roughness
 
 
 def check(path: Path, threshold: float) -> dict:

@@ -16,8 +16,8 @@
 # samples per second (benchmarks/NOTES.md, session 14), so half the steps see as many epochs in ~60% of the time.
 # EXTRA="--config.key=value ..." adds config overrides, e.g. the object state as a diagnostic input:
 # EXTRA="--config.policy.lowdim_keys=('object','robot0_eef_pos','robot0_eef_quat','robot0_gripper_qpos')".
-# Every evaluation worker throws away its first env, as the demos' rendering does (envs/robosuite_worker.py);
-# DP_JAX_ROBOSUITE_DISCARD_FIRST_ENV=0 keeps it (session 28's A/B: the same 50 episodes on a warm machine).
+# The evaluation's results count the camera frames rendered again and any that reached the policy as noise
+# (rerendered_frames, noisy_frames: envs/robosuite_eval.py).
 # Usage: [INT8=1] [WORKERS2=N] [BATCH=N] [EXTRA=...] [RENDER_CHECK=1] bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
 SHA=$1; STEPS=${2:-30000}; LIMIT=${3:-0}; ROOT=$PWD
 [[ $SHA =~ ^[0-9a-f]{7,40}$ && $STEPS =~ ^[0-9]+$ && $LIMIT =~ ^[0-9]+$ && ( -z $BATCH || $BATCH =~ ^[1-9][0-9]*$ ) ]] \
@@ -27,6 +27,12 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 nvidia-smi --query-gpu=name --format=csv,noheader
 . benchmarks/gpu/robosuite_env.sh
 export DP_JAX_PROGRESS=1  # bars in the log
+# Once per machine, first (~25 s): 16 robosuite envs made at once, their frames measured
+# (benchmarks/robosuite_eval_image_check.py). In session 28 such envs rendered noise in each freshly started machine's
+# first call; the workers now render noise frames again, and this says whether that cures it (noisy_frames 0).
+[ -f /tmp/sqimg/eval_image_check.json ] || { mkdir -p /tmp/sqimg; timeout 60 python benchmarks/robosuite_eval_image_check.py \
+  --episodes=16 --steps=24 --out=/tmp/sqimg/eval_image_check.json 2>&1 | grep "noise frames"; }
+cp /tmp/sqimg/eval_image_check.json $OUT/ 2>/dev/null
 demos() { python tools/make_demos.py --task=square --workers=16 --compression=none --out=/tmp/sqimg/demos.hdf5 "$@" 2>&1 \
   | tr '\r' '\n' | grep -v "^\[robosuite" | tail -3; }
 [ -f /tmp/sqimg/demos.hdf5 ] || [ ! -f .carry_sq/square_lowdim.hdf5 ] || demos --images_from=.carry_sq/square_lowdim.hdf5
@@ -40,12 +46,6 @@ echo "=== demos done at $SECONDS s"
 # RENDER_CHECK=1, once per machine (~40 s): do camera images depend on how the env started? (render_check.sh)
 [ "${RENDER_CHECK:-0}" = 1 ] && { [ -f /tmp/sqimg/render_check.json ] \
   || bash benchmarks/gpu/render_check.sh /tmp/sqimg/render_check.json; cp /tmp/sqimg/render_check*.* $OUT/; }
-# A call that only evaluates first makes 16 robosuite envs at once and measures their frames (~25 s,
-# benchmarks/robosuite_eval_image_check.py). In session 28 the first envs that 16 processes made together rendered
-# noise in each machine's first call, not in later calls (GPU.md); this takes such a round before the evaluation's.
-# The evaluation's own noisy_frames count says whether it saw any noise all the same.
-[ -d /tmp/sqimg/w/checkpoints/$STEPS ] && timeout 60 python benchmarks/robosuite_eval_image_check.py --episodes=16 \
-  --steps=16 --out=$OUT/eval_image_check.json 2>&1 | grep "noise frames"
 # Training must checkpoint (~15 s for 4 GB) before the call's 590 s timeout, however long the demos took.
 [ $LIMIT -gt 0 ] && LIMIT=$(( LIMIT < 555 - SECONDS ? LIMIT : 555 - SECONDS ))
 timeout $((590 - SECONDS)) python benchmarks/robomimic_score.py --config=configs/square.py:image \
