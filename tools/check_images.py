@@ -3,9 +3,9 @@ r"""Finds corrupted camera frames in a robomimic-layout hdf5 dataset.
   python tools/check_images.py DATASET.hdf5 [--threshold=30] [--out=report.json]
 
 A rendered scene is smooth: horizontally adjacent pixels differ by ~4 levels on average (0-255 scale; robosuite's
-84x84 Square cameras). A frame read back from an offscreen buffer that was never drawn (uninitialized GPU memory,
-seen on the GPU machine's NVIDIA EGL when 16 processes made their envs at the same instant: benchmarks/GPU.md,
-session 28) is noise, ~75 levels. Each frame whose mean adjacent-pixel difference exceeds ``--threshold`` is flagged.
+84x84 Square cameras). A frame read back from an offscreen buffer that was not drawn (seen on the GPU machine's
+NVIDIA EGL when 16 processes made their envs at the same instant: benchmarks/GPU.md, session 28) is noise, ~75
+levels. Each frame whose mean adjacent-pixel difference exceeds ``--threshold`` is flagged.
 Prints one line per camera (frames, flagged, demos with a flagged frame) and the first flagged (demo, step) pairs;
 writes them as JSON with ``--out``; exits 1 if any frame is flagged. Needs numpy and h5py only.
 """
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -24,6 +25,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from envs.robosuite_worker import NOISE_LEVELS, roughness
 
 
+def _demo_order(name: str) -> tuple[int, str]:
+    """demo_2 before demo_10: the trailing number, then the name (names without one first)."""
+    digits = re.search(r"\d+$", name)
+    return (int(digits.group()) if digits else -1, name)
+
+
 def check(path: Path, threshold: float) -> dict:
     """{camera key: {"frames", "flagged", "demos_flagged", "first": [[demo, step, roughness], ...] (<= 10)}}."""
     import h5py
@@ -32,7 +39,7 @@ def check(path: Path, threshold: float) -> dict:
     with h5py.File(path, "r") as f:
         if "data" not in f:
             raise ValueError(f"{path}: no 'data' group (not a robomimic-layout dataset)")
-        for demo in sorted(f["data"], key=lambda name: int(name.rsplit("_", 1)[-1])):
+        for demo in sorted(f["data"], key=_demo_order):
             obs = f["data"][demo].get("obs", {})
             for key in obs:
                 if obs[key].ndim != 4 or obs[key].dtype != np.uint8:
