@@ -197,11 +197,14 @@ def closing_axis_world(env) -> np.ndarray:
 
 
 def run_episode(env, task: str, seed: int, max_steps: int, images: bool):
-    """One scripted episode from the env's reset state -> (success at the last step, {key: (T, ...) array})."""
-    from envs.robosuite_worker import privileged
+    """One scripted episode from the env's reset state -> (success at the last step, {key: (T, ...) array}). With
+    ``images`` a camera frame that is noise is rendered again, as the evaluation's workers do
+    (envs/robosuite_worker.py)."""
+    from envs.robosuite_worker import _obs, privileged
 
+    cameras = {"camera_names": [k.removesuffix("_image") for k in IMAGE_KEYS] if images else [], "image_size": 84}
     rng = np.random.default_rng(seed)
-    obs = env.reset()
+    obs = _obs(env, env.reset(), cameras)[0]
     first = privileged(env)
     axis = closing_axis_world(env)
     plan_seed = int(rng.integers(2**31))
@@ -237,7 +240,8 @@ def run_episode(env, task: str, seed: int, max_steps: int, images: bool):
         for k in keys:
             rec[k].append(np.asarray(obs[k]))
         rec["states"].append(env.sim.get_state().flatten())
-        obs, reward, _, _ = env.step(action)
+        raw, reward, _, _ = env.step(action)
+        obs = _obs(env, raw, cameras)[0]
         rec["actions"].append(action)
         rec["actions_delta"].append(action_delta)
         rec["rewards"].append(reward)
@@ -253,6 +257,44 @@ def run_episode(env, task: str, seed: int, max_steps: int, images: bool):
             if held > g.hold:
                 leg, held, leg_steps = leg + 1, 0, 0
     return bool(env._check_success()), {k: np.stack(v) for k, v in rec.items()}
+
+
+def _demo_order(name: str) -> tuple[int, str]:
+    """demo_2 before demo_10: the trailing number, then the name (names without one first)."""
+    digits = re.search(r"\d+$", name)
+    return (int(digits.group()) if digits else -1, name)
+
+
+def noise_frames(path: Path, threshold: float | None = None) -> dict:
+    """Camera frames of a robomimic-layout hdf5 file that are noise rather than a scene (mean adjacent-pixel
+    difference above ``threshold``, default envs.robosuite_worker.NOISE_LEVELS) -> {camera key: {"frames",
+    "flagged", "demos_flagged", "first": [[demo, step, roughness], ...] (<= 10)}}; ValueError (one line) for a file
+    without a ``data`` group or without camera observations (uint8 (T, H, W, C) arrays under data/<demo>/obs)."""
+    import h5py
+
+    from envs.robosuite_worker import NOISE_LEVELS, roughness
+
+    threshold = NOISE_LEVELS if threshold is None else threshold
+    report: dict = {}
+    with h5py.File(path, "r") as f:
+        if "data" not in f:
+            raise ValueError(f"{path}: no 'data' group (not a robomimic-layout dataset)")
+        for demo in sorted(f["data"], key=_demo_order):
+            obs = f["data"][demo].get("obs", {})
+            for key in obs:
+                if obs[key].ndim != 4 or obs[key].dtype != np.uint8:
+                    continue  # not a camera
+                r = roughness(obs[key][()])
+                entry = report.setdefault(key, {"frames": 0, "flagged": 0, "demos_flagged": 0, "first": []})
+                bad = np.flatnonzero(r > threshold)
+                entry["frames"] += len(r)
+                entry["flagged"] += len(bad)
+                entry["demos_flagged"] += int(len(bad) > 0)
+                for t in bad[: 10 - len(entry["first"])]:
+                    entry["first"].append([demo, int(t), round(float(r[t]), 1)])
+    if not report:
+        raise ValueError(f"{path}: no camera observations (uint8 (T, H, W, C) arrays under data/<demo>/obs)")
+    return report
 
 
 def write_hdf5(
@@ -449,6 +491,7 @@ def main(argv=None) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     write_hdf5(out, episodes, spec, attempts, n_failed, None if args.compression == "none" else args.compression)
     lengths = [len(ep["actions"]) for _, _, ep in episodes]
+    images = bool(args.images or args.images_from)
     seeds = [seed for seed, _, _ in episodes]
     summary = {
         "task": args.task,
@@ -462,12 +505,19 @@ def main(argv=None) -> dict:
         "failures_left_out": n_failed,
         "seeds": [min(seeds), max(seeds)] if args.images_from else [args.seed, args.seed + attempts - 1],
         "control_hz": CONTROL_HZ,
-        "images": bool(args.images or args.images_from),
+        "images": images,
         "images_from": args.images_from,
+        # camera frames that are noise in the written file (noise_frames; tools/check_images.py lists them)
+        "noisy_frames": sum(e["flagged"] for e in noise_frames(out).values()) if images else None,
         "action": "absolute OSC pose: pos (3, m, world) + axis-angle (3, rad, world) + gripper (1, -1 open .. +1"
         " closed); actions_delta: robosuite delta OSC input (pos / 0.05 m, axis-angle / 0.5 rad, clipped to 1)",
         "seconds": round(time.time() - start, 1),
     }
+    if summary["noisy_frames"]:
+        print(
+            f"warning: {summary['noisy_frames']} camera frames in {out} are noise: python tools/check_images.py {out}",
+            file=sys.stderr,
+        )
     summary_path = out.with_suffix(".json")
     tmp = summary_path.with_name(f".{summary_path.name}.tmp")
     tmp.write_text(json.dumps(summary, indent=2) + "\n")

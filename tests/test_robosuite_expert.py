@@ -133,6 +133,7 @@ def test_images_from_renders_the_recorded_states(tmp_path):
     assert run.returncode == 0, run.stderr[-2000:]
     summary = json.loads(rendered.with_suffix(".json").read_text())
     assert summary["images_from"] == str(live) and summary["images"] and summary["n_episodes"] == 1
+    assert summary["noisy_frames"] == 0 and json.loads(live.with_suffix(".json").read_text())["noisy_frames"] == 0
     with h5py.File(live) as a, h5py.File(rendered) as b:
         assert a["data"].attrs["env_args"] == b["data"].attrs["env_args"]
         x, y = a["data/demo_0"], b["data/demo_0"]

@@ -7,54 +7,20 @@ A rendered scene is smooth: horizontally adjacent pixels differ by ~4 levels on 
 NVIDIA EGL when 16 processes made their envs at the same instant: benchmarks/GPU.md, session 28) is noise, ~75
 levels. Each frame whose mean adjacent-pixel difference exceeds ``--threshold`` is flagged.
 Prints one line per camera (frames, flagged, demos with a flagged frame) and the first flagged (demo, step) pairs;
-writes them as JSON with ``--out``; exits 1 if any frame is flagged. Needs numpy and h5py only.
+writes them as JSON with ``--out``; exits 1 if any frame is flagged. Needs numpy and h5py only (envs.robosuite_expert.noise_frames).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from envs.robosuite_worker import NOISE_LEVELS, roughness
-
-
-def _demo_order(name: str) -> tuple[int, str]:
-    """demo_2 before demo_10: the trailing number, then the name (names without one first)."""
-    digits = re.search(r"\d+$", name)
-    return (int(digits.group()) if digits else -1, name)
-
-
-def check(path: Path, threshold: float) -> dict:
-    """{camera key: {"frames", "flagged", "demos_flagged", "first": [[demo, step, roughness], ...] (<= 10)}}."""
-    import h5py
-
-    report: dict = {}
-    with h5py.File(path, "r") as f:
-        if "data" not in f:
-            raise ValueError(f"{path}: no 'data' group (not a robomimic-layout dataset)")
-        for demo in sorted(f["data"], key=_demo_order):
-            obs = f["data"][demo].get("obs", {})
-            for key in obs:
-                if obs[key].ndim != 4 or obs[key].dtype != np.uint8:
-                    continue  # not a camera
-                r = roughness(obs[key][()])
-                entry = report.setdefault(key, {"frames": 0, "flagged": 0, "demos_flagged": 0, "first": []})
-                bad = np.flatnonzero(r > threshold)
-                entry["frames"] += len(r)
-                entry["flagged"] += len(bad)
-                entry["demos_flagged"] += int(len(bad) > 0)
-                for t in bad[: 10 - len(entry["first"])]:
-                    entry["first"].append([demo, int(t), round(float(r[t]), 1)])
-    if not report:
-        raise ValueError(f"{path}: no camera observations (uint8 (T, H, W, C) arrays under data/<demo>/obs)")
-    return report
+from envs.robosuite_expert import noise_frames
+from envs.robosuite_worker import NOISE_LEVELS
 
 
 def main(argv=None) -> None:
@@ -71,7 +37,7 @@ def main(argv=None) -> None:
     if not args.dataset.is_file():
         p.error(f"dataset {args.dataset} does not exist")
     try:
-        report = check(args.dataset, args.threshold)
+        report = noise_frames(args.dataset, args.threshold)
     except (ValueError, OSError) as e:
         sys.exit(f"check_images: {e}")
     for key, e in report.items():
