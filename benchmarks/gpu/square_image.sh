@@ -38,10 +38,7 @@ demos() { python tools/make_demos.py --task=square --workers=16 --compression=no
 [ -f /tmp/sqimg/demos.hdf5 ] || [ ! -f .carry_sq/square_lowdim.hdf5 ] || demos --images_from=.carry_sq/square_lowdim.hdf5
 [ -f /tmp/sqimg/demos.hdf5 ] || demos --n=200 --images --seed=1000  # no carried demos, or rendering them failed
 cp /tmp/sqimg/demos.json $OUT/square_image_demos.json
-# Once per set of demos (~3 s): no noise frame in them (tools/check_images.py; none in session 28's)
-[ -f /tmp/sqimg/demo_images_check.json ] || python tools/check_images.py /tmp/sqimg/demos.hdf5 \
-  --out=/tmp/sqimg/demo_images_check.json | sed 's/; first: \[\]//'
-cp /tmp/sqimg/demo_images_check.json $OUT/
+grep '"noisy_frames"' /tmp/sqimg/demos.json  # noise frames left in the demos (make_demos checks them; 0 expected)
 echo "=== demos done at $SECONDS s"
 # RENDER_CHECK=1, once per machine (~40 s): do camera images depend on how the env started? (render_check.sh)
 [ "${RENDER_CHECK:-0}" = 1 ] && { [ -f /tmp/sqimg/render_check.json ] \
