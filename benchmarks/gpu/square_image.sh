@@ -18,7 +18,7 @@
 # EXTRA="--config.policy.lowdim_keys=('object','robot0_eef_pos','robot0_eef_quat','robot0_gripper_qpos')".
 # The evaluation's results count the camera frames rendered again and any that reached the policy as noise
 # (rerendered_frames, noisy_frames: envs/robosuite_eval.py).
-# Usage: [INT8=1] [WORKERS2=N] [BATCH=N] [EXTRA=...] [RENDER_CHECK=1] bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
+# Usage: [INT8=1] [EARLIER=1] [BATCH=N] [EXTRA=...] [RENDER_CHECK=1] bash benchmarks/gpu/square_image.sh SHA [STEPS] [LIMIT_S]
 SHA=$1; STEPS=${2:-30000}; LIMIT=${3:-0}; ROOT=$PWD
 [[ $SHA =~ ^[0-9a-f]{7,40}$ && $STEPS =~ ^[0-9]+$ && $LIMIT =~ ^[0-9]+$ && ( -z $BATCH || $BATCH =~ ^[1-9][0-9]*$ ) ]] \
   || { echo "usage: [INT8=1] [BATCH=N] square_image.sh SHA [STEPS] [LIMIT_S] (got: $*, BATCH=$BATCH)"; exit 2; }
@@ -53,18 +53,22 @@ timeout $((590 - SECONDS)) python benchmarks/robomimic_score.py --config=configs
 tr '\r' '\n' < $OUT/square_image.log | grep -v -i warn | grep -v "^$" | grep -v "^robosuite:\|^train:" | tail -8
 for bar in train robosuite; do tr '\r' '\n' < $OUT/square_image.log | grep "^$bar:" | tail -1; done
 cp /tmp/sqimg/w/train_summary.json $OUT/ 2>/dev/null
-# WORKERS2=N: once the result is written, the same checkpoint and test inits again with N worker processes (8: ~300 s),
-# so that another set of episodes starts together in the first round; a call without the time for it says so, and the
-# same command again runs it (training and the first evaluation are found done).
-if [ -n "$WORKERS2" ] && [ -f $OUT/square_image_cnn.json ]; then
-  E2=/tmp/sqimg/eval_w$WORKERS2
-  if [ ! -f $E2/results.json ] && [ $SECONDS -lt 270 ]; then
-    timeout $((590 - SECONDS)) python -m dp_jax.evaluate --workdir=/tmp/sqimg/w --video_episodes=0 --workers=$WORKERS2 \
-      --out=$E2 >> $OUT/square_image.log 2>&1
+# EARLIER=1: once the result is written, the other checkpoint the run kept (the earliest; max_checkpoints is 2, so
+# for a run stopped by LIMIT_S the one saved at the stop) is evaluated on the same 50 test inits (~150 s with 16
+# workers): a second point of the learning curve. A call without the time for it says so, and the same command again
+# runs it (training and the first evaluation are found done).
+if [ "${EARLIER:-0}" = 1 ] && [ -f $OUT/square_image_cnn.json ]; then
+  STEP0=$(ls /tmp/sqimg/w/checkpoints | grep -x '[0-9]*' | sort -n | head -1)
+  E0=/tmp/sqimg/eval_earlier
+  if [ "$STEP0" = "$STEPS" ]; then
+    echo "EARLIER=1: no checkpoint before step $STEPS was kept"
+  else
+    [ ! -f $E0/results.json ] && [ $SECONDS -lt 400 ] && timeout $((590 - SECONDS)) python -m dp_jax.evaluate \
+      --workdir=/tmp/sqimg/w --checkpoint=$STEP0 --video_episodes=0 --workers=16 --out=$E0 >> $OUT/square_image.log 2>&1
+    [ -f $E0/results.json ] && cp $E0/results.json $OUT/square_image_eval_step$STEP0.json \
+      || echo "EARLIER=1: no time left in this call to evaluate step $STEP0; run the same command again"
+    tr '\r' '\n' < $OUT/square_image.log | grep "^robosuite:" | tail -1
   fi
-  [ -f $E2/results.json ] && cp $E2/results.json $OUT/square_image_eval_w$WORKERS2.json \
-    || echo "WORKERS2=$WORKERS2: no time left in this call for the second evaluation; run the same command again"
-  tr '\r' '\n' < $OUT/square_image.log | grep "^robosuite:" | tail -1
 fi
 # INT8=1: once the result is written, the same 50 test inits again with int8 U-Net kernels (export --quantize=int8)
 # in what is left of the call (~130 s needed); the same command again finds the run trained and evaluated.
