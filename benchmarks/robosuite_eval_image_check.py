@@ -23,17 +23,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.robosuite_render_check import CAMERAS, SPEC  # the same env and cameras as the render check
 from envs.robosuite_eval import evaluate_robosuite
 from envs.robosuite_worker import NOISE_LEVELS, roughness
 
-SPEC = {
-    "env_name": "NutAssemblySquare",
-    "robots": ["Panda"],
-    "camera_names": ["agentview", "robot0_eye_in_hand"],
-    "image_size": 84,
-    "control_freq": 20,
-}
-CAMERAS = ("agentview_image", "robot0_eye_in_hand_image")
 DOWN = np.array([np.pi, 0.0, 0.0])  # axis-angle of a gripper pointing down (the Panda's rest orientation, roughly)
 
 

@@ -196,15 +196,15 @@ def closing_axis_world(env) -> np.ndarray:
     return d / np.linalg.norm(d)
 
 
-def run_episode(env, task: str, seed: int, max_steps: int, images: bool):
-    """One scripted episode from the env's reset state -> (success at the last step, {key: (T, ...) array}). With
-    ``images`` a camera frame that is noise is rendered again, as the evaluation's workers do
-    (envs/robosuite_worker.py)."""
+def run_episode(env, task: str, seed: int, max_steps: int, spec: dict):
+    """One scripted episode from the env's reset state -> (success at the last step, {key: (T, ...) array}); the
+    images too if ``spec`` (the env's) names cameras, a frame that is noise rendered again as the evaluation's
+    workers do (envs/robosuite_worker.py)."""
     from envs.robosuite_worker import _obs, privileged
 
-    cameras = {"camera_names": [k.removesuffix("_image") for k in IMAGE_KEYS] if images else [], "image_size": 84}
+    images = bool(spec["camera_names"])
     rng = np.random.default_rng(seed)
-    obs = _obs(env, env.reset(), cameras)[0]
+    obs = _obs(env, env.reset(), spec)[0]
     first = privileged(env)
     axis = closing_axis_world(env)
     plan_seed = int(rng.integers(2**31))
@@ -241,7 +241,7 @@ def run_episode(env, task: str, seed: int, max_steps: int, images: bool):
             rec[k].append(np.asarray(obs[k]))
         rec["states"].append(env.sim.get_state().flatten())
         raw, reward, _, _ = env.step(action)
-        obs = _obs(env, raw, cameras)[0]
+        obs = _obs(env, raw, spec)[0]
         rec["actions"].append(action)
         rec["actions_delta"].append(action_delta)
         rec["rewards"].append(reward)
@@ -259,19 +259,15 @@ def run_episode(env, task: str, seed: int, max_steps: int, images: bool):
     return bool(env._check_success()), {k: np.stack(v) for k, v in rec.items()}
 
 
-def _demo_order(name: str) -> tuple[int, str]:
-    """demo_2 before demo_10: the trailing number, then the name (names without one first)."""
-    digits = re.search(r"\d+$", name)
-    return (int(digits.group()) if digits else -1, name)
-
-
 def noise_frames(path: Path, threshold: float | None = None) -> dict:
     """Camera frames of a robomimic-layout hdf5 file that are noise rather than a scene (mean adjacent-pixel
     difference above ``threshold``, default envs.robosuite_worker.NOISE_LEVELS) -> {camera key: {"frames",
     "flagged", "demos_flagged", "first": [[demo, step, roughness], ...] (<= 10)}}; ValueError (one line) for a file
-    without a ``data`` group or without camera observations (uint8 (T, H, W, C) arrays under data/<demo>/obs)."""
+    without ``data/demo_N`` groups or without camera observations (uint8 (T, H, W, C) arrays under
+    data/<demo>/obs)."""
     import h5py
 
+    from dp_jax.data.robomimic import demo_names
     from envs.robosuite_worker import NOISE_LEVELS, roughness
 
     threshold = NOISE_LEVELS if threshold is None else threshold
@@ -279,7 +275,7 @@ def noise_frames(path: Path, threshold: float | None = None) -> dict:
     with h5py.File(path, "r") as f:
         if "data" not in f:
             raise ValueError(f"{path}: no 'data' group (not a robomimic-layout dataset)")
-        for demo in sorted(f["data"], key=_demo_order):
+        for demo in demo_names(f, path):
             obs = f["data"][demo].get("obs", {})
             for key in obs:
                 if obs[key].ndim != 4 or obs[key].dtype != np.uint8:
@@ -415,13 +411,13 @@ def render_episode(spec: dict, episode: tuple):
     return seed, model_xml, dict(ep, **render_states(spec, model_xml, ep["states"]))
 
 
-def simulate_seed(spec: dict, task: str, max_steps: int, images: bool, seed: int):
+def simulate_seed(spec: dict, task: str, max_steps: int, seed: int):
     """One expert episode in a fresh env -> (seed, success, model xml, {key: (T, ...) array})."""
     from envs.robosuite_worker import make_env
 
     env = make_env(spec, seed)
     try:
-        success, ep = run_episode(env, task, seed, max_steps, images)
+        success, ep = run_episode(env, task, seed, max_steps, spec)
         return seed, success, env.sim.model.get_xml(), ep
     finally:
         env.close()
@@ -435,7 +431,7 @@ def simulate(spec: dict, args, run) -> tuple[list, int, int]:
     max_attempts = args.max_attempts or 2 * args.n
     episodes, n_failed, attempts = [], 0, 0
     bar = tqdm(total=args.n, desc=f"{args.task} expert", unit="demo")
-    job = functools.partial(simulate_seed, spec, args.task, args.max_steps, args.images)
+    job = functools.partial(simulate_seed, spec, args.task, args.max_steps)
     while len(episodes) < args.n and attempts < max_attempts:
         # A wave of seeds, in seed order; the wave is sized so that it rarely overshoots n by much.
         wave = min(max(args.workers, args.n - len(episodes)), max_attempts - attempts)
@@ -491,7 +487,7 @@ def main(argv=None) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     write_hdf5(out, episodes, spec, attempts, n_failed, None if args.compression == "none" else args.compression)
     lengths = [len(ep["actions"]) for _, _, ep in episodes]
-    images = bool(args.images or args.images_from)
+    images = bool(spec["camera_names"])
     seeds = [seed for seed, _, _ in episodes]
     summary = {
         "task": args.task,

@@ -65,7 +65,7 @@ def abs_action_identity_dims(n_arms: int) -> tuple[int, ...]:
     return tuple(a * ROT6D_DIM + i for a in range(n_arms) for i in range(3, ROT6D_DIM))
 
 
-def _demo_names(f, path: Path, filter_key: str | None) -> list[str]:
+def demo_names(f, path: Path, filter_key: str | None = None) -> list[str]:
     """Demo group names in increasing N, restricted to ``mask/<filter_key>`` when given."""
     demos = sorted((n for n in f["data"] if re.fullmatch(r"demo_\d+", n)), key=lambda n: int(n[5:]))
     if not demos:
@@ -127,7 +127,7 @@ def load_robomimic(
     with f:
         if "data" not in f:
             raise DatasetError(f"{path}: no group 'data'; not a robomimic file")
-        demos = _demo_names(f, path, filter_key)
+        demos = demo_names(f, path, filter_key)
         fields = _demo_fields(f["data"][demos[0]])
         keys = select_keys(
             keys,
