@@ -266,7 +266,7 @@ def test_ddpm_mixture_per_mode_spread():
     x = _sampled("ddpm", 100)
     for mode in (-0.5, 0.5):
         # Modes are 20 std apart, so each behaves nearly like a lone Gaussian once they separate.
-        mean, std = _gaussian_sampler_moments("ddpm", 100, mode)
+        _, std = _gaussian_sampler_moments("ddpm", 100, mode)
         near = x[np.abs(x - mode) < 4 * STD]
         assert abs(near.mean() - mode) < 0.01
         assert abs(near.std() / std - 1) < 0.1, (mode, near.std(), std)

@@ -188,7 +188,7 @@ def center_offsets(image_size: tuple[int, int], crop_size: tuple[int, int]) -> t
     gives 0, of 3 gives 2, of 5 gives 2. Matching it keeps evaluation crops pixel-identical to the reference.
     """
     (h, w), (ch, cw) = image_size, crop_size
-    return int(round((h - ch) / 2.0)), int(round((w - cw) / 2.0))
+    return round((h - ch) / 2.0), round((w - cw) / 2.0)
 
 
 def center_crop(images: jax.Array, height: int, width: int) -> jax.Array:
