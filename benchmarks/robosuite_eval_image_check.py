@@ -7,9 +7,9 @@ difference ~75 levels against ~4 for a rendered scene) in every env that 16 proc
 GPU machine, in a freshly started machine's first call (session 28), but not with 1 or 4 processes, nor in the demos
 rendered there. This runs the evaluation itself (envs.robosuite_eval.evaluate_robosuite, Square with the policy's two
 84x84 cameras) with a policy that holds the gripper over its starting position. The workers render noise frames again
-(envs/robosuite_worker.py); this prints and writes how many they rendered again (rerendered_frames), how many reached
-the policy as noise all the same (noisy_frames: 0 if rendering again cures it) and, per policy call, the largest
-roughness (envs.robosuite_worker.roughness) of the frames the policy was given.
+(envs/robosuite_worker.py); this prints and writes how many renderings they repeated (rerendered_frames), how many
+frames reached the policy as noise all the same (noisy_frames: 0 if rendering again cures it) and, per policy call,
+the largest roughness (envs.robosuite_worker.roughness) of the frames the policy was given.
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ def main(argv=None) -> None:
     )
     noisy, episodes, again = summary["noisy_frames"], summary["noisy_episodes"], summary["rerendered_frames"]
     print(
-        f"{again} frames rendered again; {noisy} noise frames (above {NOISE_LEVELS:g} levels) reached the policy, in "
+        f"{again} renderings repeated; {noisy} noise frames (above {NOISE_LEVELS:g} levels) reached the policy, in "
         f"episodes {episodes}; largest roughness per call: {calls}"
     )
     if args.out:

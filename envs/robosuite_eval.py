@@ -140,9 +140,9 @@ def evaluate_robosuite(
       action_to_env: (..., Da) policy actions -> (..., 7 * n_arms) absolute env actions.
       video_path: an mp4 of the first ``video_episodes`` episodes, one after another (``spec["video_camera"]``).
 
-    The summary's ``rerendered_frames`` counts the camera frames the workers rendered again because they were noise
-    (envs/robosuite_worker.py), ``noisy_frames`` those given to the policy as noise all the same, and
-    ``noisy_episodes`` lists the latter's episodes, of which a warning tells.
+    The summary's ``rerendered_frames`` counts the renderings the workers repeated because a camera frame was noise
+    (up to 3 per frame, envs/robosuite_worker.py), ``noisy_frames`` the frames given to the policy as noise all the
+    same, and ``noisy_episodes`` lists the latter's episodes, of which a warning tells.
     For tasks with staged rewards the summary adds ``stage_names``, ``episode_stage_max`` (per episode, the largest
     value of each term) and ``failed_stage_max_mean`` (their mean over the failed episodes: where failures stop).
     """
@@ -155,7 +155,7 @@ def evaluate_robosuite(
     frames = [[] for _ in range(min(video_episodes, n))]  # per filmed episode
     image_keys = [k for k in obs_keys if k.endswith("_image")]
     noisy = [0] * n  # per episode: camera frames that were noise
-    rerendered = [0] * n  # per episode: camera frames the worker rendered again
+    rerendered = [0] * n  # per episode: renderings the worker repeated
 
     def policy_obs(raw, e):  # the policy's keys of one robosuite observation, its noise frames counted
         o = _policy_obs(raw, obs_keys)

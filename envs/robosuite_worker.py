@@ -8,7 +8,7 @@ of the protocol below; anything robosuite prints goes to stderr.
                               -> {"obs": {key: array}, "frame": (H, W, 3) uint8 | None, "rerendered": int}
   ("step", actions, render)   run the (k, action_dim) absolute actions, stopping early at success;
                               -> {"obs": [per-step obs], "success": bool, "frames": [...], "state": (S,),
-                                  "rerendered": camera frames rendered again over the chunk,
+                                  "rerendered": camera renderings repeated over the chunk,
                                   "stages": the chunk's largest staged rewards (robosuite's ``staged_rewards()``;
                                   Square and Can: reach, grasp, lift, hover), or None for tasks without them}
   ("state",)                  -> the flattened MuJoCo state (robosuite's ``sim.get_state().flatten()``)
@@ -18,10 +18,11 @@ of the protocol below; anything robosuite prints goes to stderr.
 spec: {"env_name", "robots", "camera_names", "image_size", "control_freq", "video_camera", "video_size"};
 an empty camera_names list makes a low-dim env without any rendering (no OpenGL needed).
 Camera frames that are noise rather than a scene (``roughness`` above ``NOISE_LEVELS``: an offscreen buffer read
-back undrawn) are rendered again, up to ``RERENDER_TRIES`` times, and the reply's ``rerendered`` counts them. On the
-GPU machine (NVIDIA EGL) the first envs that 16 processes made at once in a freshly started machine's first call
-returned noise after their reset frame, with or without a throw-away env made first, while the demos' rendering
-never did (benchmarks/NOTES.md, session 28). Whether rendering again cures it is not yet measured there.
+back undrawn) are rendered again, up to ``RERENDER_TRIES`` times, and the reply's ``rerendered`` counts those
+renderings. On the GPU machine (NVIDIA EGL) the first envs that 16 processes made at once in a freshly started
+machine's first call returned noise after their reset frame, with or without a throw-away env made first, while the
+demos' rendering never did (benchmarks/NOTES.md, session 28). Rendering again cured only 12-28% of those frames
+(session 29), so the counts matter more than the cure: the evaluation reports what still reached the policy.
 Control: OSC_POSE with absolute position + axis-angle targets in the world frame (robomimic's
 ``control_delta=False``), gripper in [-1, 1].
 """

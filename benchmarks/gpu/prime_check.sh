@@ -1,7 +1,7 @@
 #!/bin/bash
 # ~60 s, and only as the FIRST call of a freshly started machine: does one process rendering first keep the noise
 # frames away from 16 envs made at once? In sessions 28 and 29 every fresh machine's first 16-process evaluation
-# rendered noise frames (an offscreen buffer read back undrawn) and rendering them again cured only ~70%; later
+# rendered noise frames (an offscreen buffer read back undrawn) and rendering them again cured only 12-28%; later
 # 16-process renderings on the same machine were clean, and 1 or 4 processes never showed it (but only ever ran after
 # 16 had). Here, on the fresh machine: (1) the evaluation image check with 1 worker, 1 episode of 24 steps; (2) the
 # same check with 16 workers, 16 episodes (benchmarks/robosuite_eval_image_check.py). (2) clean means a one-process
