@@ -88,8 +88,9 @@ def main(argv):
         "eval_wall_s": evaluation.get("eval_wall_s"),
         "n_workers": evaluation.get("n_workers"),
         "first_call_drift": evaluation.get("first_call_drift"),  # 0.0: the first policy call recomputes the same
-        # camera frames that were noise, not a scene (envs/robosuite_eval.py): those the workers rendered again, and
-        # those that reached the policy all the same (0 unless the rendering failed and rendering again did not help)
+        # camera frames that were noise, not a scene (envs/robosuite_eval.py): the renderings the workers repeated,
+        # and the frames that reached the policy all the same (0 unless the rendering failed and rendering again did
+        # not help)
         "rerendered_frames": evaluation.get("rerendered_frames"),
         "noisy_frames": evaluation.get("noisy_frames"),
         "noisy_episodes": evaluation.get("noisy_episodes"),

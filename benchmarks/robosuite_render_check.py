@@ -83,15 +83,12 @@ def worker(index: int, seed: int, steps: int, start_together, one_at_a_time, res
             row[f"{name}_{k}_max_at_reset"] = int(diff[0].max())
             row[f"{name}_{k}_max"] = int(diff.max())
             row[f"{name}_{k}_mean"] = float(diff.mean())
-    for name, frames in (("first", first), ("later", later), ("rendered", rendered)):
+    recorded = {"first": first, "later": later, "rendered": rendered}
+    for name, frames in recorded.items():
         for k in CAMERAS:  # the mean pixel level of each frame: tells a blank or frozen image from a moved arm
             row[f"{name}_{k}_frame_means"] = [round(float(m), 2) for m in frames[k].mean(axis=(1, 2, 3))]
     if keep_frames:
-        row["frames"] = {
-            f"{n}/{k}": f[k]
-            for n, f in (("first", first), ("later", later), ("rendered", rendered))
-            for k in CAMERAS
-        }
+        row["frames"] = {f"{name}/{k}": frames[k] for name, frames in recorded.items() for k in CAMERAS}
     results.put(row)
 
 

@@ -200,11 +200,11 @@ def run_episode(env, task: str, seed: int, max_steps: int, spec: dict):
     """One scripted episode from the env's reset state -> (success at the last step, {key: (T, ...) array}); the
     images too if ``spec`` (the env's) names cameras, a frame that is noise rendered again as the evaluation's
     workers do (envs/robosuite_worker.py)."""
-    from envs.robosuite_worker import _obs, privileged
+    from envs.robosuite_worker import observation, privileged
 
     images = bool(spec["camera_names"])
     rng = np.random.default_rng(seed)
-    obs = _obs(env, env.reset(), spec)[0]
+    obs = observation(env, env.reset(), spec)[0]
     first = privileged(env)
     axis = closing_axis_world(env)
     plan_seed = int(rng.integers(2**31))
@@ -241,7 +241,7 @@ def run_episode(env, task: str, seed: int, max_steps: int, spec: dict):
             rec[k].append(np.asarray(obs[k]))
         rec["states"].append(env.sim.get_state().flatten())
         raw, reward, _, _ = env.step(action)
-        obs = _obs(env, raw, spec)[0]
+        obs = observation(env, raw, spec)[0]
         rec["actions"].append(action)
         rec["actions_delta"].append(action_delta)
         rec["rewards"].append(reward)

@@ -87,9 +87,9 @@ def render_camera(env, camera: str, size: int) -> np.ndarray:
     return np.ascontiguousarray(frame[:: IMAGE_CONVENTION_MAPPING[macros.IMAGE_CONVENTION]])
 
 
-def _obs(env, raw: dict, spec: dict) -> tuple[dict, int]:
+def observation(env, raw: dict, spec: dict) -> tuple[dict, int]:
     """A robosuite observation as numpy arrays, its noise camera frames rendered again (``render_camera``) ->
-    (obs, frames rendered again). A frame still noise after ``RERENDER_TRIES`` renderings is returned as it is."""
+    (obs, renderings repeated). A frame still noise after ``RERENDER_TRIES`` renderings is returned as it is."""
     obs = {k: np.asarray(v) for k, v in raw.items()}
     rerendered = 0
     for camera in spec["camera_names"]:
@@ -148,7 +148,7 @@ def serve(inp, out) -> None:
                 env.close()
             spec, seed = request[1], request[2]
             env = make_env(spec, seed)
-            obs, rerendered = _obs(env, env.reset(), spec)
+            obs, rerendered = observation(env, env.reset(), spec)
             reply = {"obs": obs, "frame": _frame(env, spec), "rerendered": rerendered}
         elif op == "step":
             actions, render = request[1], request[2]
@@ -156,7 +156,7 @@ def serve(inp, out) -> None:
             staged = getattr(env, "staged_rewards", None)  # the tasks with a staged reward (Square, Can, Stack)
             for action in actions:
                 raw, _, _, _ = env.step(np.asarray(action, np.float64))
-                step_obs, n = _obs(env, raw, spec)
+                step_obs, n = observation(env, raw, spec)
                 obs.append(step_obs)
                 rerendered += n
                 if render:

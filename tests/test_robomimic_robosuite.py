@@ -25,6 +25,27 @@ def robosuite_interpreter():
     )
 
 
+class ScriptedWorker:
+    """Stands in for envs.robosuite_eval.Worker: each reply comes from ``make()`` after a ("make", spec, seed)
+    request (which sets ``seed`` and zeroes ``steps``) or from ``step(actions)``; subclasses script them."""
+
+    def __init__(self, python=None):
+        self.seed, self.steps = None, 0
+
+    def send(self, *request):
+        self.request = request
+
+    def receive(self):
+        kind, *args = self.request
+        if kind == "make":
+            self.seed, self.steps = args[1], 0
+            return self.make()
+        return self.step(args[0])
+
+    def close(self):
+        pass
+
+
 def _untrained_policy(config, shapes: dict):
     rng = np.random.default_rng(0)
     stats = {k: normalizer.fit_limits(rng.normal(size=(50, d))) for k, d in shapes.items()}
@@ -124,32 +145,18 @@ def test_evaluation_gives_a_finished_workers_slot_to_the_next_seed(monkeypatch, 
     bar counts the successes."""
     from envs import robosuite_eval
 
-    class FakeWorker:
-        def __init__(self, python=None):
-            self.seed, self.steps = None, 0
+    class FakeWorker(ScriptedWorker):
+        def make(self):
+            return {"obs": {"robot0_eef_pos": np.full(3, self.seed, np.float32)}, "frame": None, "rerendered": 0}
 
-        def send(self, *request):
-            self.request = request
-
-        def receive(self):
-            kind, *args = self.request
-            if kind == "make":
-                self.seed, self.steps = args[1], 0
-                return {
-                    "obs": {"robot0_eef_pos": np.full(3, self.seed, np.float32)},
-                    "frame": None,
-                    "rerendered": 0,
-                }
-            self.steps += len(args[0])
+        def step(self, actions):
+            self.steps += len(actions)
             done = self.seed % 2 == 0 and self.steps >= 8 * (self.seed % 5 + 1)
             obs = {"robot0_eef_pos": np.full(3, self.seed, np.float32)}
             # staged rewards that peak (seed / 10) in the second chunk and fall after it
             peak = self.seed / 10 if self.steps == 16 else self.seed / 100
             stages = [peak, 0.35 * (self.steps == 16), 0.0, 0.0]
-            return {"obs": [obs] * len(args[0]), "frames": [], "success": done, "stages": stages, "rerendered": 0}
-
-        def close(self):
-            pass
+            return {"obs": [obs] * len(actions), "frames": [], "success": done, "stages": stages, "rerendered": 0}
 
     calls = []
 
@@ -195,18 +202,18 @@ def test_worker_renders_noise_frames_again(monkeypatch):
 
     monkeypatch.setattr(robosuite_worker, "render_camera", render_camera)
     raw = {"agentview_image": noise, "robot0_eye_in_hand_image": scene, "robot0_eef_pos": np.zeros(3)}
-    obs, n = robosuite_worker._obs(None, dict(raw, agentview_image=scene), spec)
+    obs, n = robosuite_worker.observation(None, dict(raw, agentview_image=scene), spec)
     assert n == 0
     renders[:] = [noise, scene]  # the first rendering again is noise too, the second a scene
-    obs, n = robosuite_worker._obs(None, raw, spec)
+    obs, n = robosuite_worker.observation(None, raw, spec)
     assert n == 2 and not renders
     np.testing.assert_array_equal(obs["agentview_image"], scene)
     np.testing.assert_array_equal(obs["robot0_eye_in_hand_image"], scene)  # never rendered: the stub asserts so
     renders[:] = [noise] * robosuite_worker.RERENDER_TRIES
-    obs, n = robosuite_worker._obs(None, raw, spec)
+    obs, n = robosuite_worker.observation(None, raw, spec)
     assert n == robosuite_worker.RERENDER_TRIES and not renders
     np.testing.assert_array_equal(obs["agentview_image"], noise)
-    assert robosuite_worker._obs(None, {"robot0_eef_pos": np.zeros(3)}, {"camera_names": []})[1] == 0
+    assert robosuite_worker.observation(None, {"robot0_eef_pos": np.zeros(3)}, {"camera_names": []})[1] == 0
 
 
 @pytest.mark.render
@@ -265,31 +272,21 @@ def test_evaluation_counts_noise_frames(monkeypatch, capsys):
     scene = np.broadcast_to(np.arange(84, dtype=np.uint8)[None, :, None], (84, 84, 3))  # roughness 1
     noise = np.random.default_rng(0).integers(0, 256, (84, 84, 3), dtype=np.uint8)
 
-    class FakeWorker:
-        def __init__(self, python=None):
-            self.seed, self.steps = None, 0
-
+    class FakeWorker(ScriptedWorker):
         def obs(self):
             bad = self.seed == 1 and self.steps in (2, 3)
             return {"agentview_image": noise if bad else scene, "robot0_eef_pos": np.zeros(3, np.float32)}
 
-        def send(self, *request):
-            self.request = request
+        def make(self):
+            return {"obs": self.obs(), "frame": None, "rerendered": 0}
 
-        def receive(self):
-            kind, *args = self.request
-            if kind == "make":
-                self.seed, self.steps = args[1], 0
-                return {"obs": self.obs(), "frame": None, "rerendered": 0}
+        def step(self, actions):
             obs = []
-            for _ in args[0]:
+            for _ in actions:
                 self.steps += 1
                 obs.append(self.obs())
             again = 5 if self.seed == 2 and self.steps == 4 else 0
             return {"obs": obs, "frames": [], "success": False, "stages": None, "rerendered": again}
-
-        def close(self):
-            pass
 
     monkeypatch.setattr(robosuite_eval, "Worker", FakeWorker)
     result = robosuite_eval.evaluate_robosuite(
