@@ -21,7 +21,7 @@ any step (mean score = success rate).
 
 import ml_collections
 
-from dp_jax import robomimic_config
+from dp_jax import config_blocks, robomimic_config
 
 VARIANTS = ("state", "cpu", "smoke") + robomimic_config.variants("robomimic_")
 
@@ -54,66 +54,16 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
     c.n_obs_steps = 2  # To
     c.n_action_steps = 8  # Ta: executed actions
 
-    c.policy = ml_collections.ConfigDict()
-    c.policy.backbone = "unet"
-    c.policy.image_keys = ()
-    c.policy.lowdim_keys = ("obs",)
-    c.policy.crop_shape = (84, 84)  # unused (no images); present so every task's config has the same keys
-    c.policy.unet = ml_collections.ConfigDict()
-    c.policy.unet.down_dims = (256, 512, 1024)
-    c.policy.unet.kernel_size = 5
-    c.policy.unet.n_groups = 8
-    c.policy.unet.diffusion_step_embed_dim = 256
-    c.policy.unet.conv_impl = "im2col"  # or "shift_add" (configs/pusht.py says when it is faster)
-    c.policy.transformer = ml_collections.ConfigDict()
-    c.policy.transformer.n_layer = 8
-    c.policy.transformer.n_head = 4
-    c.policy.transformer.n_emb = 256
-    c.policy.transformer.p_drop_emb = 0.0
-    c.policy.transformer.p_drop_attn = 0.3
-    c.policy.transformer.causal_attn = True
-    c.policy.compute_dtype = "float32"  # or "bfloat16"
-
-    c.diffusion = ml_collections.ConfigDict()
-    c.diffusion.num_train_steps = 100
-    c.diffusion.beta_schedule = "squaredcos_cap_v2"
-    c.diffusion.clip_sample = True
-    # The paper's CNN samples with DDPM, 100 steps; 500 episodes x 13 policy calls is cheap on a GPU.
-    c.diffusion.sampler = "ddpm"
-    c.diffusion.num_inference_steps = 100
-
-    c.optim = ml_collections.ConfigDict()
-    c.optim.learning_rate = 1e-4
-    c.optim.b1, c.optim.b2 = 0.95, 0.999
-    c.optim.weight_decay = 1e-6
-    c.optim.warmup_steps = 500
-    c.optim.eps = 1e-8
-    c.optim.mu_dtype = "float32"  # AdamW's first moment; "bfloat16" halves its bytes
-
-    c.ema = ml_collections.ConfigDict()
-    c.ema.power = 0.75
-    c.ema.max_decay = 0.9999
-    c.ema.every = 1  # optimizer steps per EMA update (training.update_ema); must divide train.steps_per_call
-
-    c.train = ml_collections.ConfigDict()
-    c.train.batch_size = 256
-    c.train.num_steps = 30_000
-    c.train.steps_per_call = 50  # optimizer steps per compiled call
-    c.train.num_devices = 0  # devices of the data-parallel mesh; 0: all (every process's, under jax.distributed)
-    c.train.shard_params = False  # True: parameters, EMA and optimizer moments split over devices (FSDP-style)
-    c.train.log_every = 500
-    c.train.checkpoint_every = 5_000
-    c.train.max_checkpoints = 2
-    c.train.time_limit_s = 0.0  # > 0: checkpoint and stop after this many seconds (resume to go on)
-
-    c.eval = ml_collections.ConfigDict()
-    c.eval.every_steps = 0  # periodic rollouts during training; 0 disables
-    c.eval.envs = ()  # simulators for those rollouts; () = the task's default (see dp_jax.evaluate.ENVS)
-    c.eval.at_end = True  # roll out the final policy when training ends
-    c.eval.num_episodes = 500
-    c.eval.first_seed = 100_000
-    c.eval.max_steps = 100  # 10 s at 10 Hz (LiftConfig.max_steps); the expert lifts within ~50
-    c.eval.video_episodes = 4  # rollouts.mp4 from envs/lift_mjx/render.py (no OpenGL needed)
+    # crop_shape is unused (no images); present so every task's config has the same keys
+    c.policy = config_blocks.policy(
+        "unet", image_keys=(), lowdim_keys=("obs",), crop_shape=(84, 84), p_drop_attn=0.3
+    )
+    c.diffusion = config_blocks.diffusion()  # the paper's CNN samples with DDPM, 100 steps: cheap on a GPU
+    c.optim = config_blocks.optim("unet")
+    c.ema = config_blocks.ema()
+    c.train = config_blocks.train(batch_size=256, num_steps=30_000)
+    # 10 s at 10 Hz (LiftConfig.max_steps); the expert lifts within ~50. The video is envs/lift_mjx/render.py's.
+    c.eval = config_blocks.evaluation(num_episodes=500, max_steps=100, at_end=True)
 
     if variant == "cpu":
         # Sized for a 2-core CPU. Measured there (2026-12-13): demos 56 s, training ~17 steps/s after a ~40 s

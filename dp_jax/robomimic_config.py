@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import ml_collections
 
+from dp_jax import config_blocks
 from dp_jax.data.robomimic import abs_action_identity_dims
 
 # task -> (robosuite env name, object-state dims)
@@ -82,72 +83,21 @@ def make_config(task: str, variant: str) -> ml_collections.ConfigDict:
     c.n_obs_steps = 2  # To
     c.n_action_steps = 8  # Ta
 
-    c.policy = ml_collections.ConfigDict()
-    c.policy.backbone = backbone
-    c.policy.image_keys = IMAGE_KEYS if image else ()
-    c.policy.lowdim_keys = ROBOT_KEYS if image else ("object",) + ROBOT_KEYS
-    c.policy.crop_shape = (76, 76)  # random crop in training, center crop in evaluation
-    c.policy.unet = ml_collections.ConfigDict()
-    c.policy.unet.down_dims = (512, 1024, 2048) if image else (256, 512, 1024)
-    c.policy.unet.kernel_size = 5
-    c.policy.unet.n_groups = 8
-    c.policy.unet.diffusion_step_embed_dim = 128 if image else 256
-    # How the U-Net's convolutions become GEMMs ("im2col" or "shift_add", dp_jax.models.unet1d.correlate1d): the
-    # same arithmetic, different GPU kernels. On an H100 shift_add made the bf16 two-view policy call 9% faster and
-    # the int8 one and the training step no faster (benchmarks/NOTES.md, session 28).
-    c.policy.unet.conv_impl = "im2col"
-    c.policy.transformer = ml_collections.ConfigDict()
-    c.policy.transformer.n_layer = 8
-    c.policy.transformer.n_head = 4
-    c.policy.transformer.n_emb = 256
-    c.policy.transformer.p_drop_emb = 0.0
-    c.policy.transformer.p_drop_attn = 0.3
-    c.policy.transformer.causal_attn = True
-    c.policy.compute_dtype = "float32"
-
-    c.diffusion = ml_collections.ConfigDict()
-    c.diffusion.num_train_steps = 100
-    c.diffusion.beta_schedule = "squaredcos_cap_v2"
-    c.diffusion.clip_sample = True
-    c.diffusion.sampler = "ddpm"
-    c.diffusion.num_inference_steps = 100
-
-    c.optim = ml_collections.ConfigDict()
-    c.optim.learning_rate = 1e-4
-    if backbone == "unet":
-        c.optim.b1, c.optim.b2 = 0.95, 0.999
-        c.optim.weight_decay = 1e-6
-        c.optim.warmup_steps = 500
-    else:
-        c.optim.b1, c.optim.b2 = 0.9, 0.95
-        c.optim.weight_decay = 1e-3
-        c.optim.warmup_steps = 1000
-    c.optim.eps = 1e-8
-    c.optim.mu_dtype = "float32"  # AdamW's first moment; "bfloat16" halves its bytes
-
-    c.ema = ml_collections.ConfigDict()
-    c.ema.power = 0.75
-    c.ema.max_decay = 0.9999
-    c.ema.every = 1  # optimizer steps per EMA update (training.update_ema); must divide train.steps_per_call
-
-    c.train = ml_collections.ConfigDict()
-    c.train.batch_size = 64 if image else 256
+    c.policy = config_blocks.policy(
+        backbone,
+        image_keys=IMAGE_KEYS if image else (),
+        lowdim_keys=ROBOT_KEYS if image else ("object",) + ROBOT_KEYS,
+        crop_shape=(76, 76),
+        p_drop_attn=0.3,
+    )
+    c.diffusion = config_blocks.diffusion()
+    c.optim = config_blocks.optim(backbone)
+    c.ema = config_blocks.ema()
     # The paper trains far longer (3000 epochs for image, ~1.4M steps on Square ph); raise for paper-length runs.
-    c.train.num_steps = 200_000 if image else 100_000
-    c.train.steps_per_call = 50
-    c.train.log_every = 500
-    c.train.checkpoint_every = 10_000
-    c.train.max_checkpoints = 2
-    c.train.time_limit_s = 0.0  # > 0: checkpoint and stop after this many seconds (resume to go on)
-
-    c.eval = ml_collections.ConfigDict()
-    c.eval.every_steps = 0
-    c.eval.envs = ()  # () = robosuite
-    c.eval.at_end = True
-    c.eval.num_episodes = 50
-    c.eval.first_seed = 100_000
-    c.eval.max_steps = 500 if kind == "mh" else 400  # control steps at 20 Hz
-    c.eval.video_episodes = 4
+    c.train = config_blocks.train(
+        batch_size=64 if image else 256, num_steps=200_000 if image else 100_000, checkpoint_every=10_000
+    )
+    c.eval = config_blocks.evaluation(num_episodes=50, max_steps=500 if kind == "mh" else 400, at_end=True)
     c.eval.robosuite = ml_collections.ConfigDict()
     c.eval.robosuite.env_name = env_name
     c.eval.robosuite.robots = ("Panda",)

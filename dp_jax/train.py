@@ -83,7 +83,7 @@ def train_and_evaluate(
     """
     workdir = Path(workdir)
     t_start = time.time()
-    mesh = training.make_mesh(config.train.get("num_devices", 0))
+    mesh = training.make_mesh(config.train.num_devices)
     if config.train.batch_size % mesh.size:
         raise ValueError(
             f"config.train.batch_size={config.train.batch_size} is not divisible by the {mesh.size} devices"
@@ -107,7 +107,7 @@ def train_and_evaluate(
     rng = jax.random.PRNGKey(config.seed)
     init = lambda r: training.create_train_state(policy, optimizer, r, example_obs)
     abstract = jax.eval_shape(init, rng)
-    shardings = training.state_shardings(abstract, mesh, config.train.get("shard_params", False))
+    shardings = training.state_shardings(abstract, mesh, config.train.shard_params)
     if ckpt.latest_step() is not None:  # restored straight into this run's shardings, whatever wrote it
         state = ckpt.restore(
             jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings)
@@ -170,7 +170,7 @@ def train_and_evaluate(
         disable=not sys.stderr.isatty() and os.environ.get("DP_JAX_PROGRESS") != "1",
     )
     steady_steps, steady_time, t_compiled, paused_s = 0, 0.0, None, 0.0
-    time_limit_s = t.get("time_limit_s", 0.0)
+    time_limit_s = t.time_limit_s
     losses = []
     while step < t.num_steps:
         state, metrics = train_step(state, device_data)

@@ -209,3 +209,29 @@ def test_compilation_cache_folder_and_override(monkeypatch, tmp_path):
         assert jax.config.jax_compilation_cache_dir == before
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+
+
+def _keys(d, prefix=""):
+    """The dotted names of every leaf of a (nested) ConfigDict."""
+    keys = set()
+    for name, value in d.items():
+        keys |= _keys(value, f"{prefix}{name}.") if hasattr(value, "items") else {prefix + name}
+    return keys
+
+
+def test_every_task_config_has_the_shared_keys():
+    """The blocks of dp_jax.config_blocks carry the same keys in every task's configs, so an override such as
+    --config.train.num_devices=4 works for each (the robomimic configs once lacked train.num_devices)."""
+    from configs import can, lift, square
+
+    shared = ("policy", "diffusion", "optim", "ema", "train")
+    reference = {block: _keys(pusht.get_config("keypoint")[block]) for block in shared}
+    assert {"unet.conv_impl", "transformer.p_drop_attn"} <= reference["policy"]
+    assert {"num_devices", "shard_params", "time_limit_s"} <= reference["train"]
+    eval_keys = _keys(pusht.get_config("keypoint").eval)
+    for module in (pusht, lift, square, can):
+        for variant in module.VARIANTS:
+            config = module.get_config(variant)
+            for block in shared:
+                assert _keys(config[block]) == reference[block], (module.__name__, variant, block)
+            assert eval_keys <= _keys(config.eval), (module.__name__, variant)
