@@ -89,9 +89,11 @@ def main(argv):
         "n_workers": evaluation.get("n_workers"),
         "first_call_drift": evaluation.get("first_call_drift"),  # 0.0: the first policy call recomputes the same
         # camera frames that were noise, not a scene (envs/robosuite_eval.py): the renderings the workers repeated,
-        # and the frames that reached the policy all the same (0 unless the rendering failed and rendering again did
-        # not help)
+        # the runs abandoned for noise and run again, and the frames of the scored runs that reached the policy all
+        # the same (0 unless the rendering failed and neither rendering again nor running again helped)
         "rerendered_frames": evaluation.get("rerendered_frames"),
+        "noise_reruns": evaluation.get("noise_reruns"),
+        "rerun_episodes": evaluation.get("rerun_episodes"),
         "noisy_frames": evaluation.get("noisy_frames"),
         "noisy_episodes": evaluation.get("noisy_episodes"),
         "batch_size": config.train.batch_size,
@@ -103,7 +105,7 @@ def main(argv):
         **train.provenance(_COMMIT.value),
     }
     train.write_json_atomic(Path(_RESULT.value), result)
-    lists = ("seeds", "episode_success", "episode_stage_max", "noisy_episodes")
+    lists = ("seeds", "episode_success", "episode_stage_max", "noisy_episodes", "rerun_episodes")
     print(json.dumps({k: v for k, v in result.items() if k not in lists}, indent=2))
 
 

@@ -7,9 +7,11 @@ difference ~75 levels against ~4 for a rendered scene) in every env that 16 proc
 GPU machine, in a freshly started machine's first call (session 28), but not with 1 or 4 processes, nor in the demos
 rendered there. This runs the evaluation itself (envs.robosuite_eval.evaluate_robosuite, Square with the policy's two
 84x84 cameras) with a policy that holds the gripper over its starting position. The workers render noise frames again
-(envs/robosuite_worker.py); this prints and writes how many renderings they repeated (rerendered_frames), how many
-frames reached the policy as noise all the same (noisy_frames: 0 if rendering again cures it) and, per policy call,
-the largest roughness (envs.robosuite_worker.roughness) of the frames the policy was given.
+(envs/robosuite_worker.py) and the evaluation runs an episode that saw noise again (--noise_reruns, as the
+evaluation's default: 2); this prints and writes how many renderings they repeated (rerendered_frames), how many runs
+were abandoned for noise (noise_reruns) and in which episodes, how many frames of the scored runs reached the policy
+as noise all the same (noisy_frames: 0 if rendering or running again cures it) and, per policy call, the largest
+roughness (envs.robosuite_worker.roughness) of the frames the policy was given.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ def main(argv=None) -> None:
     p.add_argument("--workers", type=int, default=16, help="worker processes (default 16, as the evaluation)")
     p.add_argument("--episodes", type=int, default=32, help="episodes, seeds from 100000 (default 32: two rounds)")
     p.add_argument("--steps", type=int, default=40, help="control steps per episode (default 40)")
+    p.add_argument("--noise_reruns", type=int, default=2, help="reruns of a noisy episode (0: score first runs)")
     p.add_argument("--out", type=Path, default=None, help="JSON report")
     args = p.parse_args(argv)
     calls = []
@@ -56,17 +59,22 @@ def main(argv=None) -> None:
         action_to_env=lambda a: a,
         n_workers=args.workers,
         progress=True,
+        noise_reruns=args.noise_reruns,
     )
     noisy, episodes, again = summary["noisy_frames"], summary["noisy_episodes"], summary["rerendered_frames"]
     print(
-        f"{again} renderings repeated; {noisy} noise frames (above {NOISE_LEVELS:g} levels) reached the policy, in "
-        f"episodes {episodes}; largest roughness per call: {calls}"
+        f"{again} renderings repeated; {summary['noise_reruns']} runs abandoned for noise and run again (episodes "
+        f"{summary['rerun_episodes']}); {noisy} noise frames (above {NOISE_LEVELS:g} levels) reached the policy in "
+        f"the scored runs, in episodes {episodes}; largest roughness per call: {calls}"
     )
     if args.out:
         report = {
             "spec": SPEC,
             "workers": args.workers,
+            "noise_reruns_allowed": args.noise_reruns,
             "rerendered_frames": again,
+            "noise_reruns": summary["noise_reruns"],
+            "rerun_episodes": summary["rerun_episodes"],
             "noisy_frames": noisy,
             "noisy_episodes": episodes,
             "max_roughness_per_call": calls,

@@ -251,6 +251,7 @@ def _evaluate_in_robosuite(policy, params, config, seeds, seed, video_episodes, 
         video_path=video_path,
         video_episodes=video_episodes,
         progress=sys.stderr.isatty() or os.environ.get("DP_JAX_PROGRESS") == "1",
+        noise_reruns=r.get("noise_reruns", 2),  # absent from the configs of workdirs written before it
     )
     return dict(result, first_call_drift=policy_fn.first_call_drift())
 

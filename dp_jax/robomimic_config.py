@@ -103,6 +103,7 @@ def make_config(task: str, variant: str) -> ml_collections.ConfigDict:
     c.eval.robosuite.robots = ("Panda",)
     c.eval.robosuite.control_freq = 20
     c.eval.robosuite.n_workers = 2  # environment processes
+    c.eval.robosuite.noise_reruns = 2  # reruns of an episode that saw noise frames (envs/robosuite_eval.py)
     c.eval.robosuite.python = ""  # interpreter with robosuite; "" = envs.robosuite_setup.robosuite_python()
 
     if smoke:

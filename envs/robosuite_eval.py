@@ -11,6 +11,7 @@ Offscreen rendering (camera observations, videos) uses ``MUJOCO_GL`` (default eg
 
 from __future__ import annotations
 
+import collections
 import os
 import pickle
 import subprocess
@@ -131,6 +132,7 @@ def evaluate_robosuite(
     video_path: str | os.PathLike | None = None,
     video_episodes: int = 0,
     progress: bool = False,
+    noise_reruns: int = 2,
 ) -> dict:
     """Roll ``policy_fn`` out from each seed's initial state; returns the success summary.
 
@@ -139,10 +141,14 @@ def evaluate_robosuite(
       spec: the worker's env spec (see envs/robosuite_worker.py); its camera_names must match obs_keys' images.
       action_to_env: (..., Da) policy actions -> (..., 7 * n_arms) absolute env actions.
       video_path: an mp4 of the first ``video_episodes`` episodes, one after another (``spec["video_camera"]``).
+      noise_reruns: how many times an episode is abandoned and run again from its seed, after the episodes still
+        queued, when a camera frame given to the policy is noise (an undrawn offscreen buffer, not the scene; GPU
+        machines showed it in the first envs that many processes made at once). 0 scores every first run.
 
     The summary's ``rerendered_frames`` counts the renderings the workers repeated because a camera frame was noise
-    (up to 3 per frame, envs/robosuite_worker.py), ``noisy_frames`` the frames given to the policy as noise all the
-    same, and ``noisy_episodes`` lists the latter's episodes, of which a warning tells.
+    (up to 3 per frame, envs/robosuite_worker.py); ``noise_reruns`` the runs abandoned for noise and
+    ``rerun_episodes`` their episodes; ``noisy_frames`` the frames of the scored runs given to the policy as noise
+    all the same, and ``noisy_episodes`` lists the latter's episodes, of which a warning tells.
     For tasks with staged rewards the summary adds ``stage_names``, ``episode_stage_max`` (per episode, the largest
     value of each term) and ``failed_stage_max_mean`` (their mean over the failed episodes: where failures stop).
     """
@@ -154,8 +160,9 @@ def evaluate_robosuite(
     stage_max = [None] * n  # per episode: the largest staged rewards so far, if the task has them
     frames = [[] for _ in range(min(video_episodes, n))]  # per filmed episode
     image_keys = [k for k in obs_keys if k.endswith("_image")]
-    noisy = [0] * n  # per episode: camera frames that were noise
+    noisy = [0] * n  # per episode: camera frames of its current run that were noise
     rerendered = [0] * n  # per episode: renderings the worker repeated
+    reruns = [0] * n  # per episode: runs abandoned for noise
 
     def policy_obs(raw, e):  # the policy's keys of one robosuite observation, its noise frames counted
         o = _policy_obs(raw, obs_keys)
@@ -163,12 +170,23 @@ def evaluate_robosuite(
         return o
 
     running = {}  # worker index -> [episode index, the last To observations, steps taken]
-    queued = iter(range(n))
+    queued = collections.deque(range(n))
     # the bar's postfix counts the successes so far, so a log cut off mid-evaluation still tells the score
     bar = tqdm(total=n, desc="robosuite", unit="episode", disable=not progress)
 
+    def abandon_if_noisy(i) -> bool:  # a run that saw noise goes to the back of the queue, while reruns are left
+        e = running[i][0]
+        if not noisy[e] or reruns[e] >= noise_reruns:
+            return False
+        del running[i]
+        noisy[e], stage_max[e], reruns[e] = 0, None, reruns[e] + 1
+        if e < video_episodes:
+            frames[e] = []
+        queued.append(e)
+        return True
+
     def start(idle):  # the next episodes on the idle workers: every env made at once, then their first frames
-        begun = list(zip(idle, queued))
+        begun = [(i, queued.popleft()) for i in idle if queued]
         for i, e in begun:
             workers[i].send(
                 "make", dict(spec, video_camera=spec.get("video_camera") if e < video_episodes else None), seeds[e]
@@ -179,6 +197,9 @@ def evaluate_robosuite(
             running[i] = [e, [policy_obs(reply["obs"], e)] * n_obs_steps, 0]
             if e < video_episodes:
                 frames[e].append(reply["frame"])
+        again = [i for i, _ in begun if abandon_if_noisy(i)]
+        if again:
+            start(again)
 
     try:  # a worker whose episode ends takes the next seed at once, so no worker waits for a round to finish
         start(range(len(workers)))
@@ -201,7 +222,9 @@ def evaluate_robosuite(
                 if reply.get("stages") is not None:
                     seen = stage_max[slot[0]]
                     stage_max[slot[0]] = np.maximum(seen, reply["stages"]) if seen is not None else reply["stages"]
-                if reply["success"] or slot[2] >= max_steps:
+                if abandon_if_noisy(i):
+                    finished.append(i)
+                elif reply["success"] or slot[2] >= max_steps:
                     success[slot[0]], lengths[slot[0]] = bool(reply["success"]), slot[2]
                     del running[i]
                     finished.append(i)
@@ -227,6 +250,8 @@ def evaluate_robosuite(
         "episode_steps": lengths,
         "n_workers": len(workers),  # the first n_workers episodes start together, in lock-step
         "rerendered_frames": sum(rerendered),
+        "noise_reruns": sum(reruns),
+        "rerun_episodes": [e for e in range(n) if reruns[e]],
         "noisy_frames": sum(noisy),
         "noisy_episodes": [e for e in range(n) if noisy[e]],
     }

@@ -299,9 +299,72 @@ def test_evaluation_counts_noise_frames(monkeypatch, capsys):
         8,
         lambda a: a,
         n_workers=2,
+        noise_reruns=0,
     )
     assert result["noisy_frames"] == 2 and result["noisy_episodes"] == [1] and result["rerendered_frames"] == 5
+    assert result["noise_reruns"] == 0 and result["rerun_episodes"] == []
     assert "warning: 2 camera frames in 1 episodes (first: episode 1) were noise" in capsys.readouterr().err
+
+
+def test_evaluation_runs_noisy_episodes_again(monkeypatch, capsys):
+    """evaluate_robosuite with stand-in workers: seed 1's first run and every run of seed 3 give a noise frame at
+    step 2, and a run succeeds at step 4 unless it saw noise. A noisy run is abandoned after its chunk and its
+    episode made again after the queued ones, at most noise_reruns=2 times; the score, the staged rewards' episode and
+    the video come from the run that counts, and only seed 3's last run is left as noise."""
+    from envs import pusht_reference, robosuite_eval
+
+    scene = np.broadcast_to(np.arange(84, dtype=np.uint8)[None, :, None], (84, 84, 3))
+    noise = np.random.default_rng(0).integers(0, 256, (84, 84, 3), dtype=np.uint8)
+    made = []  # seeds in the order their envs were made
+
+    class FakeWorker(ScriptedWorker):
+        def make(self):
+            made.append(self.seed)
+            self.run = made.count(self.seed)
+            return {"obs": self.obs(), "frame": np.full((2, 2, 3), self.run, np.uint8), "rerendered": 0}
+
+        def obs(self):
+            bad = self.steps == 2 and (self.seed == 3 or (self.seed == 1 and self.run == 1))
+            return {"agentview_image": noise if bad else scene, "robot0_eef_pos": np.zeros(3, np.float32)}
+
+        def step(self, actions):
+            obs = []
+            for _ in actions:
+                self.steps += 1
+                obs.append(self.obs())
+            clean = not (self.seed == 3 or (self.seed == 1 and self.run == 1))
+            frames = [np.full((2, 2, 3), self.run, np.uint8)] * len(actions)
+            return {
+                "obs": obs,
+                "frames": frames,
+                "success": clean and self.steps >= 4,
+                "stages": None,
+                "rerendered": 0,
+            }
+
+    videos = []
+    monkeypatch.setattr(robosuite_eval, "Worker", FakeWorker)
+    monkeypatch.setattr(pusht_reference, "write_video", lambda frames, path, fps: videos.append(frames))
+    result = robosuite_eval.evaluate_robosuite(
+        lambda obs: np.zeros((len(obs["robot0_eef_pos"]), 4, 7)),
+        [0, 1, 2, 3],
+        {},
+        ("agentview_image", "robot0_eef_pos"),
+        2,
+        4,
+        8,
+        lambda a: a,
+        n_workers=2,
+        video_path="unused.mp4",
+        video_episodes=2,
+    )
+    assert made == [0, 1, 2, 3, 1, 3, 3]
+    assert result["episode_success"] == [True, True, True, False] and result["episode_steps"] == [4, 4, 4, 8]
+    assert result["noise_reruns"] == 3 and result["rerun_episodes"] == [1, 3]
+    assert result["noisy_frames"] == 1 and result["noisy_episodes"] == [3]
+    # episode 0's run (make + 4 steps), then episode 1's second run only
+    assert [int(f[0, 0, 0]) for f in videos[0]] == [1] * 5 + [2] * 5
+    assert "warning: 1 camera frames in 1 episodes (first: episode 3) were noise" in capsys.readouterr().err
 
 
 def test_check_images_flags_noise_frames_and_rejects_other_files(tmp_path):

@@ -4,8 +4,11 @@
 # rendered noise frames (an offscreen buffer read back undrawn) and rendering them again cured only 12-28%; later
 # 16-process renderings on the same machine were clean, and 1 or 4 processes never showed it (but only ever ran after
 # 16 had). Here, on the fresh machine: (1) the evaluation image check with 1 worker, 1 episode of 24 steps; (2) the
-# same check with 16 workers, 16 episodes (benchmarks/robosuite_eval_image_check.py). (2) clean means a one-process
-# rendering first is a cure the evaluation can apply itself; (2) noisy means it is not. It also lists the NVIDIA
+# same check with 16 workers, 16 episodes (benchmarks/robosuite_eval_image_check.py), where the evaluation abandons a
+# run that saw noise and runs the episode again after the others (up to twice; envs/robosuite_eval.py). (2) with no
+# reruns means a one-process rendering first is a cure the evaluation can apply itself; reruns and no noise frames
+# left in the scored runs mean running again is the cure (the default since session 30); noise left means neither
+# is. It also lists the NVIDIA
 # shader cache directories and the user (by NVIDIA's driver documentation the disk cache is off for root by default),
 # to rule that cause in or out.
 # Carry: .gl .whl_min .carry_rs (~25 MB). Writes $OUT/prime_check.json.
@@ -34,6 +37,6 @@ out = {"device": card.strip(), "commit": sha, "date": datetime.date.today().isof
        "shader_caches_after": caches.split(), "script": "benchmarks/gpu/prime_check.sh", "runs": runs}
 json.dump(out, open(os.path.join(os.environ["OUT"], "prime_check.json"), "w"), indent=1)
 for r in runs:
-    print(f"{r['workers']} workers:", r.get("error") or f"{r['noisy_frames']} noise frames reached the policy, "
-          f"{r['rerendered_frames']} rendered again")
+    print(f"{r['workers']} workers:", r.get("error") or f"{r['noise_reruns']} runs abandoned for noise, "
+          f"{r['noisy_frames']} noise frames reached the policy in the scored runs, {r['rerendered_frames']} rendered again")
 EOF

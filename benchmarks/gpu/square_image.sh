@@ -29,8 +29,9 @@ nvidia-smi --query-gpu=name --format=csv,noheader
 export DP_JAX_PROGRESS=1  # bars in the log
 # Once per machine, first (~25 s): 16 robosuite envs made at once, their frames measured
 # (benchmarks/robosuite_eval_image_check.py). In session 28 such envs rendered noise in each freshly started machine's
-# first call; the workers now render noise frames again, and this says whether that cures it (noisy_frames 0).
-[ -f /tmp/sqimg/eval_image_check.json ] || { mkdir -p /tmp/sqimg; timeout 60 python benchmarks/robosuite_eval_image_check.py \
+# first call; the workers render noise frames again and the evaluation runs a noisy episode again, and this says
+# whether that cures it (noisy_frames 0 after noise_reruns).
+[ -f /tmp/sqimg/eval_image_check.json ] || { mkdir -p /tmp/sqimg; timeout 90 python benchmarks/robosuite_eval_image_check.py \
   --episodes=16 --steps=24 --out=/tmp/sqimg/eval_image_check.json 2>&1 | grep "noise frames"; }
 cp /tmp/sqimg/eval_image_check.json $OUT/ 2>/dev/null
 demos() { python tools/make_demos.py --task=square --workers=16 --compression=none --out=/tmp/sqimg/demos.hdf5 "$@" 2>&1 \
