@@ -195,6 +195,22 @@ def ddim_step(
     return jnp.sqrt(abar_prev) * x0_hat + jnp.sqrt(1.0 - abar_prev) * eps
 
 
+def _plan(schedule: NoiseSchedule, num_inference_steps: int | None, shape: tuple[int, ...], key: jax.Array):
+    """What both samplers start from: N, the (N,) timesteps and the (N,) steps after them, x_T ~ N(0, I) of
+    ``shape`` and the key left for per-step noise (the same x_T for the same key in either sampler)."""
+    num_train_steps = schedule.num_train_steps
+    n = num_train_steps if num_inference_steps is None else num_inference_steps
+    timesteps = inference_timesteps(num_train_steps, n)
+    init_key, steps_key = jax.random.split(key)
+    return (
+        n,
+        timesteps,
+        timesteps - num_train_steps // n,
+        jax.random.normal(init_key, shape, jnp.float32),
+        steps_key,
+    )
+
+
 def sample(
     denoise_fn: Callable[[jax.Array, jax.Array], jax.Array],
     schedule: NoiseSchedule,
@@ -228,12 +244,7 @@ def sample(
     """
     if method not in ("ddpm", "ddim"):
         raise ValueError(f"unknown sampling method {method!r}; expected 'ddpm' or 'ddim'")
-    num_train_steps = schedule.num_train_steps
-    n = num_train_steps if num_inference_steps is None else num_inference_steps
-    timesteps = inference_timesteps(num_train_steps, n)
-    prev_timesteps = timesteps - num_train_steps // n
-    init_key, steps_key = jax.random.split(key)
-    x_T = jax.random.normal(init_key, shape, jnp.float32)
+    n, timesteps, prev_timesteps, x_T, steps_key = _plan(schedule, num_inference_steps, shape, key)
 
     def body(x_t, step):
         t, prev_t, step_key, step_input = step
@@ -286,16 +297,13 @@ def sample_ddim_parallel(
     Returns:
       ((B, T, D) float32 samples x_0, () int32 iterations run).
     """
-    num_train_steps = schedule.num_train_steps
-    n = num_train_steps if num_inference_steps is None else num_inference_steps
+    n, timesteps, prev_timesteps, x_T, _ = _plan(schedule, num_inference_steps, shape, key)
     if not 1 <= max_iterations <= n:
         raise ValueError(f"max_iterations must be in [1, {n}] (the number of DDIM steps), got {max_iterations}")
     if tolerance < 0:
         raise ValueError(f"tolerance must be >= 0, got {tolerance}")
-    timesteps = jnp.asarray(inference_timesteps(num_train_steps, n))
-    prev_timesteps = timesteps - num_train_steps // n
+    timesteps, prev_timesteps = jnp.asarray(timesteps), jnp.asarray(prev_timesteps)
     b = shape[0]
-    x_T = jax.random.normal(jax.random.split(key)[0], shape, jnp.float32)  # sample()'s x_T for the same key
     t_rows = jnp.broadcast_to(timesteps[:, None], (n, b)).reshape(n * b)  # (N * B,); b may be symbolic (export)
     step_inputs = None
     if step_inputs_fn is not None:

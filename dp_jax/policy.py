@@ -247,10 +247,13 @@ class DiffusionPolicy:
             c = jnp.tile(cond, (x.shape[0] // b,) + (1,) * (cond.ndim - 1))
             return self.net.apply({"params": params}, x, t, c, films=step_films, method=PolicyNet.denoise)
 
-        step_inputs_fn = all_films if self.net.flat_condition else None
         method = sampler or self.sampler
-        shape = (b, self.horizon, self.action_dim)
-        n_steps = num_inference_steps or self.num_inference_steps
+        args = (denoise_fn, self.schedule, (b, self.horizon, self.action_dim), rng)
+        common = {
+            "num_inference_steps": num_inference_steps or self.num_inference_steps,
+            "clip_sample": self.clip_sample,
+            "step_inputs_fn": all_films if self.net.flat_condition else None,
+        }
         extra = {}
         if parallel_iterations:
             if method != "ddim":
@@ -258,28 +261,10 @@ class DiffusionPolicy:
                     f"parallel_iterations={parallel_iterations} solves DDIM; the sampler is {method!r}"
                 )
             sample, extra["iterations"] = diffusion.sample_ddim_parallel(
-                denoise_fn,
-                self.schedule,
-                shape,
-                rng,
-                num_inference_steps=n_steps,
-                clip_sample=self.clip_sample,
-                max_iterations=parallel_iterations,
-                tolerance=parallel_tolerance,
-                step_inputs_fn=step_inputs_fn,
+                *args, max_iterations=parallel_iterations, tolerance=parallel_tolerance, **common
             )
         else:
-            sample = diffusion.sample(
-                denoise_fn,
-                self.schedule,
-                shape,
-                rng,
-                method=method,
-                num_inference_steps=n_steps,
-                clip_sample=self.clip_sample,
-                unroll=unroll,
-                step_inputs_fn=step_inputs_fn,
-            )
+            sample = diffusion.sample(*args, method=method, unroll=unroll, **common)
         action_pred = normalizer.unnormalize(sample, self.stats["action"])
         start = self.n_obs_steps - 1
         return {"action": action_pred[:, start : start + self.n_action_steps], "action_pred": action_pred, **extra}
