@@ -90,12 +90,12 @@ def closed_loop(policy, params, config, n: int, iterations: list[int], tolerance
     rows = []
     settings = [(0, 0.0)] + [(k, 0.0) for k in iterations] + [(n, tol) for tol in tolerances]
     for k, tol in settings:
-        parallel = {"parallel_iterations": k, "parallel_tolerance": tol} if k else {}
         t0 = time.time()
         with tempfile.TemporaryDirectory() as out_dir:
             r = evaluate.evaluate_policy(
-                policy, params, config, out_dir, episodes, 0, sampler="ddim", steps=n, **parallel
-            )
+                policy, params, config, out_dir, episodes, 0, sampler="ddim", steps=n,
+                parallel_iterations=k, parallel_tolerance=tol,
+            )  # fmt: skip
         rows.append(
             {
                 "sampler": "ddim_parallel" if k else "ddim",
