@@ -1,8 +1,7 @@
 r"""Batch-1 inference latency of the exported two-view image CNN policy, as a robot host runs it.
 
   python benchmarks/infer_latency.py [--calls=300] [--samplers=ddim16,ddim10,ddpm100] [--dtypes=float32,bfloat16] \
-      [--unrolls=1,16] [--quantize=none,int8] [--parallel=0,4,8] [--throughput_batch=256] [--out=latency.json] \
-      [--commit=SHA]
+      [--unrolls=1,16] [--quantize=none,int8] [--throughput_batch=256] [--out=latency.json] [--commit=SHA]
 
 The policy is the robomimic image CNN of configs/square.py:image (two ResNet-18 views with GroupNorm and
 SpatialSoftmax, eef pose + gripper, the 512/1024/2048 U-Net, 10-dim actions) with freshly initialised weights:
@@ -13,10 +12,6 @@ and float32 state in, the (1, Ta, 10) action chunk back on the host. ``--quantiz
 convolution kernels as int8 (``dp_jax.models.unet1d.int8_conv_kernels``). ``--throughput_batch`` also times one call at
 that batch (actions/s, the evaluation setting). ``--trace`` profiles 3 batch-1 calls per setting and lists the
 GPU kernels that take the most device time (the row's "trace": device ms per call by stream and by kernel).
-``--parallel=K`` rows export DDIM solved by K Picard iterations (``dp_jax.diffusion.sample_ddim_parallel``, fixed
-count): K denoiser calls of batch N instead of N of batch 1. They are timed as the others but left out of the
-deploy_latency.json figures, which are the sequential sampler's; benchmarks/parallel_ddim.py says how many iterations
-a trained policy needs.
 """
 
 from __future__ import annotations
@@ -49,11 +44,6 @@ _UNROLLS = flags.DEFINE_list("unrolls", ["1"], "Denoising steps per sampler-loop
 _QUANTIZE = flags.DEFINE_list("quantize", ["none"], "Weight formats: none (kernels in the compute dtype), int8.")
 _SIZES = flags.DEFINE_list("sizes", ["96x96", "240x320"], "Camera image sizes HxW.")
 _CONV_IMPLS = flags.DEFINE_list("conv_impls", ["im2col"], "U-Net convolution impls (im2col, shift_add).")
-_PARALLEL = flags.DEFINE_list(
-    "parallel",
-    ["0"],
-    "DDIM solved by this many Picard iterations (0: the sequential sampler; DDIM settings only).",
-)
 _THROUGHPUT_BATCH = flags.DEFINE_integer("throughput_batch", 256, "Batch of the throughput call; 0 skips it.")
 _TRACE = flags.DEFINE_bool("trace", False, "Profile 3 batch-1 calls per setting; list the top kernels.")
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
@@ -98,12 +88,8 @@ def summarize(rows: list[dict], platform: str) -> tuple[dict, dict]:
     """(best, result): the fastest DDIM-16 p50/p99 per camera size under deploy_latency.json's key names, and the
     whole result file's contents."""
     best = {}
-
-    def sequential_ddim16(r):  # a Picard row with fewer iterations than steps only approximates DDIM-16
-        return r["sampler"] == "ddim" and r["steps"] == 16 and not r["parallel_iterations"]
-
     for size, name in (((96, 96), "two_view"), ((240, 320), "two_view_240x320")):
-        cands = [r for r in rows if r["image_size"] == list(size) and sequential_ddim16(r)]
+        cands = [r for r in rows if r["image_size"] == list(size) and r["sampler"] == "ddim" and r["steps"] == 16]
         if cands:
             r = min(cands, key=lambda r: r["p50_ms"])
             prefix = "gpu" if platform == "cuda" else platform
@@ -148,17 +134,14 @@ def main(argv):
         for dtype, conv_impl in itertools.product(_DTYPES.value, _CONV_IMPLS.value):
             policy, params, obs_spec, n_obs = make_policy(size, dtype, conv_impl)
             n_params = sum(x.size for x in jax.tree.leaves(params))
-            for setting, unroll, quantize, parallel in itertools.product(
-                _SAMPLERS.value, map(int, _UNROLLS.value), _QUANTIZE.value, map(int, _PARALLEL.value)
+            for setting, unroll, quantize in itertools.product(
+                _SAMPLERS.value, map(int, _UNROLLS.value), _QUANTIZE.value
             ):
                 sampler, steps = setting[:4], int(setting[4:])
-                if parallel and sampler != "ddim":
-                    continue
                 with tempfile.TemporaryDirectory() as tmp:
                     out = write_artifact(
                         policy, params, "square", obs_spec, Path(tmp) / "policy", sampler, steps, (platform,),
                         unroll=unroll, quantize=None if quantize == "none" else quantize,
-                        parallel_iterations=parallel,
                     )  # fmt: skip
                     exported = ExportedPolicy(out)
                     ms = time_calls(exported, random_obs(obs_spec, 1, n_obs, rng), _CALLS.value)
@@ -172,7 +155,6 @@ def main(argv):
                         "steps": steps,
                         "unroll": unroll,
                         "quantize": quantize,
-                        "parallel_iterations": parallel,
                         "n_params": int(n_params),
                         "p50_ms": float(np.percentile(ms, 50)),
                         "p99_ms": float(np.percentile(ms, 99)),
@@ -203,8 +185,7 @@ def main(argv):
                 rows.append(row)
                 write_results(rows, platform)  # a run cut short keeps its rows
                 print(
-                    f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d} {quantize:4s} {conv_impl:9s} "
-                    f"parallel {parallel:2d}: "
+                    f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d} {quantize:4s} {conv_impl:9s}: "
                     f"p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
                     + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else ""),
                     flush=True,

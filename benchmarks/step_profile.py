@@ -9,8 +9,9 @@ For each variant it times (ms per optimizer step, steady state, median of --repe
   grad        loss and gradients only, `steps` of them in one lax.scan
   update      AdamW + EMA only (training.apply_gradients, update_ema), on fixed gradients, in one lax.scan
 and counts the kernels XLA emits for one step (fusions, library calls) from the compiled HLO. With --trace it also
-profiles each part (jax.profiler) and lists the kernels that take the most device time. Run it once per
-XLA_FLAGS setting to compare launch modes (for example command buffers over while loops).
+profiles each part (jax.profiler) and lists the kernels that take the most device time, each beside the shapes and
+bytes its HLO instruction reads and writes and the bandwidth that makes (`top_kernels`). Run it once per XLA_FLAGS
+setting to compare launch modes or GEMM options (command buffers over while loops, split-K off).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import flax.linen
 import jax
 import jax.numpy as jnp
 from absl import app, flags
-from trace_summary import kernel_model, kinds_line, trace_summary
+from trace_summary import kernel_model, kinds_line, top_kernels, trace_summary
 from train_throughput import _COMMIT, _DTYPES, _OUT, _STEPS_PER_CALL, _VARIANTS, dataset_path
 
 from configs import pusht
@@ -146,12 +147,17 @@ def profile(variant: str, dtype: str) -> dict:
         compiled, run = build(part)
         compile_s = time.perf_counter() - t0
         ms = median_ms(run, _REPEATS.value, steps)
-        row[part] = {"ms_per_step": ms, "compile_s": compile_s, "kernels": kernel_model(compiled.as_text())}
+        hlo = compiled.as_text()
+        row[part] = {"ms_per_step": ms, "compile_s": compile_s, "kernels": kernel_model(hlo)}
         if _TRACE.value:
             row[part]["trace"] = trace_summary(run)
+            row[part]["top_kernels"] = top_kernels(row[part]["trace"], hlo)
             print(f"    by kind: {kinds_line(row[part]['trace'])}")
-            for k in row[part]["trace"]["top"][:12]:
-                print(f"    {k['ms']:8.3f} ms x{k['count']:<5d} {k['line'][:24]:24s} {k['name'][:90]}")
+            for k in row[part]["top_kernels"][:16]:
+                seen = ""
+                if "bytes" in k:  # an XLA fusion found in the HLO, not a library kernel
+                    seen = f"{k['bytes'] / 1e6:8.1f} MB {k['gb_per_s']:6.0f} GB/s <- {k['operand_types']}"
+                print(f"    {k['us']:8.1f} us x{k['count']:<5d} {k['name'][:48]:48s} {seen[:150]}")
         print(
             f"{variant:22s} {dtype:9s} {_CONV.value:6s} {part:7s} {ms:8.3f} ms/step  "
             f"{row[part]['kernels']['kernels']} kernels (modeled {row[part]['kernels']['modeled_ms']:.2f} ms)",

@@ -168,7 +168,8 @@ def count_kernels(hlo: str) -> dict:
     dots inside fusions (library calls such as cuDNN convolutions count 0).
 
     Returns {"kernels": n, "by_kind": {kind: n}, "bytes": total, "flops": total,
-    "launches": [(kind, bytes, flops) of each launch]}.
+    "launches": [(kind, bytes, flops) of each launch], "by_name": {instruction name: {"bytes", "flops", "type",
+    "operand_types"}} (the name as the instruction's, e.g. "input_reduce_fusion.22")}.
     """
     bodies, entry, name = {}, None, None
     for line in hlo.splitlines():
@@ -181,16 +182,16 @@ def count_kernels(hlo: str) -> dict:
             name = None
         elif name is not None:
             bodies[name].append(line)
-    kinds, launches = collections.Counter(), []
+    kinds, launches, by_name = collections.Counter(), [], {}
     seen, todo = set(), [entry]
     while todo:
         comp = todo.pop()
         if comp in seen:
             continue
         seen.add(comp)
-        sizes = {}
+        sizes, types = {}, {}
         for name, hlo_type, op, operands, line in _instructions(bodies.get(comp, [])):
-            sizes[name] = type_bytes(hlo_type)
+            sizes[name], types[name] = type_bytes(hlo_type), hlo_type
             if op == "fusion":
                 kind = "fusion:" + re.sub(r"(\.\d+)+$", "", name)
                 fused = bodies.get(re.search(r"calls=%?([\w.\-]+)", line).group(1), [])
@@ -209,13 +210,36 @@ def count_kernels(hlo: str) -> dict:
             nbytes = sizes[name] + sum(sliced.get(i, sizes.get(operand, 0)) for i, operand in enumerate(operands))
             kinds[kind] += 1
             launches.append((kind, nbytes, flops))
+            operand_types = [types.get(operand, "?") for operand in operands]
+            by_name[name] = {"bytes": nbytes, "flops": flops, "type": hlo_type, "operand_types": operand_types}
     return {
         "kernels": sum(kinds.values()),
         "by_kind": dict(kinds.most_common()),
         "bytes": sum(nbytes for _, nbytes, _ in launches),
         "flops": sum(flops for _, _, flops in launches),
         "launches": launches,
+        "by_name": by_name,
     }
+
+
+def top_kernels(summary: dict, hlo: str) -> list[dict]:
+    """trace_summary's top kernels beside what the optimized HLO they came from says each launch moves.
+
+    XLA names a kernel after its instruction with '.' as '_' (HLO "input_reduce_fusion.22" runs as
+    "input_reduce_fusion_22"); library kernels (cuBLAS, cuDNN) carry their own names and get no HLO entry. Returns one
+    dict per top kernel: "name", "us" per launch, "count" launches per call and, where the name is found, the
+    output "type", "operand_types", modeled "bytes" per launch and the "gb_per_s" that time achieves.
+    """
+    by_kernel_name = {name.replace(".", "_"): info for name, info in count_kernels(hlo)["by_name"].items()}
+    rows = []
+    for kernel in summary["top"]:
+        us = kernel["ms"] / max(kernel["count"], 1) * 1e3
+        row = {"name": kernel["name"], "us": us, "count": kernel["count"]}
+        info = by_kernel_name.get(kernel["name"])
+        if info is not None:
+            row.update(info, gb_per_s=info["bytes"] / (us * 1e-6) / 1e9 if us > 0 else None)
+        rows.append(row)
+    return rows
 
 
 # The model's H100: copy bandwidth and bf16 matrix rate as the performance issue states them (B/s, FLOP/s), and

@@ -195,22 +195,6 @@ def ddim_step(
     return jnp.sqrt(abar_prev) * x0_hat + jnp.sqrt(1.0 - abar_prev) * eps
 
 
-def _plan(schedule: NoiseSchedule, num_inference_steps: int | None, shape: tuple[int, ...], key: jax.Array):
-    """What both samplers start from: N, the (N,) timesteps and the (N,) steps after them, x_T ~ N(0, I) of
-    ``shape`` and the key left for per-step noise (the same x_T for the same key in either sampler)."""
-    num_train_steps = schedule.num_train_steps
-    n = num_train_steps if num_inference_steps is None else num_inference_steps
-    timesteps = inference_timesteps(num_train_steps, n)
-    init_key, steps_key = jax.random.split(key)
-    return (
-        n,
-        timesteps,
-        timesteps - num_train_steps // n,
-        jax.random.normal(init_key, shape, jnp.float32),
-        steps_key,
-    )
-
-
 def sample(
     denoise_fn: Callable[[jax.Array, jax.Array], jax.Array],
     schedule: NoiseSchedule,
@@ -244,7 +228,12 @@ def sample(
     """
     if method not in ("ddpm", "ddim"):
         raise ValueError(f"unknown sampling method {method!r}; expected 'ddpm' or 'ddim'")
-    n, timesteps, prev_timesteps, x_T, steps_key = _plan(schedule, num_inference_steps, shape, key)
+    num_train_steps = schedule.num_train_steps
+    n = num_train_steps if num_inference_steps is None else num_inference_steps
+    timesteps = inference_timesteps(num_train_steps, n)
+    prev_timesteps = timesteps - num_train_steps // n
+    init_key, steps_key = jax.random.split(key)
+    x_T = jax.random.normal(init_key, shape, jnp.float32)
 
     def body(x_t, step):
         t, prev_t, step_key, step_input = step
@@ -260,75 +249,3 @@ def sample(
     steps = (jnp.asarray(timesteps), jnp.asarray(prev_timesteps), jax.random.split(steps_key, n), step_inputs)
     x0, _ = jax.lax.scan(body, x_T, steps, unroll=unroll)
     return x0
-
-
-def sample_ddim_parallel(
-    denoise_fn: Callable[..., jax.Array],
-    schedule: NoiseSchedule,
-    shape: tuple[int, ...],
-    key: jax.Array,
-    *,
-    num_inference_steps: int | None = None,
-    clip_sample: bool = True,
-    max_iterations: int,
-    tolerance: float = 0.0,
-    step_inputs_fn: Callable[[jax.Array], Any] | None = None,
-) -> tuple[jax.Array, jax.Array]:
-    """The DDIM (eta = 0) sample of :func:`sample`, solved by Picard iteration over all N steps at once.
-
-    Sequential DDIM is a chain x_{i+1} = step_i(x_i, eps(x_i, t_i)) over N denoiser calls of batch B. Here each
-    iteration evaluates the denoiser at every point of the current trajectory guess in one call of batch N * B, then
-    runs the chain of DDIM steps again with those predictions (elementwise work only). The guess starts at x_T
-    everywhere, and after k iterations its first k + 1 points are exact, so N iterations give the sequential sample
-    (up to the rounding of a larger batch). Iteration stops after ``max_iterations`` or once no point of the
-    trajectory moves by more than ``tolerance`` (in normalized action units) in an iteration. This trades N
-    sequential denoiser calls for fewer, larger ones (ParaDiGMS, Shih et al. 2023): faster wherever a batch-B call
-    is bound by reading the weights rather than by arithmetic, as at batch 1 on a GPU.
-
-    Args:
-      denoise_fn: as for :func:`sample`, called with x_t (N * B, T, D), row n * B + j being step n of sample j,
-        and t (N * B,); it must accept that batch (tile any batch-B conditioning N times).
-      schedule, shape, key, num_inference_steps, clip_sample: as for :func:`sample`; the same key gives the same
-        x_T, so the limit is :func:`sample`'s DDIM result.
-      max_iterations: 1..N, static.
-      tolerance: >= 0; 0 always runs max_iterations.
-      step_inputs_fn: as for :func:`sample`; its (N, B, ...) rows are flattened to (N * B, ...) for denoise_fn.
-
-    Returns:
-      ((B, T, D) float32 samples x_0, () int32 iterations run).
-    """
-    n, timesteps, prev_timesteps, x_T, _ = _plan(schedule, num_inference_steps, shape, key)
-    if not 1 <= max_iterations <= n:
-        raise ValueError(f"max_iterations must be in [1, {n}] (the number of DDIM steps), got {max_iterations}")
-    if tolerance < 0:
-        raise ValueError(f"tolerance must be >= 0, got {tolerance}")
-    timesteps, prev_timesteps = jnp.asarray(timesteps), jnp.asarray(prev_timesteps)
-    b = shape[0]
-    t_rows = jnp.broadcast_to(timesteps[:, None], (n, b)).reshape(n * b)  # (N * B,); b may be symbolic (export)
-    step_inputs = None
-    if step_inputs_fn is not None:
-        step_inputs = jax.tree.map(lambda a: a.reshape(n * b, *a.shape[2:]), step_inputs_fn(timesteps))
-
-    def chain(eps):  # (N, B, T, D) predictions -> the trajectory (N + 1, B, T, D) from x_T
-        def body(x_t, step):
-            eps_t, t, prev_t = step
-            x_prev = ddim_step(schedule, eps_t, t, prev_t, x_t, clip_sample)
-            return x_prev, x_prev
-
-        _, xs = jax.lax.scan(body, x_T, (eps, timesteps, prev_timesteps))
-        return jnp.concatenate([x_T[None], xs])
-
-    def iterate(carry):
-        trajectory, iterations, _ = carry
-        flat = trajectory[:n].reshape(n * b, *shape[1:])
-        eps = denoise_fn(flat, t_rows) if step_inputs is None else denoise_fn(flat, t_rows, step_inputs)
-        new = chain(eps.reshape(n, *shape))
-        return new, iterations + 1, jnp.max(jnp.abs(new - trajectory))
-
-    def go_on(carry):
-        _, iterations, moved = carry
-        return (iterations < max_iterations) & (moved > tolerance)
-
-    start = (jnp.broadcast_to(x_T, (n + 1, *shape)), jnp.int32(0), jnp.float32(jnp.inf))
-    trajectory, iterations, _ = jax.lax.while_loop(go_on, iterate, start)
-    return trajectory[-1], iterations

@@ -2,7 +2,6 @@ r"""Evaluate a trained policy (EMA weights) in simulation with the paper's proto
 
   python -m dp_jax.evaluate --workdir=DIR [--checkpoint=STEP] [--num_episodes=50] [--sampler=ddim --steps=16]
       [--env=pusht_gym|pusht_mjx|lift_mjx|robosuite] [--latency_steps=0] [--quantize=int8]
-      [--parallel_iterations=K --parallel_tolerance=TOL]
 
 Push-T runs in the community simulator (gym-pusht, pymunk physics): test seeds 100000.. with the original env's
 initial states, 300 steps, To=2 / Ta=8. Reports mean_score (mean over episodes of the per-episode max reward) and
@@ -146,15 +145,11 @@ def evaluate_policy(
     env: str | None = None,
     latency_steps: int = 0,
     quantize: str | None = None,
-    parallel_iterations: int = 0,
-    parallel_tolerance: float = 0.0,
 ) -> dict:
     """Rolls the policy out and writes results.json (and rollouts.mp4) to out_dir.
 
     quantize: None, or "int8" to roll out with the U-Net's convolution kernels in int8, as
     ``dp_jax.export --quantize=int8`` exports them (`DiffusionPolicy.quantize_params`).
-    parallel_iterations > 0: DDIM solved by Picard iteration, at most that many batched denoiser calls, stopping
-    once the trajectory moves by at most parallel_tolerance (`DiffusionPolicy.predict_action`).
 
     env: "pusht_gym" (the reference simulator, one gym-pusht env per episode on the host; the default for Push-T)
     or "pusht_mjx" / "lift_mjx" (all episodes in one compiled program; see dp_jax.rollout), or "robosuite" (the
@@ -167,16 +162,7 @@ def evaluate_policy(
     num_episodes = num_episodes or config.eval.num_episodes
     video_episodes = config.eval.video_episodes if video_episodes is None else min(video_episodes, num_episodes)
     seeds = list(range(config.eval.first_seed, config.eval.first_seed + num_episodes))
-    kwargs = {
-        k: v
-        for k, v in (
-            ("sampler", sampler),
-            ("num_inference_steps", steps),
-            ("parallel_iterations", parallel_iterations),
-            ("parallel_tolerance", parallel_tolerance),
-        )
-        if v
-    }
+    kwargs = {k: v for k, v in (("sampler", sampler), ("num_inference_steps", steps)) if v}
     if video_episodes and not _can_write_video():
         print(
             "rollout video skipped: imageio-ffmpeg is not installed (pip install 'dp-jax[sim]')", file=sys.stderr
@@ -217,8 +203,6 @@ def evaluate_policy(
         num_inference_steps=steps or policy.num_inference_steps,
         latency_steps=latency_steps,
         quantize=quantize,
-        parallel_iterations=parallel_iterations,
-        parallel_tolerance=parallel_tolerance,
     )
     tmp = out_dir / "results.json.tmp"
     tmp.write_text(json.dumps(result, indent=2))
@@ -337,8 +321,6 @@ def main(argv):
         env=f.env,
         latency_steps=f.latency_steps,
         quantize=quantize,
-        parallel_iterations=f.parallel_iterations,
-        parallel_tolerance=f.parallel_tolerance,
     )
     print(
         f"checkpoint {step}: mean_score {r['mean_score']:.3f}, success_rate {r['success_rate']:.3f} "
@@ -360,10 +342,6 @@ if __name__ == "__main__":
     flags.DEFINE_enum("env", None, list(ENVS), "Simulator (default: the task's reference simulator).")
     flags.DEFINE_integer("latency_steps", 0, "Simulated observation latency in control steps (JAX envs only).")
     flags.DEFINE_enum("quantize", "", ["", "int8"], "int8: U-Net conv kernels in int8, as export makes them.")
-    flags.DEFINE_integer(
-        "parallel_iterations", 0, "> 0: DDIM solved by Picard iteration, at most this many batched denoiser calls."
-    )
-    flags.DEFINE_float("parallel_tolerance", 0.0, "Stop the Picard iteration once no step moves more than this.")
     flags.DEFINE_integer(
         "workers", None, "robosuite env processes (default: the config's eval.robosuite.n_workers)."
     )

@@ -48,8 +48,6 @@ def export_policy(
     platforms=("cpu", "cuda"),
     batch_size=0,
     quantize=None,
-    parallel_iterations=0,
-    parallel_tolerance=0.0,
 ):
     """Exports a training run's checkpoint (default: the latest) into out_dir. Returns out_dir."""
     policy, params, config, step = load_policy(workdir, step)
@@ -58,7 +56,7 @@ def export_policy(
     source = {"workdir": str(Path(workdir).absolute()), "step": step}
     return write_artifact(
         policy, params, config.task, obs_spec, out_dir, sampler, steps, platforms, batch_size, source,
-        quantize=quantize, parallel_iterations=parallel_iterations, parallel_tolerance=parallel_tolerance,
+        quantize=quantize,
     )  # fmt: skip
 
 
@@ -75,14 +73,11 @@ def write_artifact(
     source=None,
     unroll=1,
     quantize=None,
-    parallel_iterations=0,
-    parallel_tolerance=0.0,
 ):
     """Writes the artifact of (policy, params) into out_dir (atomically: a temporary directory renamed when
     complete). obs_spec: {name: (per-frame shape, dtype name)} in policy.obs_keys order; source: where the
     weights came from (recorded in the manifest); unroll: denoising steps per sampler-loop iteration;
-    quantize: None, or "int8" (`DiffusionPolicy.quantize_params`; U-Net policies only); parallel_iterations > 0:
-    DDIM solved by Picard iteration (`DiffusionPolicy.predict_action`). Returns out_dir."""
+    quantize: None, or "int8" (`DiffusionPolicy.quantize_params`; U-Net policies only). Returns out_dir."""
     sampler = sampler or policy.sampler
     steps = steps or policy.num_inference_steps
     params = policy.quantize_params(params, quantize)
@@ -106,9 +101,7 @@ def write_artifact(
         p = jax.tree.unflatten(treedef, flat_weights)
         key = jax.random.wrap_key_data(key_data)
         obs = dict(zip(obs_keys, obs))
-        return policy.predict_action(p, obs, key, sampler, steps, unroll, parallel_iterations, parallel_tolerance)[
-            "action"
-        ]
+        return policy.predict_action(p, obs, key, sampler, steps, unroll)["action"]
 
     b = batch_size or jax.export.symbolic_shape("b")[0]
     obs_specs = [
@@ -139,9 +132,6 @@ def write_artifact(
             "sampler": sampler,
             "num_inference_steps": steps,
             "sampler_unroll": unroll,
-            # > 0: DDIM solved by Picard iteration, at most this many batched denoiser calls (dp_jax.diffusion)
-            "parallel_iterations": parallel_iterations,
-            "parallel_tolerance": parallel_tolerance,
             "quantization": "int8 U-Net convolution kernels, one float32 scale per output channel"
             if quantize
             else None,
@@ -169,16 +159,7 @@ def main(argv):
     if not f.workdir or not f.out:
         raise app.UsageError("--workdir and --out are required")
     out = export_policy(
-        f.workdir,
-        f.out,
-        f.checkpoint,
-        f.sampler,
-        f.steps,
-        f.platforms,
-        f.batch_size,
-        f.quantize or None,
-        f.parallel_iterations,
-        f.parallel_tolerance,
+        f.workdir, f.out, f.checkpoint, f.sampler, f.steps, f.platforms, f.batch_size, f.quantize or None
     )
     print(f"exported policy: {out} (load it with dp_jax.runtime.ExportedPolicy)")
 
@@ -192,8 +173,4 @@ if __name__ == "__main__":
     flags.DEFINE_list("platforms", ["cpu", "cuda"], "Platforms to export for.")
     flags.DEFINE_integer("batch_size", 0, "Fixed batch size; 0 exports a batch-polymorphic function.")
     flags.DEFINE_enum("quantize", "", ["", "int8"], "int8: U-Net convolution kernels as int8 (weight-only).")
-    flags.DEFINE_integer(
-        "parallel_iterations", 0, "> 0: DDIM solved by Picard iteration, at most this many batched denoiser calls."
-    )
-    flags.DEFINE_float("parallel_tolerance", 0.0, "Stop the Picard iteration once no step moves more than this.")
     cli.run(main)

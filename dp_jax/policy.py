@@ -222,17 +222,12 @@ class DiffusionPolicy:
         sampler: str | None = None,
         num_inference_steps: int | None = None,
         unroll: int = 1,
-        parallel_iterations: int = 0,
-        parallel_tolerance: float = 0.0,
     ) -> dict:
         """Samples an action sequence for raw observations {key: (B, To, ...)}. Pure; jit- and vmap-able.
 
         The observation features are computed once, and for the U-Net so is every step's FiLM conditioning (one
         batched pass over all N steps); only the rest of the denoiser runs inside the sampler's scan (``unroll``
         denoising steps per iteration, see :func:`dp_jax.diffusion.sample`).
-        parallel_iterations > 0 (DDIM only): the same DDIM sample solved by Picard iteration, at most that many
-        denoiser calls of batch N * B, stopping early once the trajectory moves by at most ``parallel_tolerance``
-        (:func:`dp_jax.diffusion.sample_ddim_parallel`); the result then also holds "iterations", () int32.
         """
         obs = self.normalize_obs({k: obs[k] for k in self.obs_keys})
         cond = self.net.apply({"params": params}, obs, method=PolicyNet.encode)
@@ -243,28 +238,21 @@ class DiffusionPolicy:
             flat = self.net.denoiser.films(params["denoiser"], jnp.repeat(steps, b), jnp.tile(cond, (n, 1)))
             return {name: f.reshape(n, b, -1) for name, f in flat.items()}
 
-        def denoise_fn(x, t, step_films=None):  # x: (B, ...) or, in the parallel sampler, (N * B, ...)
-            c = jnp.tile(cond, (x.shape[0] // b,) + (1,) * (cond.ndim - 1))
-            return self.net.apply({"params": params}, x, t, c, films=step_films, method=PolicyNet.denoise)
+        def denoise_fn(x, t, step_films=None):
+            return self.net.apply({"params": params}, x, t, cond, films=step_films, method=PolicyNet.denoise)
 
-        method = sampler or self.sampler
-        args = (denoise_fn, self.schedule, (b, self.horizon, self.action_dim), rng)
-        common = {
-            "num_inference_steps": num_inference_steps or self.num_inference_steps,
-            "clip_sample": self.clip_sample,
-            "step_inputs_fn": all_films if self.net.flat_condition else None,
-        }
-        extra = {}
-        if parallel_iterations:
-            if method != "ddim":
-                raise ValueError(
-                    f"parallel_iterations={parallel_iterations} solves DDIM; the sampler is {method!r}"
-                )
-            sample, extra["iterations"] = diffusion.sample_ddim_parallel(
-                *args, max_iterations=parallel_iterations, tolerance=parallel_tolerance, **common
-            )
-        else:
-            sample = diffusion.sample(*args, method=method, unroll=unroll, **common)
+        step_inputs_fn = all_films if self.net.flat_condition else None
+        sample = diffusion.sample(
+            denoise_fn,
+            self.schedule,
+            (b, self.horizon, self.action_dim),
+            rng,
+            method=sampler or self.sampler,
+            num_inference_steps=num_inference_steps or self.num_inference_steps,
+            clip_sample=self.clip_sample,
+            unroll=unroll,
+            step_inputs_fn=step_inputs_fn,
+        )
         action_pred = normalizer.unnormalize(sample, self.stats["action"])
         start = self.n_obs_steps - 1
-        return {"action": action_pred[:, start : start + self.n_action_steps], "action_pred": action_pred, **extra}
+        return {"action": action_pred[:, start : start + self.n_action_steps], "action_pred": action_pred}

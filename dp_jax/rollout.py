@@ -55,8 +55,6 @@ def make_rollout(
     video_episodes: int = 0,
     sampler: str | None = None,
     num_inference_steps: int | None = None,
-    parallel_iterations: int = 0,
-    parallel_tolerance: float = 0.0,
 ) -> Callable:
     """A jitted `(params, init_states, rng) -> result` running N episodes of num_steps env steps in lock-step.
 
@@ -65,8 +63,7 @@ def make_rollout(
     The policy sees the last To observations (the first one repeated To times at reset, as the reference's
     multi-step wrapper does); with latency_steps = L it sees the To observations before the latest L, as a policy
     whose observations arrive L control periods late would. Every Ta steps it samples a new action chunk and the
-    env executes its Ta actions. sampler, num_inference_steps, parallel_iterations and parallel_tolerance go to
-    `DiffusionPolicy.predict_action`.
+    env executes its Ta actions.
 
     Returns {"reward": (N, num_steps) float32, "success": (N, num_steps) bool} and, with video_episodes = k,
     "frames": (num_steps + 1, k, H, W, 3) uint8 (the first frame is the reset state).
@@ -99,13 +96,7 @@ def make_rollout(
             _, history = carry
             obs = {k: h[:, :to] for k, h in history.items()}
             actions = policy.predict_action(
-                params,
-                obs,
-                key,
-                sampler=sampler,
-                num_inference_steps=num_inference_steps,
-                parallel_iterations=parallel_iterations,
-                parallel_tolerance=parallel_tolerance,
+                params, obs, key, sampler=sampler, num_inference_steps=num_inference_steps
             )
             return jax.lax.scan(env_step, carry, jnp.swapaxes(actions["action"], 0, 1))
 

@@ -1,7 +1,6 @@
 """Tests of dp_jax.diffusion against independent float64 formulas and a problem with a known answer."""
 
 import functools
-import itertools
 
 import jax
 import jax.numpy as jnp
@@ -341,49 +340,3 @@ def test_sample_rejects_unknown_method():
         diffusion.sample(lambda x, t: x, sched, (1, 1, 1), jax.random.key(0), method="euler")
     with pytest.raises(ValueError):
         diffusion.sample(lambda x, t: x, sched, (1, 1, 1), jax.random.key(0), num_inference_steps=101)
-
-
-def test_parallel_ddim_converges_to_the_sequential_sample():
-    """Picard iteration on the exact eps of a bimodal mixture: N iterations give sequential DDIM's sample (the first
-    k + 1 trajectory points are exact after k iterations), fewer give an error that shrinks with the count, and with
-    a tolerance it stops once the trajectory no longer moves."""
-    sched = diffusion.make_schedule()
-    eps_fn = _mixture_eps(sched)
-    shape, key, n = (64, 1, 1), jax.random.key(3), 16
-    sequential = np.asarray(diffusion.sample(eps_fn, sched, shape, key, method="ddim", num_inference_steps=n))
-
-    def parallel(iterations, tolerance=0.0):
-        run = jax.jit(
-            lambda k: diffusion.sample_ddim_parallel(
-                eps_fn, sched, shape, k, num_inference_steps=n, max_iterations=iterations, tolerance=tolerance
-            )
-        )
-        x0, used = run(key)
-        return np.asarray(x0), int(used)
-
-    x0, used = parallel(n)
-    assert used == n
-    np.testing.assert_allclose(x0, sequential, rtol=1e-5, atol=1e-5)
-    errors = [np.abs(parallel(k)[0] - sequential).max() for k in (1, 4, 8, 12)]
-    assert errors[0] > 0.1 and all(a > b for a, b in itertools.pairwise(errors)), errors
-    x0, used = parallel(n, tolerance=1e-4)
-    assert used < n, used
-    np.testing.assert_allclose(x0, sequential, atol=1e-3)
-
-
-def test_parallel_ddim_stops_after_one_iteration_when_eps_ignores_x():
-    """With eps independent of x_t the first iteration is already exact and the second moves nothing."""
-    sched = diffusion.make_schedule()
-
-    def eps_fn(x_t, t):
-        return jnp.broadcast_to((t / 100.0)[:, None, None], x_t.shape)
-
-    shape, key = (2, 3, 2), jax.random.key(0)
-    x0, used = diffusion.sample_ddim_parallel(
-        eps_fn, sched, shape, key, num_inference_steps=10, max_iterations=10, tolerance=1e-6
-    )
-    assert int(used) == 2
-    want = diffusion.sample(eps_fn, sched, shape, key, method="ddim", num_inference_steps=10)
-    np.testing.assert_allclose(np.asarray(x0), np.asarray(want), rtol=1e-6, atol=1e-6)
-    with pytest.raises(ValueError, match="max_iterations"):
-        diffusion.sample_ddim_parallel(eps_fn, sched, shape, key, num_inference_steps=10, max_iterations=11)

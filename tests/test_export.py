@@ -155,23 +155,3 @@ def test_int8_export_refuses_a_transformer_denoiser(tmp_path):
     with pytest.raises(ValueError, match="not a U-Net"):
         write_artifact(policy, {}, "pusht", {"obs": ((20,), "float32")}, tmp_path / "p", quantize="int8")
     assert not (tmp_path / "p").exists()
-
-
-def test_parallel_ddim_export_matches_in_process_and_records_it(workdir, tmp_path):
-    """A batch-polymorphic artifact with the Picard-solved DDIM sampler: its manifest says so, and its actions
-    equal the in-process policy's with the same settings (CPU, bitwise) at two batch sizes."""
-    from dp_jax.evaluate import load_policy
-
-    out = export_policy(
-        workdir, tmp_path / "policy", sampler="ddim", steps=4, platforms=("cpu",), parallel_iterations=3
-    )
-    manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["parallel_iterations"] == 3 and manifest["sampler"] == "ddim"
-    policy, params, _, _ = load_policy(workdir)
-    key = np.array([0, 7], np.uint32)
-    for batch in (1, 3):
-        obs = {"obs": np.random.default_rng(batch).uniform(0, 512, (batch, 2, 20)).astype(np.float32)}
-        want = jax.jit(lambda p, o, k: policy.predict_action(p, o, k, "ddim", 4, parallel_iterations=3))(
-            params, obs, jax.random.wrap_key_data(key)
-        )["action"]
-        np.testing.assert_array_equal(ExportedPolicy(out)(obs, key), np.asarray(want))

@@ -235,20 +235,3 @@ def test_unknown_conv_impl_is_refused_naming_the_key():
     stats = {"obs": normalizer.fit_limits(np.zeros((4, 20))), "action": normalizer.fit_limits(np.zeros((4, 2)))}
     with pytest.raises(ValueError, match=r"config.policy.unet.conv_impl='fft': expected one of im2col, shift_add"):
         DiffusionPolicy.from_config(config, stats, action_dim=2)
-
-
-@pytest.mark.parametrize("backbone", ["unet", "transformer"])
-def test_parallel_ddim_with_every_step_gives_the_sequential_actions(backbone):
-    """predict_action's Picard solve with N iterations: the U-Net's hoisted FiLM rows and the transformer's tiled
-    condition tokens line up with the N * B batch, so the actions equal sequential DDIM's."""
-    policy, params, _ = _keypoint_policy(backbone)
-    obs = {"obs": jax.random.uniform(jax.random.PRNGKey(1), (3, TO, 20), maxval=512.0)}
-    key = jax.random.PRNGKey(2)
-    sequential = jax.jit(lambda p, o, k: policy.predict_action(p, o, k, "ddim", 8))(params, obs, key)
-    parallel = jax.jit(lambda p, o, k: policy.predict_action(p, o, k, "ddim", 8, parallel_iterations=8))(
-        params, obs, key
-    )
-    assert int(parallel["iterations"]) == 8
-    np.testing.assert_allclose(parallel["action_pred"], sequential["action_pred"], atol=1e-3)  # pixels
-    with pytest.raises(ValueError, match="solves DDIM"):
-        policy.predict_action(params, obs, key, "ddpm", 8, parallel_iterations=8)

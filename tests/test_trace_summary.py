@@ -114,6 +114,23 @@ ENTRY %main (a: f32[1000], b: bf16[8]) -> bf16[8] {
     assert counted["launches"] == [("fusion:loop_add_fusion", 64, 0)]
 
 
+def test_top_kernels_match_trace_names_to_hlo_instructions_and_give_the_achieved_bandwidth():
+    from benchmarks.trace_summary import top_kernels
+
+    summary = {
+        "top": [
+            # the loop body's loop_add_fusion.3, then a library kernel (no HLO entry)
+            {"line": "s", "name": "loop_add_fusion_3", "ms": 0.008, "count": 4},
+            {"line": "s", "name": "nvjet_sm90_tst_128x128", "ms": 0.5, "count": 2},
+        ]
+    }
+    fusion, library = top_kernels(summary, HLO)
+    assert fusion["us"] == pytest.approx(2.0) and fusion["count"] == 4
+    assert fusion["type"] == "f32[4]{0}" and fusion["operand_types"] == ["f32[4]{0}"]
+    assert fusion["bytes"] == 32 and fusion["gb_per_s"] == pytest.approx(32 / 2e-6 / 1e9)
+    assert library == {"name": "nvjet_sm90_tst_128x128", "us": pytest.approx(250.0), "count": 2}
+
+
 def test_kernel_model_takes_the_longest_of_bytes_flops_and_launch_cost_per_launch():
     from benchmarks.trace_summary import MODEL, kernel_model
 
