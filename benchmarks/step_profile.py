@@ -150,7 +150,7 @@ def profile(variant: str, dtype: str) -> dict:
         hlo = compiled.as_text()
         row[part] = {"ms_per_step": ms, "compile_s": compile_s, "kernels": kernel_model(hlo)}
         if _TRACE.value:
-            row[part]["trace"] = trace_summary(run)
+            row[part]["trace"] = trace_summary(run, top=40)
             row[part]["top_kernels"] = top_kernels(row[part]["trace"], hlo)
             print(f"    by kind: {kinds_line(row[part]['trace'])}")
             for k in row[part]["top_kernels"][:16]:
