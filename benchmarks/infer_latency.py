@@ -11,7 +11,8 @@ machine's platform, loaded with ``dp_jax.runtime.ExportedPolicy`` and timed per 
 and float32 state in, the (1, Ta, 10) action chunk back on the host. ``--quantize=int8`` exports the U-Net's
 convolution kernels as int8 (``dp_jax.models.unet1d.int8_conv_kernels``). ``--throughput_batch`` also times one call at
 that batch (actions/s, the evaluation setting). ``--trace`` profiles 3 batch-1 calls per setting and lists the
-GPU kernels that take the most device time (the row's "trace": device ms per call by stream and by kernel).
+GPU kernels that take the most device time (the row's "trace": device ms per call by stream and by kernel;
+"top_kernels": each beside the shapes and bytes of its HLO instruction and the bandwidth that makes).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax
 import numpy as np
 from absl import flags
-from trace_summary import kinds_line, trace_summary
+from trace_summary import kinds_line, top_kernels, trace_summary
 from two_view_policy import CROPS, two_view_policy
 
 from dp_jax import cli, train
@@ -162,16 +163,16 @@ def main(argv):
                         "calls": _CALLS.value,
                     }
                     if _TRACE.value:
-                        obs = random_obs(obs_spec, 1, n_obs, rng)
-                        row["trace"] = trace_summary(
-                            functools.partial(exported, obs, np.array([3, 0], np.uint32)), calls=3
-                        )
+                        obs, key = random_obs(obs_spec, 1, n_obs, rng), np.array([3, 0], np.uint32)
+                        row["trace"] = trace_summary(functools.partial(exported, obs, key), calls=3, top=40)
+                        row["top_kernels"] = top_kernels(row["trace"], exported.compiled_text(obs, key))
                         print(
                             f"device ms per call by stream: {row['trace']['lines']}, kernels: {row['trace']['events']}"
                         )
                         print(f"by kind: {kinds_line(row['trace'])}")
-                        for k in row["trace"]["top"][:15]:
-                            print(f"  {k['ms']:7.3f} ms x{k['count']:<4d} {k['name'][:100]}")
+                        for k in row["top_kernels"][:15]:
+                            seen = f"{k['bytes'] / 1e6:7.1f} MB {k['gb_per_s']:5.0f} GB/s" if "bytes" in k else ""
+                            print(f"  {k['us']:7.1f} us x{k['count']:<4d} {k['name'][:60]:60s} {seen}")
                     b = _THROUGHPUT_BATCH.value
                     if b:
                         big = random_obs(obs_spec, b, n_obs, rng)

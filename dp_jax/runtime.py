@@ -90,3 +90,10 @@ class ExportedPolicy:
             raise ArtifactError(f"key_data: shape {key_data.shape} dtype {key_data.dtype}, expected (2,) uint32")
         args = [obs[k] for k in self.obs_spec]
         return np.asarray(self._call(self._weights, *args, key_data))
+
+    def compiled_text(self, obs: dict, key_data) -> str:
+        """Optimized HLO text of the call at obs' batch size, as this process compiles it. For profiling: a device
+        trace names XLA's kernels after its instructions (benchmarks/trace_summary.top_kernels)."""
+        self.check(obs)
+        args = [obs[k] for k in self.obs_spec]
+        return self._call.lower(self._weights, *args, np.asarray(key_data, np.uint32)).compile().as_text()

@@ -56,7 +56,7 @@ assert not any(m.split('.')[0] in ('flax', 'optax', 'orbax') or m in ('dp_jax.po
 """
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     r = subprocess.run(
-        [sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
+        [sys.executable, "-c", script], check=False, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
     )
     assert r.returncode == 0, r.stderr[-2000:]
     exported_actions = np.load(tmp_path / "actions.npy")
@@ -137,7 +137,11 @@ def test_int8_export_stores_int8_kernels_and_acts_like_the_float_policy(workdir,
 
     obs = {"obs": np.random.default_rng(1).uniform(0, 512, (3, 2, 20)).astype(np.float32)}
     key = np.array([0, 42], np.uint32)
-    actions = ExportedPolicy(out)(obs, key)
+    exported = ExportedPolicy(out)
+    actions = exported(obs, key)
+    # The compiled call takes the int8 kernels as they are (one s8 parameter each, no float copy passed in).
+    entry = exported.compiled_text(obs, key).split("ENTRY")[1].split("\n")[0]
+    assert entry.count("s8[") == n_conv
     predict = jax.jit(policy.predict_action)
     in_process = predict(policy.quantize_params(params, "int8"), obs, jax.random.wrap_key_data(key))["action"]
     np.testing.assert_array_equal(actions, in_process)

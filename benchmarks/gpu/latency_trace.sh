@@ -1,9 +1,10 @@
 #!/bin/bash
-# One device call (~1 min a row): the exported two-view latency (bf16 DDIM 16 at 96x96, unroll 1)
-# with a kernel trace, under each XLA flag set below, then from each patched tree .ab/<name>/ there is (default flags).
-# The trace gives device ms and kernels per call: at batch 1 the kernel count sets the latency (benchmarks/GPU.md).
+# One device call (~1 min a row): the exported two-view latency (bf16 DDIM 16 at 96x96, unroll 1; QUANTIZE=int8,
+# the default, with int8 U-Net kernels as #5 times it, or none) with a kernel trace, under each XLA flag set below,
+# then from each patched tree .ab/<name>/ there is (default flags). The trace gives device ms and kernels per call,
+# and its top kernels beside their HLO shapes, bytes and achieved bandwidth (the row's top_kernels).
 # Carry: .whl_min (.ab too if present; GPU.md says how to make a tree there). At most 8 files come back.
-# Usage: bash benchmarks/gpu/latency_trace.sh SHA [NAME ...]   (NAMEs: a subset of the flag sets; default all)
+# Usage: [QUANTIZE=int8|none] bash benchmarks/gpu/latency_trace.sh SHA [NAME ...]   (NAMEs: flag sets; default: default)
 SHA=$1; shift
 [[ $SHA =~ ^[0-9a-f]{7,40}$ ]] || { echo "usage: latency_trace.sh SHA [NAME ...] (got SHA '$SHA')"; exit 2; }
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_min/*.whl \
@@ -14,13 +15,15 @@ declare -A SETS=(  # name -> XLA_FLAGS. The fusion flags that merge reductions w
   # deviceless compilation instead (benchmarks/gpu_kernel_count.py, NOTES.md session 8): none cuts the kernel count.
   [default]=""
   [cmdbuf_unrolled]="$CMDBUF --xla_gpu_command_buffer_unroll_loops=true"
+  [no_split_k]="--xla_gpu_enable_split_k_autotuning=false"
 )
-NAMES=${*:-default cmdbuf_unrolled}
+NAMES=${*:-default}
 A="--samplers=ddim16 --dtypes=bfloat16 --calls=200 --throughput_batch=0 --sizes=96x96 --unrolls=1 --trace --commit=$SHA"
+A="$A --quantize=${QUANTIZE:-int8}"
 row() {  # name script flags: one timed run; its kernels, top 5 kernels and p50 printed, its JSON in $OUT
   echo "=== $1 at $SECONDS s, XLA_FLAGS=$3"
   XLA_FLAGS=$3 timeout 90 python $2 $A --out=$OUT/lat_$1.json > /tmp/lat_$1.log 2>&1
-  grep "kernels:\|by kind\|Error\|nknown" /tmp/lat_$1.log | tail -3; grep "ms x" /tmp/lat_$1.log | head -5
+  grep "kernels:\|by kind\|Error\|nknown" /tmp/lat_$1.log | tail -3; grep "us x" /tmp/lat_$1.log | head -8
   grep "unroll .*p50" /tmp/lat_$1.log
 }
 for name in $NAMES; do
