@@ -79,21 +79,22 @@ class ExportedPolicy:
         if fixed != "any" and batch != fixed:
             raise ArtifactError(f"batch {batch}: this policy was exported for batch {fixed} only")
 
+    def _arguments(self, obs: dict, key_data) -> list:
+        """The exported function's arguments (weights, observations in the manifest's order, key data), checked."""
+        self.check(obs)
+        key_data = np.asarray(key_data)
+        if key_data.shape != (2,) or key_data.dtype != np.uint32:
+            raise ArtifactError(f"key_data: shape {key_data.shape} dtype {key_data.dtype}, expected (2,) uint32")
+        return [self._weights, *(obs[k] for k in self.obs_spec), key_data]
+
     def __call__(self, obs: dict, key_data) -> np.ndarray:
         """obs {name: (B, To, ...)} in the manifest's dtypes; key_data (2,) uint32 raw PRNG key data.
 
         Returns the executed action chunk (B, Ta, Da) float32 in the dataset's units.
         """
-        self.check(obs)
-        key_data = np.asarray(key_data)
-        if key_data.shape != (2,) or key_data.dtype != np.uint32:
-            raise ArtifactError(f"key_data: shape {key_data.shape} dtype {key_data.dtype}, expected (2,) uint32")
-        args = [obs[k] for k in self.obs_spec]
-        return np.asarray(self._call(self._weights, *args, key_data))
+        return np.asarray(self._call(*self._arguments(obs, key_data)))
 
     def compiled_text(self, obs: dict, key_data) -> str:
         """Optimized HLO text of the call at obs' batch size, as this process compiles it. For profiling: a device
         trace names XLA's kernels after its instructions (benchmarks/trace_summary.top_kernels)."""
-        self.check(obs)
-        args = [obs[k] for k in self.obs_spec]
-        return self._call.lower(self._weights, *args, np.asarray(key_data, np.uint32)).compile().as_text()
+        return self._call.lower(*self._arguments(obs, key_data)).compile().as_text()
