@@ -11,7 +11,7 @@ For each variant it times (ms per optimizer step, steady state, median of --repe
 and counts the kernels XLA emits for one step (fusions, library calls) from the compiled HLO. With --trace it also
 profiles each part (jax.profiler) and lists the kernels that take the most device time, each beside the shapes and
 bytes its HLO instruction reads and writes and the bandwidth that makes (`top_kernels`). Run it once per XLA_FLAGS
-setting to compare launch modes or GEMM options (command buffers over while loops, split-K off).
+setting to compare launch modes or GEMM options (command buffers over while loops, say).
 """
 
 from __future__ import annotations
@@ -100,7 +100,8 @@ def profile(variant: str, dtype: str) -> dict:
                     box[0], m = step_fn(box[0], device_data)
                 return m
 
-        elif part == "grad":  # loss and gradients in a scan; params move by 1e-12 * grad so nothing is hoisted
+        elif part == "grad":  # loss and gradients in a scan; params move by 1e-12 * grad so nothing is hoisted.
+            # That pass over every leaf (and the bf16 cast of each leaf it brings) is part of this figure.
             state = fresh_state()
 
             def grad_steps(params, d, rng):

@@ -15,7 +15,6 @@ declare -A SETS=(  # name -> XLA_FLAGS. The fusion flags that merge reductions w
   # deviceless compilation instead (benchmarks/gpu_kernel_count.py, NOTES.md session 8): none cuts the kernel count.
   [default]=""
   [cmdbuf_unrolled]="$CMDBUF --xla_gpu_command_buffer_unroll_loops=true"
-  [no_split_k]="--xla_gpu_enable_split_k_autotuning=false"
 )
 NAMES=${*:-default}
 A="--samplers=ddim16 --dtypes=bfloat16 --calls=200 --throughput_batch=0 --sizes=96x96 --unrolls=1 --trace --commit=$SHA"

@@ -431,14 +431,31 @@ def bench_train(cfg: BenchConfig, mode: str, data: DeviceData, device, args) -> 
             loss = step()
         sync(device)
         wall = time.perf_counter() - t0
+        if args.gpu_busy and device.type == "cuda":
+            row["gpu_busy_ms_per_step"] = gpu_busy_ms(step, args.gpu_busy, device)
     row["timed_steps"] = args.steps
     row["ms_per_step"] = 1e3 * wall / args.steps
     row["samples_per_s"] = args.steps * b / wall
+    if "gpu_busy_ms_per_step" in row:
+        row["gpu_busy_fraction"] = row["gpu_busy_ms_per_step"] / row["ms_per_step"]
     row["final_loss"] = loss.detach().item()
     if device.type == "cuda":
         row["max_memory_gib"] = torch.cuda.max_memory_allocated(device) / 2**30
     del policy, opt, sched, ema, params, loss_fn
     return row
+
+
+def gpu_busy_ms(step, n: int, device) -> float:
+    """Device time (ms) per step that `n` profiled steps keep the GPU's kernels and copies busy: against the step's
+    wall time, a fraction well under 1 means the eager step waits on the host (Python dispatch and launches)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    sync(device)
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        for _ in range(n):
+            step()
+        sync(device)
+    return sum(e.self_device_time_total for e in prof.key_averages()) / 1e3 / n
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -564,6 +581,7 @@ def _fmt_train(r):
             if "max_memory_gib" in r
             else ""
         )
+        + (f"  GPU busy {r['gpu_busy_fraction']:.2f}" if "gpu_busy_fraction" in r else "")
     )
 
 
@@ -602,6 +620,7 @@ def main(argv=None):
     p.add_argument("--throughput_calls", type=int, default=10)
     p.add_argument("--eval_batch", type=int, default=256)
     p.add_argument("--compile_mode", default="default")
+    p.add_argument("--gpu_busy", type=int, default=0, help="profile this many more steps per training row for its GPU busy time")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     for name in args.configs + args.infer_configs:
