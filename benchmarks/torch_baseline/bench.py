@@ -10,6 +10,8 @@ step draws window indices on the device, gathers (B, To) observations and (B, Tp
 normalizes, runs forward + backward of the epsilon MSE, AdamW (warmup-cosine LR, stepped per batch) and the EMA
 update (decay 1 - (1 + step)^-0.75, torch._foreach_lerp_). Nothing in the timed loop reads a value back to the host;
 `steps` timed steps after `warmup` steps, bracketed by torch.cuda.synchronize().
+With --gpu_busy=N (CUDA only), N more steps run under torch.profiler and the row adds the kernels' busy time per
+step and its fraction of the timed step's wall time; well under 1 means the step waits on the host.
 
 Training modes (--modes):
   eager_fp32     float32, PyTorch's default TF32 flags left as they are (recorded per row)
@@ -620,7 +622,7 @@ def main(argv=None):
     p.add_argument("--throughput_calls", type=int, default=10)
     p.add_argument("--eval_batch", type=int, default=256)
     p.add_argument("--compile_mode", default="default")
-    p.add_argument("--gpu_busy", type=int, default=0, help="profile this many more steps per training row for its GPU busy time")
+    p.add_argument("--gpu_busy", type=int, default=0, help="profile N more steps per training row: GPU busy time")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     for name in args.configs + args.infer_configs:
