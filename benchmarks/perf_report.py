@@ -12,6 +12,8 @@ ratios are only taken there. One row per config measured by both:
   dp_jax_samples_per_s         the fastest dp_jax dtype
   baseline_samples_per_s       PyTorch at its default precision (mode eager_fp32)
   baseline_best_samples_per_s  the fastest PyTorch mode that ran
+  baseline_gpu_busy_fraction   kernel time / wall time of the default-precision step (bench.py --gpu_busy;
+                               None if not measured): well under 1, the baseline waits on the host
   train_speedup_vs_default / _vs_best   the ratios
   floor_ms, fraction_of_floor  counted floor per step / dp_jax's ms per step (1.0: at the floor)
   mfu                          counted training FLOPs per second / the limits file's bf16 matrix rate
@@ -70,6 +72,7 @@ def perf_rows(jax_result: dict, torch_result: dict, limits: dict) -> list[dict]:
                 "baseline_samples_per_s": default[0]["samples_per_s"],
                 "baseline_best_samples_per_s": best_theirs["samples_per_s"],
                 "baseline_best_mode": best_theirs["mode"],
+                "baseline_gpu_busy_fraction": default[0].get("gpu_busy_fraction"),
                 "train_speedup_vs_default": best_ours["samples_per_s"] / default[0]["samples_per_s"],
                 "train_speedup_vs_best": best_ours["samples_per_s"] / best_theirs["samples_per_s"],
                 "floor_ms": floor["train_floor_ms"] if floor else None,

@@ -24,7 +24,7 @@ TORCH = {
     "device": CARD,
     "torch_version": "2.11.0",
     "train_rows": [
-        {"config": "pusht_keypoint_cnn", "mode": "eager_fp32", "samples_per_s": 8000.0},
+        {"config": "pusht_keypoint_cnn", "mode": "eager_fp32", "samples_per_s": 8000.0, "gpu_busy_fraction": 0.4},
         {"config": "pusht_keypoint_cnn", "mode": "compile", "samples_per_s": 16000.0},
         {"config": "pusht_keypoint_cnn", "mode": "bf16_autocast", "error": "boom"},
         {"config": "pusht_image_cnn", "mode": "compile", "samples_per_s": 1000.0},  # no default-precision row
@@ -62,6 +62,7 @@ def test_rows_take_the_fastest_dtype_the_default_and_best_baseline_and_the_floor
     assert row["train_speedup_vs_default"] == pytest.approx(64000 / 8000)
     assert row["train_speedup_vs_best"] == pytest.approx(64000 / 16000) and row["baseline_best_mode"] == "compile"
     assert row["fraction_of_floor"] == pytest.approx(1.0 / 4.0)
+    assert row["baseline_gpu_busy_fraction"] == 0.4  # the default-precision row's, not the best mode's
     assert row["mfu"] == pytest.approx(2e12 / 4e-3 / 1e15)
     assert result["infer_p50_ms_two_view_ddim16"] == 4.5  # the fastest 96x96 DDIM-16 row
     assert result["baseline_infer_p50_ms_two_view_ddim16"] == 90.0

@@ -1,7 +1,7 @@
 #!/bin/bash
 # One device call (~9 min): dp_jax training throughput (bf16) for the paper configs and the PyTorch baseline's
-# eager modes and batch-1 latency on the same card; XLA_FLAGS from $2 ("" = defaults). Carry: .whl
-# .carry/pusht_keypoint.zarr .carry/pusht_image.zarr (45 MB). The torch.compile rows are perf_compile.sh, run next on
+# eager modes (with their GPU busy fraction) and batch-1 latency on the same card; XLA_FLAGS from $2 ("" = defaults).
+# Carry: .whl .carry/pusht_keypoint.zarr .carry/pusht_image.zarr (45 MB). The torch.compile rows are perf_compile.sh, run next on
 # the same warm machine; then benchmarks/perf_report.py (here) joins the files. VARIANTS=image,two_view (say) times
 # those configs and their baselines only; LATENCY=0 skips the baseline's latency rows; WHL=DIR installs the wheels
 # of DIR instead (zarr and its dependencies are what the Push-T rows need); END=S ends the torch rows by S s of
@@ -21,5 +21,5 @@ timeout $(( END / 2 < 260 ? END / 2 : 260 )) python benchmarks/train_throughput.
   --dtypes=bfloat16 --calls=4 --out=$OUT/jax.json 2>&1 | grep "ms/step\|Error"
 echo "=== torch at $SECONDS s"
 timeout $((END - SECONDS)) python benchmarks/torch_baseline/bench.py \
-  --configs=${CONFIGS%,} --modes=eager_fp32,bf16_autocast $INFER --steps=50 --warmup=5 --out=$OUT/torch_eager.json 2>&1 | grep -v -i warp | tail -25
+  --configs=${CONFIGS%,} --modes=eager_fp32,bf16_autocast $INFER --steps=50 --warmup=5 --gpu_busy=10 --out=$OUT/torch_eager.json 2>&1 | grep -v -i warp | tail -25
 echo "done at $SECONDS s"

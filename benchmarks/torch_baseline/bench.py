@@ -34,6 +34,7 @@ import datetime
 import gc
 import json
 import math
+import os
 import platform
 import sys
 import time
@@ -572,6 +573,17 @@ def bench_infer(cfg: BenchConfig, data: DeviceData, device, args) -> list[dict]:
 # ---------------------------------------------------------------------------------------------------------------
 
 
+def host_cpu() -> str:
+    """The host processor's model name (Linux /proc/cpuinfo), else platform.processor()."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
 def _fmt_train(r):
     if "error" in r:
         return f"{r['config']:30s} {r['mode']:14s} FAILED: {r['error'][:300]}"
@@ -647,6 +659,8 @@ def main(argv=None):
         "date": datetime.date.today().isoformat(),
         "command": " ".join([Path(sys.argv[0]).name] + (argv if argv is not None else sys.argv[1:])),
         "default_tf32_flags": tf32_flags(),
+        "host_cpu": host_cpu(),  # the eager modes dispatch from Python: the host can set their speed
+        "host_cpu_count": os.cpu_count(),
         "horizons": {"To": TO, "Ta": TA, "Tp": TP, "K": K},
         "train_rows": [],
         "infer_rows": [],
