@@ -1,8 +1,8 @@
 #!/bin/bash
 # One device call (~9 min): dp_jax training throughput (bf16) for the paper configs and the PyTorch baseline's
 # eager modes (with their GPU busy fraction) and batch-1 latency on the same card; XLA_FLAGS from $2 ("" = defaults).
-# Carry: .whl .carry/pusht_keypoint.zarr .carry/pusht_image.zarr (45 MB). The torch.compile rows are perf_compile.sh, run next on
-# the same warm machine; then benchmarks/perf_report.py (here) joins the files. VARIANTS=image,two_view (say) times
+# Carry: .whl .carry/pusht_keypoint.zarr .carry/pusht_image.zarr (45 MB). The torch.compile rows are perf_compile.sh,
+# run next on the same warm machine; then benchmarks/perf_report.py (here) joins the files. VARIANTS=image,two_view (say) times
 # those configs and their baselines only; LATENCY=0 skips the baseline's latency rows; WHL=DIR installs the wheels
 # of DIR instead (zarr and its dependencies are what the Push-T rows need); END=S ends the torch rows by S s of
 # this script (default 585) when it runs after another script in the same call.

@@ -434,13 +434,12 @@ def bench_train(cfg: BenchConfig, mode: str, data: DeviceData, device, args) -> 
             loss = step()
         sync(device)
         wall = time.perf_counter() - t0
-        if args.gpu_busy and device.type == "cuda":
-            row["gpu_busy_ms_per_step"] = gpu_busy_ms(step, args.gpu_busy, device)
+        busy_ms = gpu_busy_ms(step, args.gpu_busy, device) if args.gpu_busy and device.type == "cuda" else None
     row["timed_steps"] = args.steps
     row["ms_per_step"] = 1e3 * wall / args.steps
     row["samples_per_s"] = args.steps * b / wall
-    if "gpu_busy_ms_per_step" in row:
-        row["gpu_busy_fraction"] = row["gpu_busy_ms_per_step"] / row["ms_per_step"]
+    if busy_ms is not None:
+        row.update(gpu_busy_ms_per_step=busy_ms, gpu_busy_fraction=busy_ms / row["ms_per_step"])
     row["final_loss"] = loss.detach().item()
     if device.type == "cuda":
         row["max_memory_gib"] = torch.cuda.max_memory_allocated(device) / 2**30
