@@ -1,7 +1,8 @@
 r"""Where a training step's time goes: the whole step against its parts, and how the step is launched.
 
   XLA_FLAGS=... python benchmarks/step_profile.py --dataset_dir=.carry --variants=keypoint --dtypes=bfloat16 \
-      [--parts=scan,single,grad,update] [--steps_per_call=50] [--conv=xla|matmul] [--out=profile.json]
+      [--parts=scan,single,grad,update] [--steps_per_call=50] [--conv=xla|matmul] [--mish=unet1d,jax] \
+      [--out=profile.json]
 
 For each variant it times (ms per optimizer step, steady state, median of --repeats):
   scan        the training step as `dp_jax.train` runs it: config.train.steps_per_call steps in one lax.scan
@@ -16,6 +17,7 @@ setting to compare launch modes or GEMM options (command buffers over while loop
 
 from __future__ import annotations
 
+import itertools
 import os
 import statistics
 import sys
@@ -40,6 +42,10 @@ _PARTS = flags.DEFINE_list("parts", ["scan", "single", "grad", "update"], "What 
 _REPEATS = flags.DEFINE_integer("repeats", 5, "Timed repeats (median is reported).")
 _TRACE = flags.DEFINE_bool("trace", False, "Profile two calls of each part and summarize GPU kernel time by name.")
 _CONV = flags.DEFINE_enum("conv", "matmul", ["xla", "matmul"], "U-Net Conv1d as im2col matmul or XLA convolution.")
+_MISH = flags.DEFINE_list(
+    "mish", ["unet1d"], "The U-Net's Mish, one row each: unet1d (unet1d.mish, one exp) or jax (jax.nn.mish)."
+)
+_MISH_FNS = {"unet1d": unet1d.mish, "jax": jax.nn.mish}
 
 
 class XlaConv1d(unet1d.Conv1d):
@@ -68,7 +74,7 @@ def median_ms(fn, repeats: int, steps: int) -> float:
     return statistics.median(times)
 
 
-def profile(variant: str, dtype: str) -> dict:
+def profile(variant: str, dtype: str, mish: str) -> dict:
     config = pusht.get_config(variant)
     config.dataset.path = dataset_path(variant)
     config.policy.compute_dtype = dtype
@@ -81,7 +87,13 @@ def profile(variant: str, dtype: str) -> dict:
     example = data.example_obs
     init = jax.jit(lambda r: training.create_train_state(policy, optimizer, r, example))
     device_data = training.replicate(data.device_data, mesh)
-    row = {"variant": variant, "dtype": dtype, "conv": _CONV.value, "batch_size": config.train.batch_size}
+    row = {
+        "variant": variant,
+        "dtype": dtype,
+        "conv": _CONV.value,
+        "mish": mish,
+        "batch_size": config.train.batch_size,
+    }
 
     def fresh_state():
         return training.replicate(init(jax.random.PRNGKey(0)), mesh)
@@ -160,7 +172,7 @@ def profile(variant: str, dtype: str) -> dict:
                     seen = f"{k['bytes'] / 1e6:8.1f} MB {k['gb_per_s']:6.0f} GB/s <- {k['operand_types']}"
                 print(f"    {k['us']:8.1f} us x{k['count']:<5d} {k['name'][:48]:48s} {seen[:150]}")
         print(
-            f"{variant:22s} {dtype:9s} {_CONV.value:6s} {part:7s} {ms:8.3f} ms/step  "
+            f"{variant:22s} {dtype:9s} {_CONV.value:6s} {mish:6s} {part:7s} {ms:8.3f} ms/step  "
             f"{row[part]['kernels']['kernels']} kernels (modeled {row[part]['kernels']['modeled_ms']:.2f} ms)",
             flush=True,
         )
@@ -172,11 +184,14 @@ def main(argv):
     if _CONV.value == "xla":
         unet1d.Conv1d = XlaConv1d
     result = {**train.provenance(_COMMIT.value), "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": []}
-    for variant in _VARIANTS.value:
-        for dtype in _DTYPES.value:
-            result["rows"].append(profile(variant, dtype))
-            if _OUT.value:  # after every row, so a run cut off by its time limit keeps the rows it measured
-                train.write_json_atomic(Path(_OUT.value), result)
+    for name in _MISH.value:
+        if name not in _MISH_FNS:
+            raise app.UsageError(f"--mish: unknown {name!r}; expected one of {', '.join(_MISH_FNS)}")
+    for variant, dtype, mish in itertools.product(_VARIANTS.value, _DTYPES.value, _MISH.value):
+        unet1d.mish = _MISH_FNS[mish]  # looked up when the U-Net is traced
+        result["rows"].append(profile(variant, dtype, mish))
+        if _OUT.value:  # after every row, so a run cut off by its time limit keeps the rows it measured
+            train.write_json_atomic(Path(_OUT.value), result)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,14 @@ import optax
 import pytest
 
 from dp_jax.models.transformer import TransformerDenoiser, weight_decay_mask
-from dp_jax.models.unet1d import CONV_IMPLS, ConditionalUnet1D, Conv1d, ConvTranspose1d, sinusoidal_embedding
+from dp_jax.models.unet1d import (
+    CONV_IMPLS,
+    ConditionalUnet1D,
+    Conv1d,
+    ConvTranspose1d,
+    mish,
+    sinusoidal_embedding,
+)
 
 # The CPU test box compiles RBG keys much faster than threefry; model init is
 # jitted for the same reason (one compile instead of one per parameter shape).
@@ -234,6 +241,24 @@ def test_sinusoidal_embedding_matches_numpy():
     np.testing.assert_allclose(sinusoidal_embedding(jnp.asarray(t), dim), expected, rtol=1e-5, atol=1e-5)
     # Integer timesteps give the same result.
     np.testing.assert_allclose(sinusoidal_embedding(jnp.array([0, 1, 37]), dim), expected[:3], atol=1e-5)
+
+
+def test_mish_matches_its_definition_and_derivative():
+    x = np.concatenate([np.linspace(-30.0, 30.0, 6001), [-100.0, -88.0, 19.99, 20.0, 20.01, 88.0, 1e4]])
+    softplus = np.logaddexp(x, 0.0)
+    expected = x * np.tanh(softplus)
+    sig = 1.0 / (1.0 + np.exp(-x))  # d softplus / dx
+    expected_grad = np.tanh(softplus) + x * sig * (1.0 - np.tanh(softplus) ** 2)
+    x32 = jnp.asarray(x, jnp.float32)
+    np.testing.assert_allclose(mish(x32), expected, rtol=4e-6, atol=1e-30)
+    grad = jax.vmap(jax.grad(mish))(x32)
+    np.testing.assert_allclose(grad, expected_grad, rtol=1e-5, atol=1e-7)
+    assert np.all(np.isfinite(grad))
+    # bf16 in, bf16 out, rounded from the float32 value.
+    xb = x32.astype(jnp.bfloat16)
+    yb = mish(xb)
+    assert yb.dtype == jnp.bfloat16
+    np.testing.assert_array_equal(yb, mish(xb.astype(jnp.float32)).astype(jnp.bfloat16))
 
 
 # ---------------------------------------------------------------- Transformer

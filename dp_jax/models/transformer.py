@@ -16,7 +16,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from dp_jax.models.unet1d import sinusoidal_embedding
+from dp_jax.models.unet1d import mish, sinusoidal_embedding
 
 Dtype = Any
 
@@ -157,7 +157,7 @@ class TransformerDenoiser(nn.Module):
         obs_tokens = _dense(self.n_emb, self.dtype, "cond_obs_emb")(cond)
         cond_pos = self.param("cond_pos_emb", _normal_init, (1, n_cond, self.n_emb))
         memory = drop_emb(jnp.concatenate([step_token, obs_tokens], axis=1) + cond_pos.astype(self.dtype))
-        memory = jax.nn.mish(_dense(4 * self.n_emb, self.dtype, "encoder_in")(memory))
+        memory = mish(_dense(4 * self.n_emb, self.dtype, "encoder_in")(memory))
         memory = _dense(self.n_emb, self.dtype, "encoder_out")(memory)  # (B, 1 + To, E)
 
         # Action tokens.

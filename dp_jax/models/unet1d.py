@@ -44,6 +44,34 @@ def sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
     return jnp.concatenate([jnp.sin(args), jnp.cos(args)], axis=-1)
 
 
+@jax.custom_jvp
+def mish(x: jax.Array) -> jax.Array:
+    """Mish, x * tanh(softplus(x)), elementwise, in x's dtype (computed in float32), with one exp per element.
+
+    tanh(log(1 + e)) = n / (n + 2) with e = exp(x), n = e (e + 2); e is taken at min(x, 20), where n / (n + 2)
+    is already 1 in float32, so e**2 cannot overflow. jax.nn.mish needs exp, log1p and tanh, and autodiff of it
+    adds a sigmoid; here the derivative is t + x * 4 e (e + 1) / (n + 2)**2 (t = n / (n + 2)), from the same e.
+    """
+    return _mish_and_grad(x)[0]
+
+
+def _mish_and_grad(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(mish(x), d mish / dx), both in x's dtype."""
+    x32 = x.astype(jnp.float32)
+    e = jnp.exp(jnp.minimum(x32, 20.0))
+    n = e * (e + 2.0)
+    r = 1.0 / (n + 2.0)
+    t = n * r
+    return (x32 * t).astype(x.dtype), (t + x32 * (4.0 * e * (e + 1.0)) * (r * r)).astype(x.dtype)
+
+
+@mish.defjvp
+def _mish_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    y, dy_dx = _mish_and_grad(x)
+    return y, dy_dx * dx
+
+
 def _scale_and_bias(module: nn.Module, y: jax.Array, bias: jax.Array) -> jax.Array:
     """y (B, T, C_out) times the float32 scale stored beside an int8 kernel (``int8_conv_kernels``), if any, plus
     bias."""
@@ -188,7 +216,7 @@ class Conv1dBlock(nn.Module):
         x = Conv1d(self.features, self.kernel_size, dtype=self.dtype, conv_impl=self.conv_impl)(x)
         # epsilon matches torch.nn.GroupNorm (Flax's default is 1e-6).
         x = nn.GroupNorm(num_groups=self.n_groups, epsilon=1e-5, dtype=self.dtype)(x)
-        return jax.nn.mish(x)
+        return mish(x)
 
 
 class ConditionalResidualBlock1D(nn.Module):
@@ -215,7 +243,7 @@ class ConditionalResidualBlock1D(nn.Module):
         if film is None:
             film = nn.Dense(
                 2 * self.features, dtype=self.dtype, kernel_init=torch_kernel_init, name="cond_encoder"
-            )(jax.nn.mish(cond))
+            )(mish(cond))
         scale, bias = jnp.split(film[:, None, :], 2, axis=-1)
         h = scale * h + bias
         h = conv_block(name="block1")(h)
@@ -268,7 +296,7 @@ class ConditionalUnet1D(nn.Module):
             return nn.Dense(features, dtype=self.dtype, parent=None).apply({"params": layer_params}, x)
 
         cond = self._condition(lambda f, name, x: dense(f, params[name], x), timestep, global_cond)
-        cond = jax.nn.mish(cond)
+        cond = mish(cond)
         return {name: dense(2 * dim, params[name]["cond_encoder"], cond) for name, dim in self.residual_blocks()}
 
     def _condition(self, dense, timestep: jax.Array, global_cond: jax.Array) -> jax.Array:
@@ -277,7 +305,7 @@ class ConditionalUnet1D(nn.Module):
         dsed = self.diffusion_step_embed_dim
         step = sinusoidal_embedding(timestep, dsed).astype(self.dtype)
         step = dense(4 * dsed, "step_dense0", step)
-        step = dense(dsed, "step_dense1", jax.nn.mish(step))
+        step = dense(dsed, "step_dense1", mish(step))
         return jnp.concatenate([step, global_cond.astype(self.dtype)], axis=-1)
 
     @nn.compact
