@@ -1,12 +1,12 @@
 r"""Combine one GPU run's dp_jax and PyTorch measurements into benchmarks/results/perf_<card>.json.
 
-  python benchmarks/perf_report.py --jax=jax.json --torch=torch.json --latency=infer_latency.json \
+  python benchmarks/perf_report.py --jax=jax.json --torch=torch.json [--latency=infer_latency.json] \
       [--limits=benchmarks/results/limits.json] --commit=SHA --out_dir=benchmarks/results
 
 Inputs: `benchmarks/train_throughput.py --out` (dp_jax training rows), `benchmarks/torch_baseline/bench.py --out`
 (the baseline's training rows, one per precision mode; several files, e.g. eager and torch.compile modes run in two
 calls on one machine, are joined), `benchmarks/infer_latency.py --out` (batch-1 latency) and
-`benchmarks/count_limits.py`'s floors. The dp_jax and PyTorch files must come from the same card (the same run);
+`benchmarks/count_limits.py`'s floors (without --latency, dp_jax's latency fields are None). The dp_jax and PyTorch files must come from the same card (the same run);
 ratios are only taken there. One row per config measured by both:
 
   dp_jax_samples_per_s         the fastest dp_jax dtype
@@ -124,13 +124,13 @@ def join_torch(results: list[dict]) -> dict:
     }
 
 
-def report(jax_result: dict, torch_result: dict, latency: dict, limits: dict, commit: str) -> dict:
+def report(jax_result: dict, torch_result: dict, latency: dict | None, limits: dict, commit: str) -> dict:
     if jax_result["device"] != torch_result["device"]:
         raise ValueError(
             f"dp_jax ran on {jax_result['device']!r} and the baseline on {torch_result['device']!r}: "
             "ratios need both from the same card (the same run)"
         )
-    p50 = two_view_p50(latency) if latency["device"] == jax_result["device"] else None
+    p50 = two_view_p50(latency) if latency and latency["device"] == jax_result["device"] else None
     baseline = baseline_two_view_latency(torch_result)
     default, best = (
         baseline["baseline_infer_p50_ms_two_view_ddim16"],
@@ -155,7 +155,11 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--jax", required=True, help="benchmarks/train_throughput.py --out JSON")
     p.add_argument("--torch", required=True, nargs="+", help="benchmarks/torch_baseline/bench.py --out JSON(s)")
-    p.add_argument("--latency", required=True, help="benchmarks/infer_latency.py --out JSON (same card)")
+    p.add_argument(
+        "--latency",
+        default=None,
+        help="benchmarks/infer_latency.py --out JSON (same run); none: no dp_jax latency",
+    )
     p.add_argument("--limits", default=str(ROOT / "benchmarks" / "results" / "limits.json"))
     p.add_argument("--commit", default="unknown")
     p.add_argument("--note", default="", help="How the inputs were run (calls, machine), kept in the output.")
@@ -164,6 +168,9 @@ def main(argv=None) -> None:
     inputs = {}
     for key in ("jax", "torch", "latency", "limits"):
         paths = getattr(args, key)
+        if paths is None:
+            inputs[key] = None
+            continue
         loaded = []
         for path in map(Path, paths if isinstance(paths, list) else [paths]):
             try:

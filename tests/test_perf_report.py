@@ -116,3 +116,20 @@ def test_torch_files_of_one_card_are_joined_and_of_two_cards_refused(tmp_path):
     assert r.returncode == 0, r.stderr
     written = json.loads((tmp_path / "perf_h100.json").read_text())
     assert written["rows"][0]["train_speedup_vs_best"] == pytest.approx(64000 / 16000)
+
+
+def test_report_without_a_latency_file_keeps_the_baseline_latency(tmp_path):
+    result = perf_report.report(JAX, TORCH, None, LIMITS, "abc")
+    assert result["infer_p50_ms_two_view_ddim16"] is None and result["infer_speedup_vs_best"] is None
+    assert result["baseline_infer_p50_ms_two_view_ddim16"] == 90.0
+    assert result["baseline_best_infer_p50_ms_two_view_ddim16"] == 36.0
+    paths = []
+    for i, obj in enumerate((JAX, TORCH, LIMITS)):
+        paths.append(tmp_path / f"{i}.json")
+        paths[-1].write_text(json.dumps(obj))
+    args = [f"--jax={paths[0]}", f"--torch={paths[1]}", f"--limits={paths[2]}", f"--out_dir={tmp_path}"]
+    r = subprocess.run(
+        [sys.executable, "benchmarks/perf_report.py", *args], check=False, cwd=ROOT, capture_output=True, text=True
+    )
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "perf_h100.json").read_text())["infer_p50_ms_two_view_ddim16"] is None
