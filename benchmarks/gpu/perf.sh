@@ -17,7 +17,8 @@ declare -A TORCH=([keypoint]=pusht_keypoint_cnn [image]=pusht_image_cnn [two_vie
 CONFIGS=$(for v in ${VARIANTS//,/ }; do echo -n "${TORCH[$v]:?unknown variant $v},"; done)
 INFER="--infer_configs=robomimic_two_view_image_cnn --infer_modes=eager_fp32,cudagraph_bf16 --samplers=ddim16"
 [ "${LATENCY:-1}" = 0 ] && INFER="--infer_configs="
-timeout $(( END / 2 < 260 ? END / 2 : 260 )) python benchmarks/train_throughput.py --dataset_dir=.carry --variants=$VARIANTS \
+# 330 s: session 33 ran out at 260 s before the keypoint transformer; the torch rows then need ~140 s.
+timeout $(( END - 240 < 330 ? END - 240 : 330 )) python benchmarks/train_throughput.py --dataset_dir=.carry --variants=$VARIANTS \
   --dtypes=bfloat16 --calls=4 --out=$OUT/jax.json 2>&1 | grep "ms/step\|Error"
 echo "=== torch at $SECONDS s"
 timeout $((END - SECONDS)) python benchmarks/torch_baseline/bench.py \
