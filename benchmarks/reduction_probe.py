@@ -1,6 +1,7 @@
 r"""How fast the GPU runs the U-Net's per-channel reductions, one jitted function per case, kernel time traced.
 
-  python benchmarks/reduction_probe.py [--shapes=256x16x256,64x16x512] [--calls=20] [--out=probe.json]
+  python benchmarks/reduction_probe.py [--shapes=256x16x256,64x16x512] [--cases=colsum,...] [--calls=20] \
+      [--out=probe.json]
 
 The training step's slowest reductions (benchmarks/NOTES.md, sessions 31-32) sum an activation of shape (B, T, C)
 over B and T into one value per channel, fused with GroupNorm's and Mish's recomputed forward and gradient. Each
@@ -10,13 +11,15 @@ case below is one such computation on a bf16 (B, T, C) activation, timed alone a
   colsum_dot     a weighted column sum as a matrix-vector product (B*T,) x (B*T, C): the GEMM path
   block_jax_mish GroupNorm(8) -> Mish forward and the gradient of h, scale and bias, as autodiff gives it
   block_unet1d_mish  the same with dp_jax's one-exp Mish (unet1d.mish) instead of jax.nn.mish
+  block_dot_sums the same gradients from a hand-written backward whose per-channel sums over B*T are
+                 matrix-vector products (session 33's probe: XLA's column sums take time in proportion to the
+                 rows, ~4 us per 1000 rows whatever C, so a (4096, 256) sum is 8x a copy of it)
 For each: device time per call (sum of its kernels' traced time), kernels per call, the bytes h and the gradient
 take to read once, and the GB/s that makes.
 """
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -28,6 +31,7 @@ import jax.numpy as jnp
 from absl import app, flags
 from trace_summary import trace_summary
 
+from dp_jax import train
 from dp_jax.models import unet1d
 
 _SHAPES = flags.DEFINE_list(
@@ -36,6 +40,7 @@ _SHAPES = flags.DEFINE_list(
     ["256x16x256", "256x8x512", "256x4x1024", "64x16x512", "64x8x1024", "64x4x2048"],
     "Activation shapes BxTxC.",
 )
+_CASES = flags.DEFINE_list("cases", [], "Cases to run (default: all, in the order listed above).")
 _CALLS = flags.DEFINE_integer("calls", 20, "Traced calls per case.")
 _OUT = flags.DEFINE_string("out", "", "Write the result JSON here.")
 _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
@@ -55,6 +60,56 @@ def block_vjp(activation):
     return case
 
 
+def group_norm_mish_dot_sums(x, scale, bias, ones, groups: int = 8, eps: float = 1e-5):
+    """mish(GroupNorm(groups)(x) * scale + bias) for x (B, T, C), with a hand-written gradient whose sums over the
+    B*T rows (the scale and bias gradients) are matrix products with ``ones`` (16, B*T), not XLA reductions.
+    Statistics in float32 as flax's GroupNorm keeps them; output in x's dtype."""
+
+    def stats(x):
+        b, t, c = x.shape
+        xg = x.astype(jnp.float32).reshape(b, t, groups, c // groups)
+        mean = xg.mean((1, 3), keepdims=True)
+        rstd = jax.lax.rsqrt(jnp.square(xg - mean).mean((1, 3), keepdims=True) + eps)
+        return ((xg - mean) * rstd).reshape(x.shape), rstd
+
+    @jax.custom_vjp
+    def f(x, scale, bias):
+        xhat, _ = stats(x)
+        return unet1d.mish((xhat * scale + bias).astype(x.dtype))
+
+    def f_fwd(x, scale, bias):
+        return f(x, scale, bias), (x, scale, bias)
+
+    def f_bwd(res, g):
+        x, scale, bias = res
+        b, t, c = x.shape
+        xhat, rstd = stats(x)
+        y = (xhat * scale + bias).astype(x.dtype)
+        _, dmish = unet1d._mish_and_grad(y)
+        dy = (g * dmish).astype(x.dtype)  # (B, T, C)
+        rows = lambda v: v.reshape(b * t, c)
+        dbias = jnp.dot(ones, rows(dy), preferred_element_type=jnp.float32)[0]
+        dscale = jnp.dot(ones, rows(dy * xhat.astype(x.dtype)), preferred_element_type=jnp.float32)[0]
+        dxhat = (dy.astype(jnp.float32) * scale).reshape(b, t, groups, c // groups)
+        xg = xhat.reshape(dxhat.shape)
+        dx = rstd * (dxhat - dxhat.mean((1, 3), keepdims=True) - xg * (dxhat * xg).mean((1, 3), keepdims=True))
+        return dx.reshape(x.shape).astype(x.dtype), dscale.astype(scale.dtype), dbias.astype(bias.dtype)
+
+    f.defvjp(f_fwd, f_bwd)
+    return f(x, scale, bias)
+
+
+def block_vjp_dot_sums(h, g, params):
+    """block_vjp's gradients from group_norm_mish_dot_sums, with the ones vector built from g at run time."""
+    # (16, B*T) rows of ones, built at run time: XLA turns a product with a constant, or with a single vector, back
+    # into a reduction; 16 equal rows keep it a GEMM (row 0 is used).
+    ones = (g[..., :16] * 0 + 1).reshape(-1, 16).T
+    p = params["params"]
+    _, pullback = jax.vjp(lambda s, b, x: group_norm_mish_dot_sums(x, s, b, ones), p["scale"], p["bias"], h)
+    ds, db, dh = pullback(g)
+    return {"params": {"bias": db, "scale": ds}}, dh
+
+
 NORM = nn.GroupNorm(num_groups=8, epsilon=1e-5, dtype=jnp.bfloat16)  # as in unet1d.Conv1dBlock
 CASES = {
     "copy": lambda h, g, p: 2 * h,
@@ -64,6 +119,7 @@ CASES = {
     ),
     "block_jax_mish": block_vjp(jax.nn.mish),
     "block_unet1d_mish": block_vjp(unet1d.mish),
+    "block_dot_sums": block_vjp_dot_sums,
 }
 
 
@@ -91,28 +147,27 @@ def probe(shape: tuple[int, ...], name: str) -> dict:
 
 def main(argv):
     del argv
+    cases = _CASES.value or list(CASES)
+    unknown = sorted(set(cases) - set(CASES))
+    if unknown:
+        raise app.UsageError(f"--cases: unknown {', '.join(unknown)}; expected some of {', '.join(CASES)}")
     rows = []
-    print(f"{jax.devices()[0].device_kind}, JAX {jax.__version__}")
+    provenance = {"device": jax.devices()[0].device_kind, "jax_version": jax.__version__, "commit": _COMMIT.value}
+    print(f"{provenance['device']}, JAX {jax.__version__}")
     for text in _SHAPES.value:
         try:
             shape = tuple(int(v) for v in text.split("x"))
         except ValueError:
             raise app.UsageError(f"--shapes: {text!r} is not BxTxC") from None
-        for name in CASES:
+        for name in cases:
             row = probe(shape, name)
             rows.append(row)
             gbs = f"{row['gb_per_s']:7.0f} GB/s" if row["gb_per_s"] else ""
             print(
-                f"{text:12s} {name:15s} {row['device_us']:8.1f} us {row['kernels']:3d} kernels {gbs}", flush=True
+                f"{text:12s} {name:17s} {row['device_us']:8.1f} us {row['kernels']:3d} kernels {gbs}", flush=True
             )
-    if _OUT.value:
-        result = {
-            "device": jax.devices()[0].device_kind,
-            "jax_version": jax.__version__,
-            "commit": _COMMIT.value,
-            "rows": rows,
-        }
-        Path(_OUT.value).write_text(json.dumps(result, indent=1))
+            if _OUT.value:  # after every row, so a run cut off keeps what it measured
+                train.write_json_atomic(Path(_OUT.value), {**provenance, "rows": rows})
 
 
 if __name__ == "__main__":
