@@ -5,9 +5,9 @@ r"""Combine one GPU run's dp_jax and PyTorch measurements into benchmarks/result
 
 Inputs: `benchmarks/train_throughput.py --out` (dp_jax training rows), `benchmarks/torch_baseline/bench.py --out`
 (the baseline's training rows, one per precision mode; several files, e.g. eager and torch.compile modes run in two
-calls on one machine, are joined), `benchmarks/infer_latency.py --out` (batch-1 latency) and
-`benchmarks/count_limits.py`'s floors (without --latency, dp_jax's latency fields are None). The dp_jax and PyTorch files must come from the same card (the same run);
-ratios are only taken there. One row per config measured by both:
+calls on one machine, are joined), `benchmarks/infer_latency.py --out` (batch-1 latency; without it dp_jax's
+latency fields are None) and `benchmarks/count_limits.py`'s floors. The dp_jax and PyTorch files must come from
+the same card (the same run); ratios are only taken there. One row per config measured by both:
 
   dp_jax_samples_per_s         the fastest dp_jax dtype
   baseline_samples_per_s       PyTorch at its default precision (mode eager_fp32)

@@ -8,12 +8,13 @@ over B and T into one value per channel, fused with GroupNorm's and Mish's recom
 case below is one such computation on a bf16 (B, T, C) activation, timed alone as XLA compiles it:
   copy           2 * h: one read and one write, the bandwidth reference
   colsum         h summed over (B, T) in float32: a plain column reduction
-  colsum_dot     a weighted column sum as a matrix-vector product (B*T,) x (B*T, C): the GEMM path
+  colsum_dot     a column sum weighted by a vector, written as a (B*T,) x (B*T, C) product (XLA emits it as an
+                 f32 multiply and a reduction)
   block_jax_mish GroupNorm(8) -> Mish forward and the gradient of h, scale and bias, as autodiff gives it
   block_unet1d_mish  the same with dp_jax's one-exp Mish (unet1d.mish) instead of jax.nn.mish
-  block_dot_sums the same gradients from a hand-written backward whose per-channel sums over B*T are
-                 matrix-vector products (session 33's probe: XLA's column sums take time in proportion to the
-                 rows, ~4 us per 1000 rows whatever C, so a (4096, 256) sum is 8x a copy of it)
+  block_dot_sums the same gradients from a hand-written backward whose per-channel sums over B*T are GEMMs
+                 with a (16, B*T) matrix of ones (session 33's probe: XLA's column sums take time in proportion
+                 to the rows, ~4 us per 1000 rows whatever C, so a (4096, 256) sum is 8x a copy of it)
 For each: device time per call (sum of its kernels' traced time), kernels per call, the bytes h and the gradient
 take to read once, and the GB/s that makes.
 """
@@ -85,7 +86,7 @@ def group_norm_mish_dot_sums(x, scale, bias, ones, groups: int = 8, eps: float =
         b, t, c = x.shape
         xhat, rstd = stats(x)
         y = (xhat * scale + bias).astype(x.dtype)
-        _, dmish = unet1d._mish_and_grad(y)
+        _, dmish = unet1d.mish_and_derivative(y)
         dy = (g * dmish).astype(x.dtype)  # (B, T, C)
         rows = lambda v: v.reshape(b * t, c)
         dbias = jnp.dot(ones, rows(dy), preferred_element_type=jnp.float32)[0]
@@ -100,7 +101,7 @@ def group_norm_mish_dot_sums(x, scale, bias, ones, groups: int = 8, eps: float =
 
 
 def block_vjp_dot_sums(h, g, params):
-    """block_vjp's gradients from group_norm_mish_dot_sums, with the ones vector built from g at run time."""
+    """block_vjp's gradients from group_norm_mish_dot_sums, with its matrix of ones built from g at run time."""
     # (16, B*T) rows of ones, built at run time: XLA turns a product with a constant, or with a single vector, back
     # into a reduction; 16 equal rows keep it a GEMM (row 0 is used).
     ones = (g[..., :16] * 0 + 1).reshape(-1, 16).T

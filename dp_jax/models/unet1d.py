@@ -52,10 +52,10 @@ def mish(x: jax.Array) -> jax.Array:
     is already 1 in float32, so e**2 cannot overflow. jax.nn.mish needs exp, log1p and tanh, and autodiff of it
     adds a sigmoid; here the derivative is t + x * 4 e (e + 1) / (n + 2)**2 (t = n / (n + 2)), from the same e.
     """
-    return _mish_and_grad(x)[0]
+    return mish_and_derivative(x)[0]
 
 
-def _mish_and_grad(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+def mish_and_derivative(x: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(mish(x), d mish / dx), both in x's dtype."""
     x32 = x.astype(jnp.float32)
     e = jnp.exp(jnp.minimum(x32, 20.0))
@@ -68,7 +68,7 @@ def _mish_and_grad(x: jax.Array) -> tuple[jax.Array, jax.Array]:
 @mish.defjvp
 def _mish_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
-    y, dy_dx = _mish_and_grad(x)
+    y, dy_dx = mish_and_derivative(x)
     return y, dy_dx * dx
 
 
