@@ -261,6 +261,23 @@ def test_mish_matches_its_definition_and_derivative():
     np.testing.assert_array_equal(yb, mish(xb.astype(jnp.float32)).astype(jnp.bfloat16))
 
 
+def test_unet_with_jax_mish_gives_the_same_output_and_gradients(small_unet, monkeypatch):
+    """unet1d.mish in place of jax.nn.mish leaves the network the same function up to float32 rounding."""
+    from dp_jax.models import unet1d
+
+    model, params, sample, cond, _ = small_unet
+    t = jnp.array([3, 90])
+
+    def loss(p):
+        return jnp.sum(model.apply(p, sample, t, cond) ** 2)
+
+    ours = jax.jit(jax.value_and_grad(loss))(params)
+    monkeypatch.setattr(unet1d, "mish", jax.nn.mish)
+    reference = jax.jit(jax.value_and_grad(loss))(params)
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(reference), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=1e-5)
+
+
 # ---------------------------------------------------------------- Transformer
 def test_transformer_param_count_pusht_lowdim():
     model = TransformerDenoiser(horizon=10, n_obs_steps=2)
