@@ -1,0 +1,195 @@
+// One convolution of the batch-1 U-Net denoising step (benchmarks/unet_cuda.py): a split-K tensor-core product
+// whose prologue builds its own input slice.
+//
+// Every activation is a float32 (16, C) buffer of sums (rows at or past the layer's length are zero). A block owns
+// 16 * NW output channels and k_slice input channels. Before it reads any activation it starts copying its first
+// weight tiles (they depend on nothing), then computes the GroupNorm statistics of the groups its slice touches,
+// builds the slice of the input (normalize, Mish, FiLM, residual add) in shared memory as bf16, and multiplies it
+// tap by tap with the streamed (k, 16, 16 * NW) weight tiles: warp w owns 16 output channels. Partial sums go to
+// the output with atomicAdd (the output is zeroed before the step); the first split adds the bias.
+//
+// The layer's description is a row of int64 (DESC_* below) so that the host needs no struct layout.
+#include <cuda_bf16.h>
+#include <mma.h>
+
+using namespace nvcuda;
+
+#define PADR 2     // shared rows before input row 0: the most negative tap offset is -2 (k = 5)
+#define AROWS 34   // shared input rows: PADR + in_stride * 15 + the largest offset + 1 <= 2 + 30 + 1 + 1
+#define STAGES 3   // weight tiles in flight per block
+#define MAXK 5     // taps at most
+#define SRC_LEN 6  // per source: x, gamma, beta, film, add, channels
+#define D_W 12
+#define D_BIAS 13
+#define D_OUT 14
+#define D_SAVE 15
+#define D_NSRC 16
+#define D_CIN 17
+#define D_CIN_PAD 18
+#define D_COUT 19
+#define D_COUT_PAD 20
+#define D_K 21
+#define D_TIN 22
+#define D_TOUT 23
+#define D_IN_STRIDE 24
+#define D_OUT_STRIDE 25
+#define D_KSLICE 26
+#define D_NGROUPS 27
+#define D_OFFSETS 28
+#define D_PHASES 33
+#define D_NPHASES 38
+
+__device__ __forceinline__ void cp_async16(void* smem, const void* gmem) {
+  unsigned s = static_cast<unsigned>(__cvta_generic_to_shared(smem));
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16;\n" ::"r"(s), "l"(gmem));
+}
+__device__ __forceinline__ void cp_commit() { asm volatile("cp.async.commit_group;\n" ::); }
+template <int N>
+__device__ __forceinline__ void cp_wait() { asm volatile("cp.async.wait_group %0;\n" ::"n"(N)); }
+
+__device__ __forceinline__ float mish(float x) {  // x * tanh(softplus(x)) with one exp, as unet1d.mish
+  float n = __expf(fminf(x, 20.f));
+  float p = n * (n + 2.f);
+  return x * p / (p + 2.f);
+}
+
+template <typename T>
+__device__ __forceinline__ T* ptr(const long long* __restrict__ d, int i) {
+  return reinterpret_cast<T*>(static_cast<size_t>(__ldg(d + i)));
+}
+__device__ __forceinline__ int val(const long long* __restrict__ d, int i) { return static_cast<int>(__ldg(d + i)); }
+
+template <int NW>
+__device__ void conv_body(const long long* __restrict__ desc) {
+  constexpr int NTILE = 16 * NW;
+  constexpr int BLD = NTILE + 16;  // shared row pitch of a weight tile (32-byte aligned rows)
+  extern __shared__ __align__(128) unsigned char smem[];
+  __shared__ float stats[2][8];
+  __shared__ float red[2][32];
+
+  const long long* __restrict__ d = desc;
+  const __nv_bfloat16* w = ptr<const __nv_bfloat16>(d, D_W);
+  const int cin = val(d, D_CIN), cin_pad = val(d, D_CIN_PAD), cout = val(d, D_COUT), cout_pad = val(d, D_COUT_PAD);
+  const int k = val(d, D_K), t_in = val(d, D_TIN), t_out = val(d, D_TOUT), k_slice = val(d, D_KSLICE);
+  const int ald = k_slice + 16;  // shared row pitch of the input slice
+  __nv_bfloat16* As = reinterpret_cast<__nv_bfloat16*>(smem);
+  __nv_bfloat16* Bs = As + AROWS * ald;
+  const int n0 = blockIdx.x * NTILE, gc0 = blockIdx.y * k_slice, chunks = k_slice / 16;
+
+  auto load_stage = [&](int chunk, int buf) {
+    constexpr int PIECES = NTILE / 8;  // 16-byte pieces per tile row
+    const int total = k * 16 * PIECES;
+    for (int i = threadIdx.x; i < total; i += blockDim.x) {
+      const int row = i / PIECES, piece = i % PIECES, j = row / 16, r = row % 16;
+      const __nv_bfloat16* g = w + (static_cast<size_t>(j) * cin_pad + gc0 + chunk * 16 + r) * cout_pad + n0 + piece * 8;
+      cp_async16(Bs + ((buf * MAXK + j) * 16 + r) * BLD + piece * 8, g);
+    }
+  };
+#pragma unroll
+  for (int s = 0; s < STAGES - 1; ++s) {
+    if (s < chunks) load_stage(s, s);
+    cp_commit();
+  }
+
+  // The source holding this block's slice (a slice never straddles two).
+  int src = 0, c_base = 0;
+  if (val(d, D_NSRC) == 2 && gc0 >= val(d, SRC_LEN - 1)) src = 1, c_base = val(d, SRC_LEN - 1);
+  const long long* s = d + src * SRC_LEN;
+  const float* x = ptr<const float>(s, 0);
+  const float* gamma = ptr<const float>(s, 1);
+  const float* beta = ptr<const float>(s, 2);
+  const float* film = ptr<const float>(s, 3);
+  const float* add = ptr<const float>(s, 4);
+  const int channels = val(s, 5), c0 = gc0 - c_base;
+  const int gs = channels / val(d, D_NGROUPS);
+  const int g_lo = c0 / gs;
+
+  if (gamma != nullptr) {  // GroupNorm statistics of every group the slice touches, over the whole group
+    const int g_hi = min(c0 + k_slice, channels) - 1;
+    for (int g = g_lo; g <= g_hi / gs; ++g) {
+      float sum = 0.f, sq = 0.f;
+      for (int i = threadIdx.x; i < t_in * gs; i += blockDim.x) {
+        const float v = x[(i / gs) * channels + g * gs + i % gs];
+        sum += v;
+        sq += v * v;
+      }
+      for (int o = 16; o > 0; o >>= 1) {
+        sum += __shfl_down_sync(0xffffffffu, sum, o);
+        sq += __shfl_down_sync(0xffffffffu, sq, o);
+      }
+      if (threadIdx.x % 32 == 0) red[0][threadIdx.x / 32] = sum, red[1][threadIdx.x / 32] = sq;
+      __syncthreads();
+      if (threadIdx.x == 0) {
+        float a = 0.f, b = 0.f;
+        for (int i = 0; i < NW; ++i) a += red[0][i], b += red[1][i];
+        const float n = static_cast<float>(t_in * gs), mean = a / n;
+        stats[0][g - g_lo] = mean;
+        stats[1][g - g_lo] = rsqrtf(fmaxf(b / n - mean * mean, 0.f) + 1e-5f);
+      }
+      __syncthreads();
+    }
+  }
+
+  float* save = ptr<float>(d, D_SAVE);
+  for (int i = threadIdx.x; i < AROWS * k_slice; i += blockDim.x) {
+    const int r = i / k_slice, c = i % k_slice, t = r - PADR, cc = c0 + c;
+    float v = 0.f;
+    if (t >= 0 && t < t_in && cc < channels) {
+      v = x[t * channels + cc];
+      if (gamma != nullptr) {
+        const int g = cc / gs - g_lo;
+        v = mish((v - stats[0][g]) * stats[1][g] * gamma[cc] + beta[cc]);
+      }
+      if (film != nullptr) v = v * film[cc] + film[channels + cc];
+      if (add != nullptr) v += add[t * channels + cc];
+      if (save != nullptr && blockIdx.x == 0) save[t * cin + gc0 + c] = v;
+    }
+    As[r * ald + c] = __float2bfloat16(v);
+  }
+
+  const int warp = threadIdx.x / 32, lane = threadIdx.x % 32;
+  const int in_stride = val(d, D_IN_STRIDE);
+  int offset[MAXK], phase[MAXK];
+#pragma unroll
+  for (int j = 0; j < MAXK; ++j) offset[j] = j < k ? val(d, D_OFFSETS + j) : 0, phase[j] = j < k ? val(d, D_PHASES + j) : 0;
+  wmma::fragment<wmma::accumulator, 16, 16, 16, float> acc[2];
+  wmma::fill_fragment(acc[0], 0.f);
+  wmma::fill_fragment(acc[1], 0.f);
+  for (int ch = 0; ch < chunks; ++ch) {
+    cp_wait<STAGES - 2>();
+    __syncthreads();  // this chunk's tile (and, at ch = 0, the input slice) visible; chunk ch - 1 done by all
+    if (ch + STAGES - 1 < chunks) load_stage(ch + STAGES - 1, (ch + STAGES - 1) % STAGES);
+    cp_commit();
+    const __nv_bfloat16* tile = Bs + (ch % STAGES) * MAXK * 16 * BLD + warp * 16;
+#pragma unroll
+    for (int j = 0; j < MAXK; ++j) {
+      if (j >= k) break;
+      wmma::fragment<wmma::matrix_a, 16, 16, 16, __nv_bfloat16, wmma::row_major> a;
+      wmma::fragment<wmma::matrix_b, 16, 16, 16, __nv_bfloat16, wmma::row_major> b;
+      wmma::load_matrix_sync(a, As + (PADR + offset[j]) * ald + ch * 16, in_stride * ald);
+      wmma::load_matrix_sync(b, tile + j * 16 * BLD, BLD);
+      if (phase[j])
+        wmma::mma_sync(acc[1], a, b, acc[1]);
+      else
+        wmma::mma_sync(acc[0], a, b, acc[0]);
+    }
+  }
+
+  cp_wait<0>();
+  __syncthreads();  // every warp is done with the tiles: their space holds the partial sums now
+  float* part = reinterpret_cast<float*>(Bs) + warp * 512;
+  const int n_phases = val(d, D_NPHASES), out_stride = val(d, D_OUT_STRIDE);
+  wmma::store_matrix_sync(part, acc[0], 16, wmma::mem_row_major);
+  wmma::store_matrix_sync(part + 256, acc[1], 16, wmma::mem_row_major);
+  __syncwarp();
+  float* out = ptr<float>(d, D_OUT);
+  const float* bias = ptr<const float>(d, D_BIAS);
+  for (int i = lane; i < n_phases * 256; i += 32) {
+    const int p = i / 256, m = (i % 256) / 16, col = n0 + warp * 16 + i % 16, row = out_stride * m + p;
+    if (row < t_out && col < cout) atomicAdd(out + row * cout + col, part[i] + (blockIdx.y == 0 ? bias[col] : 0.f));
+  }
+}
+
+extern "C" __global__ void __launch_bounds__(256) conv_w8(const long long* desc) { conv_body<8>(desc); }
+extern "C" __global__ void __launch_bounds__(32) conv_w1(const long long* desc) { conv_body<1>(desc); }
+

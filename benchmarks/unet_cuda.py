@@ -1,0 +1,432 @@
+r"""The batch-1 denoising step of the U-Net as hand-written CUDA kernels, one per convolution (#5, #6): a probe of
+what such kernels could do, timed against XLA's step on the same card.
+
+  python benchmarks/unet_cuda.py --out=$OUT/unet_cuda_h100.json        # on the GPU machine (CuPy, nvcc headers)
+
+Why: at batch 1 the U-Net's step is bound by its kernel count and by how fast its skinny products stream the
+weights (benchmarks/NOTES.md: ~110-130 XLA kernels a step, weights at ~55% of the card's bandwidth). Here each of
+the 35 convolutions is one launch (`unet_cuda.cu`) that builds its own input while its first weight tiles are in
+flight: GroupNorm statistics of the groups it reads, normalization, Mish, FiLM and the residual add, all from the
+float32 sums that earlier launches left behind. Its blocks split the input channels (split-K) and add their
+partial products into the output with atomics, so no launch waits on a separate reduction.
+
+`unet_plan` lists the launches for a ConditionalUnet1D config (the same lazy-input bookkeeping the kernel follows),
+and `run_plan` executes that list with NumPy: tests/test_unet_cuda.py checks it against the Flax module, so the
+list is the U-Net, and the probe checks the CUDA kernels against `run_plan` layer by layer on the GPU.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROWS = 16  # rows of every stored activation: the horizon, padded (rows at or past a layer's length stay zero)
+
+
+@dataclasses.dataclass(frozen=True)
+class Source:
+    """One part of a launch's input: ``channels`` columns of a stored (ROWS, channels) float32 buffer, used as
+    h = buffer, then (``norm``) Mish(GroupNorm(h) * scale + bias) with the GroupNorm at param path ``norm``, then
+    (``film``) h * s + b with the FiLM of residual block ``film``, then (``add``) h + another stored buffer."""
+
+    buffer: str
+    channels: int
+    norm: str | None = None
+    film: str | None = None
+    add: str | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Launch:
+    """One convolution: input = the sources side by side (channels), output sums (bias included) into ``out``.
+
+    Tap j of the kernel (k, C_in, C_out) multiplies input row in_stride * m + offsets[j] into accumulator row m of
+    phase phases[j]; phase p's row m is output row out_stride * m + p. A stride-s convolution with padding p has
+    offsets j - p, one phase; a transposed one (k = 2 s here) has s phases (``taps``). ``save`` names a buffer
+    that receives the built input, for a later residual or skip connection.
+    """
+
+    param: str
+    sources: tuple[Source, ...]
+    out: str
+    c_out: int
+    t_in: int
+    t_out: int
+    offsets: tuple[int, ...]
+    phases: tuple[int, ...]
+    in_stride: int = 1
+    out_stride: int = 1
+    save: str | None = None
+
+    @property
+    def c_in(self) -> int:
+        return sum(s.channels for s in self.sources)
+
+
+def taps(kernel_size: int, stride: int, padding: int, transposed: bool) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """(offsets, phases) of a convolution's taps (see Launch). Transposed, PyTorch's rule: input i reaches output
+    o = i * stride - padding + j, so output o = stride * m + r takes tap j = (r + padding) mod stride + stride * q
+    from input m + (r + padding - j) / stride."""
+    if not transposed:
+        return tuple(j - padding for j in range(kernel_size)), (0,) * kernel_size
+    phases = tuple((j - padding) % stride for j in range(kernel_size))
+    return tuple((r + padding - j) // stride for j, r in enumerate(phases)), phases
+
+
+def unet_plan(down_dims, action_dim: int, horizon: int = ROWS, kernel_size: int = 5) -> list[Launch]:
+    """The launches of one ConditionalUnet1D denoising step (its __call__, FiLMs given), in order."""
+    launches: list[Launch] = []
+
+    def conv(param, sources, c_out, t, k=kernel_size, save=None):
+        offsets, phases = taps(k, 1, k // 2, False)
+        launches.append(Launch(param, tuple(sources), f"{param}/out", c_out, t, t, offsets, phases, save=save))
+        return Source(f"{param}/out", c_out)
+
+    def res_block(name, sources, channels, t):
+        plain = len(sources) == 1 and sources[0] == Source(sources[0].buffer, sources[0].channels)
+        x_in = sources[0].buffer if plain else f"{name}/in"  # the block's input, stored where a residual needs it
+        h = conv(f"{name}/block0/Conv1d_0", sources, channels, t, save=None if plain else x_in)
+        h = conv(f"{name}/block1/Conv1d_0", [Source(h.buffer, channels, f"{name}/block0/GroupNorm_0", name)],
+                 channels, t)  # fmt: skip
+        c_in = sum(s.channels for s in sources)
+        residual = conv(f"{name}/residual_conv", [Source(x_in, c_in)], channels, t, k=1).buffer if c_in != channels else x_in
+        return Source(h.buffer, channels, f"{name}/block1/GroupNorm_0", add=residual), x_in
+
+    x, t, skips = Source("sample", action_dim), horizon, []
+    n_down = len(down_dims) - 1
+    for i, dim in enumerate(down_dims):
+        x, _ = res_block(f"down{i}_res0", [x], dim, t)
+        x, _ = res_block(f"down{i}_res1", [x], dim, t)
+        if i < n_down:
+            skip = f"down{i}_skip"
+            offsets, phases = taps(3, 2, 1, False)
+            param = f"down{i}_downsample"
+            launches.append(Launch(param, (x,), f"{param}/out", dim, t, t // 2, offsets, phases, 2, 1, skip))
+            skips.append(Source(skip, dim))
+            x, t = Source(f"{param}/out", dim), t // 2
+    x, mid_in = res_block("mid_res0", [x], down_dims[-1], t)
+    skips.append(Source(mid_in, down_dims[-1]))  # the deepest level's output, stored as mid_res0's input
+    x, _ = res_block("mid_res1", [x], down_dims[-1], t)
+    for i, dim in enumerate(reversed(down_dims[:-1])):
+        x, _ = res_block(f"up{i}_res0", [x, skips.pop()], dim, t)
+        x, _ = res_block(f"up{i}_res1", [x], dim, t)
+        offsets, phases = taps(4, 2, 1, True)
+        param = f"up{i}_upsample"
+        launches.append(Launch(param, (x,), f"{param}/out", dim, t, 2 * t, offsets, phases, 1, 2))
+        x, t = Source(f"{param}/out", dim), 2 * t
+    h = conv("final_block/Conv1d_0", [x], down_dims[0], t)
+    conv("final_conv", [Source(h.buffer, down_dims[0], "final_block/GroupNorm_0")], action_dim, t, k=1)
+    return launches
+
+
+def mish(x: np.ndarray) -> np.ndarray:
+    n = np.exp(np.minimum(x, 20.0))
+    p = n * (n + 2.0)
+    return x * p / (p + 2.0)
+
+
+def lookup(params: dict, path: str) -> dict:
+    for key in path.split("/"):
+        params = params[key]
+    return params
+
+
+def build_input(launch: Launch, buffers: dict, params: dict, films: dict, n_groups: int = 8) -> np.ndarray:
+    """The launch's input, (ROWS, C_in) float64, rows at or past t_in zero."""
+    parts = []
+    for s in launch.sources:
+        h = buffers[s.buffer][: launch.t_in, : s.channels].astype(np.float64)
+        if s.norm:
+            g = h.reshape(launch.t_in, n_groups, -1)
+            mean = g.mean(axis=(0, 2), keepdims=True)
+            var = np.maximum((g * g).mean(axis=(0, 2), keepdims=True) - mean**2, 0.0)
+            norm = lookup(params, s.norm)
+            h = ((g - mean) / np.sqrt(var + 1e-5)).reshape(h.shape) * norm["scale"] + norm["bias"]
+            h = mish(h)
+        if s.film:
+            film = films[s.film]
+            h = h * film[: s.channels] + film[s.channels :]
+        if s.add:
+            h = h + buffers[s.add][: launch.t_in, : s.channels]
+        parts.append(h)
+    x = np.zeros((ROWS, launch.c_in))
+    x[: launch.t_in] = np.concatenate(parts, axis=-1)
+    return x
+
+
+def apply_launch(launch: Launch, x: np.ndarray, kernel: np.ndarray, bias: np.ndarray) -> np.ndarray:
+    """Output sums (ROWS, C_out) of the launch on input x (ROWS, C_in), by its taps (see Launch)."""
+    y = np.zeros((ROWS, launch.c_out))
+    rows = np.arange(ROWS)
+    for j, (offset, phase) in enumerate(zip(launch.offsets, launch.phases)):
+        src = launch.in_stride * rows + offset
+        out = launch.out_stride * rows + phase
+        ok = (src >= 0) & (src < launch.t_in) & (out < launch.t_out)
+        y[out[ok]] += x[src[ok]] @ kernel[j]
+    y[: launch.t_out] += bias
+    return y
+
+
+def run_plan(plan: list[Launch], params: dict, films: dict, sample: np.ndarray) -> dict:
+    """Every buffer after running the plan in float64 on (T, Da) ``sample``: {name: (ROWS, C)}; the step's
+    output is ``buffers["final_conv/out"][:T]``. films: {block: (2 C,)} as ConditionalUnet1D.films gives them."""
+    buffers = {"sample": np.zeros((ROWS, sample.shape[1]))}
+    buffers["sample"][: sample.shape[0]] = sample
+    for launch in plan:
+        x = build_input(launch, buffers, params, films)
+        if launch.save:
+            buffers[launch.save] = x
+        p = lookup(params, launch.param)
+        buffers[launch.out] = apply_launch(launch, x, np.asarray(p["kernel"], np.float64), np.asarray(p["bias"]))
+    return buffers
+
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The GPU side (CuPy): the kernels of unet_cuda.cu driven by a plan, checked against run_plan and timed.
+
+AROWS, STAGES, MAXK = 34, 3, 5  # as in unet_cuda.cu
+DESC_LEN, SRC_LEN = 40, 6
+D = dict(W=12, BIAS=13, OUT=14, SAVE=15, NSRC=16, CIN=17, CIN_PAD=18, COUT=19, COUT_PAD=20, K=21, TIN=22, TOUT=23,
+         IN_STRIDE=24, OUT_STRIDE=25, KSLICE=26, NGROUPS=27, OFFSETS=28, PHASES=33, NPHASES=38)  # fmt: skip
+
+
+def cuda_include_dirs() -> list[str]:
+    """Folders that hold CUDA's crt/mma.h (NVRTC needs it for the tensor-core API), where this machine has one."""
+    import glob
+
+    roots = ["/usr/local/cuda/include", "/usr/local/cuda/targets/x86_64-linux/include", *sorted(glob.glob(
+        f"{sys.prefix}/lib/python3*/site-packages/nvidia/*/include"))]  # fmt: skip
+    return [r for r in roots if Path(r, "crt", "mma.h").exists()]
+
+
+def round_up(n: int, m: int) -> int:
+    return -(-n // m) * m
+
+
+def warps_for(c_out: int) -> int:
+    return 8 if c_out >= 128 else 1
+
+
+def k_slice_for(launch: Launch, target_blocks: int) -> int:
+    """Input channels per block: the multiple of 16 dividing every source's channels (the padded C_in for one
+    source) whose grid comes nearest target_blocks, at most 512 (shared memory)."""
+    widths = [round_up(s.channels, 16) for s in launch.sources]
+    n_tiles = round_up(launch.c_out, 16) // (16 * warps_for(launch.c_out))
+    options = [k for k in range(16, 513, 16) if all(w % k == 0 for w in widths)]
+    return min(options, key=lambda k: abs(np.log(n_tiles * sum(widths) / k / target_blocks)))
+
+
+def smem_bytes(nw: int, k_slice: int) -> int:
+    return 2 * (AROWS * (k_slice + 16) + STAGES * MAXK * 16 * (16 * nw + 16))
+
+
+class CudaStep:
+    """The plan's launches on the GPU: weights (bf16 bits), biases, GroupNorm and FiLM parameters as CuPy arrays,
+    every activation buffer in one float32 arena that ``run`` zeroes before its launches."""
+
+    def __init__(self, plan: list[Launch], params: dict, films: dict, sample: np.ndarray, target_blocks: int):
+        import cupy as cp
+        import ml_dtypes
+
+        self.cp, self.plan = cp, plan
+        source = (Path(__file__).parent / "unet_cuda.cu").read_text()
+        options = ("-std=c++17", *(f"-I{d}" for d in cuda_include_dirs()))
+        self.kernels = {nw: cp.RawKernel(source, f"conv_w{nw}", options=options) for nw in (1, 8)}
+        sizes = {}
+        for launch in plan:
+            sizes[launch.out] = launch.c_out
+            if launch.save:
+                sizes[launch.save] = launch.c_in
+        offsets = np.cumsum([0] + [ROWS * c for c in sizes.values()])
+        self.arena = cp.zeros(int(offsets[-1]), cp.float32)
+        self.buffers = {n: self.arena[o : o + ROWS * c].reshape(ROWS, c) for (n, c), o in zip(sizes.items(), offsets)}
+        self.buffers["sample"] = cp.zeros((ROWS, sample.shape[1]), cp.float32)
+        self.buffers["sample"][: sample.shape[0]] = cp.asarray(sample, cp.float32)
+        f32 = lambda a: cp.asarray(np.asarray(a, np.float32))
+        self.keep = []  # every array a descriptor points at
+        films = {name: f32(f) for name, f in films.items()}
+        rows, self.grids = [], []
+        for launch in plan:
+            p = lookup(params, launch.param)
+            kernel = np.asarray(p["kernel"], np.float32)
+            k, c_in, c_out = kernel.shape
+            nw = warps_for(c_out)
+            cin_pad, cout_pad = round_up(c_in, 16), round_up(c_out, 16 * nw)
+            padded = np.zeros((k, cin_pad, cout_pad), np.float32)
+            padded[:, :c_in, :c_out] = kernel
+            w = cp.asarray(padded.astype(ml_dtypes.bfloat16).view(np.uint16))
+            bias = f32(p["bias"])
+            k_slice = k_slice_for(launch, target_blocks)
+            d = np.zeros(DESC_LEN, np.int64)
+            for i, s in enumerate(launch.sources):
+                norm = lookup(params, s.norm) if s.norm else None
+                arrays = [self.buffers[s.buffer], f32(norm["scale"]) if norm else None, f32(norm["bias"]) if norm else None,
+                          films[s.film] if s.film else None, self.buffers[s.add] if s.add else None]  # fmt: skip
+                self.keep += [a for a in arrays if a is not None]
+                d[i * SRC_LEN : i * SRC_LEN + 5] = [0 if a is None else a.data.ptr for a in arrays]
+                d[i * SRC_LEN + 5] = s.channels
+            self.keep += [w, bias]
+            d[D["W"]], d[D["BIAS"]], d[D["OUT"]] = w.data.ptr, bias.data.ptr, self.buffers[launch.out].data.ptr
+            d[D["SAVE"]] = self.buffers[launch.save].data.ptr if launch.save else 0
+            d[D["NSRC"]], d[D["CIN"]], d[D["CIN_PAD"]], d[D["COUT"]], d[D["COUT_PAD"]] = (
+                len(launch.sources), c_in, cin_pad, c_out, cout_pad)  # fmt: skip
+            d[D["K"]], d[D["TIN"]], d[D["TOUT"]] = k, launch.t_in, launch.t_out
+            d[D["IN_STRIDE"]], d[D["OUT_STRIDE"]], d[D["KSLICE"]], d[D["NGROUPS"]] = (
+                launch.in_stride, launch.out_stride, k_slice, 8)  # fmt: skip
+            d[D["OFFSETS"] : D["OFFSETS"] + k] = launch.offsets
+            d[D["PHASES"] : D["PHASES"] + k] = launch.phases
+            d[D["NPHASES"]] = max(launch.phases) + 1
+            rows.append(d)
+            grid = (cout_pad // (16 * nw), cin_pad // k_slice)
+            self.grids.append((nw, grid, smem_bytes(nw, k_slice), k_slice, 2 * kernel.size))
+        self.desc = cp.asarray(np.stack(rows))
+        for kern in self.kernels.values():
+            kern.max_dynamic_shared_size_bytes = max(s for _, _, s, _, _ in self.grids)
+
+    def run(self, events=None):
+        """One denoising step on the current stream; events: a list that receives an event after each launch."""
+        cp = self.cp
+        cp.cuda.runtime.memsetAsync(self.arena.data.ptr, 0, self.arena.nbytes, cp.cuda.get_current_stream().ptr)
+        for i, (nw, grid, smem, _, _) in enumerate(self.grids):
+            self.kernels[nw](grid, (32 * nw,), (self.desc[i],), shared_mem=smem)
+            if events is not None:
+                events.append(cp.cuda.Event())
+                events[-1].record()
+
+
+def rel_err(a, b) -> float:
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))
+
+
+def main(argv):
+    import json
+    import os
+    import time
+
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    sys.path[:0] = [str(Path(__file__).resolve().parents[1])]
+    import cupy as cp
+    import jax
+    import jax.numpy as jnp
+
+    from configs import square
+    from dp_jax.models.unet1d import ConditionalUnet1D
+
+    args = dict(a.lstrip("-").split("=", 1) for a in argv[1:])
+    targets = [int(t) for t in args.get("targets", "132,264,528").split(",")]
+    u = square.get_config("image").policy.unet
+    dims, action_dim, cond_dim = tuple(u.down_dims), 10, 2 * 64 * 2 + 9 * 2
+    net = ConditionalUnet1D(dims, u.kernel_size, u.n_groups, u.diffusion_step_embed_dim)
+    key = jax.random.PRNGKey(0)
+    sample = jax.random.normal(key, (1, ROWS, action_dim))
+    cond = jax.random.normal(jax.random.PRNGKey(1), (1, cond_dim))
+    params = net.init(key, sample, jnp.zeros((1,), jnp.int32), cond)["params"]
+    # GroupNorm and biases off their 1 / 0 init, so that every term of the prologue shows in the check
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.PRNGKey(2), len(leaves))
+    params = jax.tree.unflatten(tree, [v + 0.1 * jax.random.normal(k, v.shape) if v.ndim == 1 else v
+                                       for v, k in zip(leaves, keys)])  # fmt: skip
+    films = net.films(params, jnp.array([37]), cond)
+    np_params = jax.tree.map(np.asarray, params)
+    np_films = {n: np.asarray(f[0]) for n, f in films.items()}
+    plan = unet_plan(dims, action_dim)
+    reference = run_plan(plan, np_params, np_films, np.asarray(sample[0]))
+    expected = reference["final_conv/out"][:ROWS]
+
+    bf16 = jax.tree.map(lambda v: v.astype(jnp.bfloat16), params)
+    xla_net = net.clone(dtype=jnp.bfloat16)
+    bf16_films = jax.tree.map(lambda f: f.astype(jnp.bfloat16), films)
+    xla_out = jax.jit(lambda p, f, x: xla_net.apply({"params": p}, x, None, None, films=f))(bf16, bf16_films, sample)
+    result = {
+        "device": cp.cuda.runtime.getDeviceProperties(0)["name"].decode(),
+        "jax_version": jax.__version__,
+        "cupy_version": cp.__version__,
+        "commit": args.get("commit", "unknown"),
+        "date": time.strftime("%Y-%m-%d"),
+        "what": "one batch-1 denoising step of the two-view image U-Net (512/1024/2048, T=16, 10-dim actions), "
+        "bf16 weights; XLA: 16 steps in a lax.scan, ms per step; CUDA: 16 steps of unet_cuda.cu's 35 launches "
+        "(and one memset) replayed as one CUDA graph, ms per step",
+        "xla_bf16_rel_err": rel_err(xla_out[0], expected),
+        "weights_mb": None,
+        "rows": [],
+    }
+
+    def xla_steps(impl):
+        n = xla_net.clone(conv_impl=impl)
+
+        def steps(p, f, x):
+            def body(x, _):
+                return x + 0.01 * n.apply({"params": p}, x, None, None, films=f).astype(jnp.float32), None
+
+            return jax.lax.scan(body, x, None, length=16)[0]
+
+        fn = jax.jit(steps)
+        fn(bf16, bf16_films, sample).block_until_ready()
+        times = []
+        for _ in range(30):
+            t0 = time.perf_counter()
+            fn(bf16, bf16_films, sample).block_until_ready()
+            times.append((time.perf_counter() - t0) * 1e3 / 16)
+        return float(np.median(times))
+
+    for impl in ("im2col", "shift_add"):
+        result[f"xla_{impl}_ms_per_step"] = xla_steps(impl)
+        print(f"XLA {impl}: {result[f'xla_{impl}_ms_per_step']:.4f} ms/step", flush=True)
+
+    stream = cp.cuda.Stream(non_blocking=True)
+    for target in targets:
+        step = CudaStep(plan, np_params, np_films, np.asarray(sample[0]), target)
+        result["weights_mb"] = sum(g[4] for g in step.grids) / 1e6
+        with stream:
+            step.run()
+            stream.synchronize()
+            got = cp.asnumpy(step.buffers["final_conv/out"])[:ROWS]
+            layer_errs = {l.out: rel_err(cp.asnumpy(step.buffers[l.out]), reference[l.out]) for l in plan}
+            events = [cp.cuda.Event()]
+            events[0].record()
+            step.run(events)
+            stream.synchronize()
+            launch_us = [cp.cuda.get_elapsed_time(a, b) * 1e3 for a, b in zip(events, events[1:])]
+            stream.begin_capture()
+            for _ in range(16):
+                step.run()
+            graph = stream.end_capture()
+            graph.launch(stream)
+            stream.synchronize()
+            times = []
+            for _ in range(30):
+                start, stop = cp.cuda.Event(), cp.cuda.Event()
+                start.record()
+                graph.launch(stream)
+                stop.record()
+                stop.synchronize()
+                times.append(cp.cuda.get_elapsed_time(start, stop) / 16)
+        row = {
+            "target_blocks": target,
+            "cuda_ms_per_step": float(np.median(times)),
+            "cuda_rel_err": rel_err(got, expected),
+            "worst_layer_rel_err": max(layer_errs.items(), key=lambda kv: kv[1]),
+            "launches": [
+                {"out": l.out, "grid": list(g[1]), "warps": g[0], "k_slice": g[3], "weight_mb": g[4] / 1e6,
+                 "us_eager": us, "rel_err": layer_errs[l.out]}
+                for l, g, us in zip(plan, step.grids, launch_us)
+            ],  # fmt: skip
+        }
+        result["rows"].append(row)
+        print(f"CUDA target {target}: {row['cuda_ms_per_step']:.4f} ms/step, rel err {row['cuda_rel_err']:.2e} "
+              f"(XLA bf16 {result['xla_bf16_rel_err']:.2e}), worst layer {row['worst_layer_rel_err']}", flush=True)
+        for launch in row["launches"]:
+            print(f"  {launch['out']:32s} grid {launch['grid']} k_slice {launch['k_slice']:4d} "
+                  f"{launch['weight_mb']:7.2f} MB {launch['us_eager']:8.1f} us eager  err {launch['rel_err']:.1e}")
+        del step
+    if "out" in args:
+        Path(args["out"]).write_text(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main(sys.argv)

@@ -1,0 +1,52 @@
+"""benchmarks/unet_cuda.py's launch plan: executed with NumPy it is the Flax U-Net's denoising step."""
+
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+import unet_cuda
+
+from dp_jax.models.unet1d import ConditionalUnet1D
+
+
+@pytest.mark.parametrize("down_dims", [(16, 32, 64), (32, 64)])
+def test_plan_executed_with_numpy_is_the_unet_step(down_dims):
+    net = ConditionalUnet1D(down_dims, 5, 8, 32)
+    sample = jax.random.normal(jax.random.PRNGKey(1), (1, 16, 3))
+    cond = jax.random.normal(jax.random.PRNGKey(2), (1, 7))
+    params = net.init(jax.random.PRNGKey(0), sample, jnp.zeros((1,), jnp.int32), cond)["params"]
+    leaves, tree = jax.tree.flatten(params)  # every parameter off its init, GroupNorm's 1 / 0 included
+    keys = jax.random.split(jax.random.PRNGKey(3), len(leaves))
+    params = jax.tree.unflatten(tree, [v + 0.2 * jax.random.normal(k, v.shape) for v, k in zip(leaves, keys)])
+    films = net.films(params, jnp.array([7]), cond)
+    expected = np.asarray(net.apply({"params": params}, sample, None, None, films=films))[0]
+
+    plan = unet_cuda.unet_plan(down_dims, 3)
+    assert len(plan) == 12 * len(down_dims) - 1  # 5 or 6 convolutions a level and mid, 2 at the head
+    buffers = unet_cuda.run_plan(
+        plan, jax.tree.map(np.asarray, params), {k: np.asarray(v[0]) for k, v in films.items()}, np.asarray(sample[0])
+    )
+    got = buffers["final_conv/out"][:16]
+    np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4 * np.abs(expected).max())
+
+
+def test_transposed_taps_follow_pytorchs_rule():
+    """ConvTranspose1d(k=4, s=2, p=1): out[2m] = x[m] W1 + x[m-1] W3, out[2m+1] = x[m+1] W0 + x[m] W2."""
+    offsets, phases = unet_cuda.taps(4, 2, 1, transposed=True)
+    assert offsets == (1, 0, 0, -1) and phases == (1, 0, 1, 0)
+    assert unet_cuda.taps(5, 1, 2, transposed=False) == ((-2, -1, 0, 1, 2), (0,) * 5)
+
+
+def test_k_slices_divide_every_source():
+    plan = unet_cuda.unet_plan((512, 1024, 2048), 10)
+    for launch in plan:
+        for target in (132, 528):
+            k = unet_cuda.k_slice_for(launch, target)
+            assert k % 16 == 0 and k <= 512
+            assert all(unet_cuda.round_up(s.channels, 16) % k == 0 for s in launch.sources)
