@@ -18,6 +18,7 @@ list is the U-Net, and the probe checks the CUDA kernels against `run_plan` laye
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import sys
 from pathlib import Path
 
@@ -92,7 +93,11 @@ def unet_plan(down_dims, action_dim: int, horizon: int = ROWS, kernel_size: int 
         h = conv(f"{name}/block1/Conv1d_0", [Source(h.buffer, channels, f"{name}/block0/GroupNorm_0", name)],
                  channels, t)  # fmt: skip
         c_in = sum(s.channels for s in sources)
-        residual = conv(f"{name}/residual_conv", [Source(x_in, c_in)], channels, t, k=1).buffer if c_in != channels else x_in
+        residual = (
+            conv(f"{name}/residual_conv", [Source(x_in, c_in)], channels, t, k=1).buffer
+            if c_in != channels
+            else x_in
+        )
         return Source(h.buffer, channels, f"{name}/block1/GroupNorm_0", add=residual), x_in
 
     x, t, skips = Source("sample", action_dim), horizon, []
@@ -184,14 +189,32 @@ def run_plan(plan: list[Launch], params: dict, films: dict, sample: np.ndarray) 
     return buffers
 
 
-
 # ---------------------------------------------------------------------------------------------------------------
 # The GPU side (CuPy): the kernels of unet_cuda.cu driven by a plan, checked against run_plan and timed.
 
 AROWS, STAGES, MAXK = 34, 3, 5  # as in unet_cuda.cu
 DESC_LEN, SRC_LEN = 40, 6
-D = dict(W=12, BIAS=13, OUT=14, SAVE=15, NSRC=16, CIN=17, CIN_PAD=18, COUT=19, COUT_PAD=20, K=21, TIN=22, TOUT=23,
-         IN_STRIDE=24, OUT_STRIDE=25, KSLICE=26, NGROUPS=27, OFFSETS=28, PHASES=33, NPHASES=38)  # fmt: skip
+FIELDS = [
+    "W",
+    "BIAS",
+    "OUT",
+    "SAVE",
+    "NSRC",
+    "CIN",
+    "CIN_PAD",
+    "COUT",
+    "COUT_PAD",
+    "K",
+    "TIN",
+    "TOUT",
+    "IN_STRIDE",
+    "OUT_STRIDE",
+    "KSLICE",
+    "NGROUPS",
+    "OFFSETS",
+]
+D = {name: 2 * SRC_LEN + i for i, name in enumerate(FIELDS)}  # the D_* indices of unet_cuda.cu
+D["PHASES"], D["NPHASES"] = D["OFFSETS"] + MAXK, D["OFFSETS"] + 2 * MAXK
 
 
 def cuda_include_dirs() -> list[str]:
@@ -243,7 +266,9 @@ class CudaStep:
                 sizes[launch.save] = launch.c_in
         offsets = np.cumsum([0] + [ROWS * c for c in sizes.values()])
         self.arena = cp.zeros(int(offsets[-1]), cp.float32)
-        self.buffers = {n: self.arena[o : o + ROWS * c].reshape(ROWS, c) for (n, c), o in zip(sizes.items(), offsets)}
+        self.buffers = {
+            n: self.arena[o : o + ROWS * c].reshape(ROWS, c) for (n, c), o in zip(sizes.items(), offsets)
+        }
         self.buffers["sample"] = cp.zeros((ROWS, sample.shape[1]), cp.float32)
         self.buffers["sample"][: sample.shape[0]] = cp.asarray(sample, cp.float32)
         f32 = lambda a: cp.asarray(np.asarray(a, np.float32))
@@ -341,7 +366,9 @@ def main(argv):
     bf16 = jax.tree.map(lambda v: v.astype(jnp.bfloat16), params)
     xla_net = net.clone(dtype=jnp.bfloat16)
     bf16_films = jax.tree.map(lambda f: f.astype(jnp.bfloat16), films)
-    xla_out = jax.jit(lambda p, f, x: xla_net.apply({"params": p}, x, None, None, films=f))(bf16, bf16_films, sample)
+    xla_out = jax.jit(lambda p, f, x: xla_net.apply({"params": p}, x, None, None, films=f))(
+        bf16, bf16_films, sample
+    )
     result = {
         "device": cp.cuda.runtime.getDeviceProperties(0)["name"].decode(),
         "jax_version": jax.__version__,
@@ -391,7 +418,7 @@ def main(argv):
             events[0].record()
             step.run(events)
             stream.synchronize()
-            launch_us = [cp.cuda.get_elapsed_time(a, b) * 1e3 for a, b in zip(events, events[1:])]
+            launch_us = [cp.cuda.get_elapsed_time(a, b) * 1e3 for a, b in itertools.pairwise(events)]
             stream.begin_capture()
             for _ in range(16):
                 step.run()
@@ -412,17 +439,29 @@ def main(argv):
             "cuda_rel_err": rel_err(got, expected),
             "worst_layer_rel_err": max(layer_errs.items(), key=lambda kv: kv[1]),
             "launches": [
-                {"out": l.out, "grid": list(g[1]), "warps": g[0], "k_slice": g[3], "weight_mb": g[4] / 1e6,
-                 "us_eager": us, "rel_err": layer_errs[l.out]}
+                {
+                    "out": l.out,
+                    "grid": list(g[1]),
+                    "warps": g[0],
+                    "k_slice": g[3],
+                    "weight_mb": g[4] / 1e6,
+                    "us_eager": us,
+                    "rel_err": layer_errs[l.out],
+                }
                 for l, g, us in zip(plan, step.grids, launch_us)
-            ],  # fmt: skip
+            ],
         }
         result["rows"].append(row)
-        print(f"CUDA target {target}: {row['cuda_ms_per_step']:.4f} ms/step, rel err {row['cuda_rel_err']:.2e} "
-              f"(XLA bf16 {result['xla_bf16_rel_err']:.2e}), worst layer {row['worst_layer_rel_err']}", flush=True)
+        print(
+            f"CUDA target {target}: {row['cuda_ms_per_step']:.4f} ms/step, rel err {row['cuda_rel_err']:.2e} "
+            f"(XLA bf16 {result['xla_bf16_rel_err']:.2e}), worst layer {row['worst_layer_rel_err']}",
+            flush=True,
+        )
         for launch in row["launches"]:
-            print(f"  {launch['out']:32s} grid {launch['grid']} k_slice {launch['k_slice']:4d} "
-                  f"{launch['weight_mb']:7.2f} MB {launch['us_eager']:8.1f} us eager  err {launch['rel_err']:.1e}")
+            print(
+                f"  {launch['out']:32s} grid {launch['grid']} k_slice {launch['k_slice']:4d} "
+                f"{launch['weight_mb']:7.2f} MB {launch['us_eager']:8.1f} us eager  err {launch['rel_err']:.1e}"
+            )
         del step
     if "out" in args:
         Path(args["out"]).write_text(json.dumps(result, indent=1))

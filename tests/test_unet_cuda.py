@@ -30,7 +30,10 @@ def test_plan_executed_with_numpy_is_the_unet_step(down_dims):
     plan = unet_cuda.unet_plan(down_dims, 3)
     assert len(plan) == 12 * len(down_dims) - 1  # 5 or 6 convolutions a level and mid, 2 at the head
     buffers = unet_cuda.run_plan(
-        plan, jax.tree.map(np.asarray, params), {k: np.asarray(v[0]) for k, v in films.items()}, np.asarray(sample[0])
+        plan,
+        jax.tree.map(np.asarray, params),
+        {k: np.asarray(v[0]) for k, v in films.items()},
+        np.asarray(sample[0]),
     )
     got = buffers["final_conv/out"][:16]
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4 * np.abs(expected).max())
