@@ -14,6 +14,9 @@
 
 using namespace nvcuda;
 
+template <bool INT8> struct WeightType { using type = __nv_bfloat16; };
+template <> struct WeightType<true> { using type = signed char; };
+
 #define PADR 2     // shared rows before input row 0: the most negative tap offset is -2 (k = 5)
 #define AROWS 34   // shared input rows: PADR + in_stride * 15 + the largest offset + 1 <= 2 + 30 + 1 + 1
 #define STAGES 3   // weight tiles in flight per block
@@ -38,6 +41,7 @@ using namespace nvcuda;
 #define D_OFFSETS 28
 #define D_PHASES 33
 #define D_NPHASES 38
+#define D_SCALE 39  // int8 kernels: float32 scale per output channel (0 for bf16 kernels)
 
 __device__ __forceinline__ void cp_async16(void* smem, const void* gmem) {
   unsigned s = static_cast<unsigned>(__cvta_generic_to_shared(smem));
@@ -59,30 +63,36 @@ __device__ __forceinline__ T* ptr(const long long* __restrict__ d, int i) {
 }
 __device__ __forceinline__ int val(const long long* __restrict__ d, int i) { return static_cast<int>(__ldg(d + i)); }
 
-template <int NW>
+template <int NW, bool INT8>
 __device__ void conv_body(const long long* __restrict__ desc) {
   constexpr int NTILE = 16 * NW;
-  constexpr int BLD = NTILE + 16;  // shared row pitch of a weight tile (32-byte aligned rows)
+  constexpr int BLD = NTILE + 16;  // shared row pitch of a bf16 weight tile (32-byte aligned rows)
+  constexpr int QLD = NTILE + 16;  // shared row pitch of an int8 weight tile (bytes)
+  using Weight = typename WeightType<INT8>::type;
   extern __shared__ __align__(128) unsigned char smem[];
   __shared__ float stats[2][8];
   __shared__ float red[2][32];
 
   const long long* __restrict__ d = desc;
-  const __nv_bfloat16* w = ptr<const __nv_bfloat16>(d, D_W);
+  const Weight* w = ptr<const Weight>(d, D_W);
   const int cin = val(d, D_CIN), cin_pad = val(d, D_CIN_PAD), cout = val(d, D_COUT), cout_pad = val(d, D_COUT_PAD);
   const int k = val(d, D_K), t_in = val(d, D_TIN), t_out = val(d, D_TOUT), k_slice = val(d, D_KSLICE);
   const int ald = k_slice + 16;  // shared row pitch of the input slice
   __nv_bfloat16* As = reinterpret_cast<__nv_bfloat16*>(smem);
-  __nv_bfloat16* Bs = As + AROWS * ald;
+  __nv_bfloat16* Bs = As + AROWS * ald;  // bf16: the stages; int8: one converted tile, then the stages
+  signed char* Qs = reinterpret_cast<signed char*>(Bs + MAXK * 16 * BLD);
   const int n0 = blockIdx.x * NTILE, gc0 = blockIdx.y * k_slice, chunks = k_slice / 16;
 
   auto load_stage = [&](int chunk, int buf) {
-    constexpr int PIECES = NTILE / 8;  // 16-byte pieces per tile row
+    constexpr int PER = 16 / sizeof(Weight), PIECES = NTILE / PER;  // 16-byte pieces per tile row
     const int total = k * 16 * PIECES;
     for (int i = threadIdx.x; i < total; i += blockDim.x) {
       const int row = i / PIECES, piece = i % PIECES, j = row / 16, r = row % 16;
-      const __nv_bfloat16* g = w + (static_cast<size_t>(j) * cin_pad + gc0 + chunk * 16 + r) * cout_pad + n0 + piece * 8;
-      cp_async16(Bs + ((buf * MAXK + j) * 16 + r) * BLD + piece * 8, g);
+      const Weight* g = w + (static_cast<size_t>(j) * cin_pad + gc0 + chunk * 16 + r) * cout_pad + n0 + piece * PER;
+      if constexpr (INT8)
+        cp_async16(Qs + ((buf * MAXK + j) * 16 + r) * QLD + piece * PER, g);
+      else
+        cp_async16(Bs + ((buf * MAXK + j) * 16 + r) * BLD + piece * PER, g);
     }
   };
 #pragma unroll
@@ -160,7 +170,17 @@ __device__ void conv_body(const long long* __restrict__ desc) {
     __syncthreads();  // this chunk's tile (and, at ch = 0, the input slice) visible; chunk ch - 1 done by all
     if (ch + STAGES - 1 < chunks) load_stage(ch + STAGES - 1, (ch + STAGES - 1) % STAGES);
     cp_commit();
-    const __nv_bfloat16* tile = Bs + (ch % STAGES) * MAXK * 16 * BLD + warp * 16;
+    const __nv_bfloat16* tile = Bs + (INT8 ? 0 : (ch % STAGES) * MAXK * 16 * BLD) + warp * 16;
+    if constexpr (INT8) {  // this chunk's int8 tile to bf16 (exact: |q| <= 127); the scale acts on the output
+      const signed char* q = Qs + (ch % STAGES) * MAXK * 16 * QLD;
+      for (int i = threadIdx.x; i < k * 16 * (NTILE / 4); i += blockDim.x) {
+        const int row = i / (NTILE / 4), c = (i % (NTILE / 4)) * 4;
+        const char4 v = *reinterpret_cast<const char4*>(q + row * QLD + c);
+        __nv_bfloat16* o = Bs + row * BLD + c;
+        o[0] = __int2bfloat16_rn(v.x), o[1] = __int2bfloat16_rn(v.y), o[2] = __int2bfloat16_rn(v.z), o[3] = __int2bfloat16_rn(v.w);
+      }
+      __syncthreads();
+    }
 #pragma unroll
     for (int j = 0; j < MAXK; ++j) {
       if (j >= k) break;
@@ -184,12 +204,16 @@ __device__ void conv_body(const long long* __restrict__ desc) {
   __syncwarp();
   float* out = ptr<float>(d, D_OUT);
   const float* bias = ptr<const float>(d, D_BIAS);
+  const float* scale = ptr<const float>(d, D_SCALE);
   for (int i = lane; i < n_phases * 256; i += 32) {
     const int p = i / 256, m = (i % 256) / 16, col = n0 + warp * 16 + i % 16, row = out_stride * m + p;
-    if (row < t_out && col < cout) atomicAdd(out + row * cout + col, part[i] + (blockIdx.y == 0 ? bias[col] : 0.f));
+    if (row < t_out && col < cout)
+      atomicAdd(out + row * cout + col, part[i] * (INT8 ? scale[col] : 1.f) + (blockIdx.y == 0 ? bias[col] : 0.f));
   }
 }
 
-extern "C" __global__ void __launch_bounds__(256) conv_w8(const long long* desc) { conv_body<8>(desc); }
-extern "C" __global__ void __launch_bounds__(32) conv_w1(const long long* desc) { conv_body<1>(desc); }
+extern "C" __global__ void __launch_bounds__(256) conv_w8(const long long* desc) { conv_body<8, false>(desc); }
+extern "C" __global__ void __launch_bounds__(32) conv_w1(const long long* desc) { conv_body<1, false>(desc); }
+extern "C" __global__ void __launch_bounds__(256) conv_w8_int8(const long long* desc) { conv_body<8, true>(desc); }
+extern "C" __global__ void __launch_bounds__(32) conv_w1_int8(const long long* desc) { conv_body<1, true>(desc); }
 

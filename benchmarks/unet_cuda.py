@@ -214,7 +214,7 @@ FIELDS = [
     "OFFSETS",
 ]
 D = {name: 2 * SRC_LEN + i for i, name in enumerate(FIELDS)}  # the D_* indices of unet_cuda.cu
-D["PHASES"], D["NPHASES"] = D["OFFSETS"] + MAXK, D["OFFSETS"] + 2 * MAXK
+D["PHASES"], D["NPHASES"], D["SCALE"] = D["OFFSETS"] + MAXK, D["OFFSETS"] + 2 * MAXK, D["OFFSETS"] + 2 * MAXK + 1
 
 
 def cuda_include_dirs() -> list[str]:
@@ -243,13 +243,17 @@ def k_slice_for(launch: Launch, target_blocks: int) -> int:
     return min(options, key=lambda k: abs(np.log(n_tiles * sum(widths) / k / target_blocks)))
 
 
-def smem_bytes(nw: int, k_slice: int) -> int:
-    return 2 * (AROWS * (k_slice + 16) + STAGES * MAXK * 16 * (16 * nw + 16))
+def smem_bytes(nw: int, k_slice: int, int8: bool) -> int:
+    """Dynamic shared memory of a launch (bytes): the input slice, then bf16 weight stages, or one bf16 tile and
+    int8 stages."""
+    tile = MAXK * 16 * (16 * nw + 16)
+    return 2 * AROWS * (k_slice + 16) + (2 * tile + STAGES * tile if int8 else 2 * STAGES * tile)
 
 
 class CudaStep:
-    """The plan's launches on the GPU: weights (bf16 bits), biases, GroupNorm and FiLM parameters as CuPy arrays,
-    every activation buffer in one float32 arena that ``run`` zeroes before its launches."""
+    """The plan's launches on the GPU: weights (bf16 bits, or int8 with the scale per output channel that
+    ``int8_conv_kernels`` stores as kernel_scale), biases, GroupNorm and FiLM parameters as CuPy arrays, every
+    activation buffer in one float32 arena that ``run`` zeroes before its launches."""
 
     def __init__(self, plan: list[Launch], params: dict, films: dict, sample: np.ndarray, target_blocks: int):
         import cupy as cp
@@ -258,7 +262,11 @@ class CudaStep:
         self.cp, self.plan = cp, plan
         source = (Path(__file__).parent / "unet_cuda.cu").read_text()
         options = ("-std=c++17", *(f"-I{d}" for d in cuda_include_dirs()))
-        self.kernels = {nw: cp.RawKernel(source, f"conv_w{nw}", options=options) for nw in (1, 8)}
+        self.kernels = {
+            (nw, q): cp.RawKernel(source, f"conv_w{nw}{'_int8' if q else ''}", options=options)
+            for nw in (1, 8)
+            for q in (False, True)
+        }
         sizes = {}
         for launch in plan:
             sizes[launch.out] = launch.c_out
@@ -277,14 +285,16 @@ class CudaStep:
         rows, self.grids = [], []
         for launch in plan:
             p = lookup(params, launch.param)
-            kernel = np.asarray(p["kernel"], np.float32)
+            kernel = np.asarray(p["kernel"])
+            int8 = kernel.dtype == np.int8
             k, c_in, c_out = kernel.shape
             nw = warps_for(c_out)
             cin_pad, cout_pad = round_up(c_in, 16), round_up(c_out, 16 * nw)
-            padded = np.zeros((k, cin_pad, cout_pad), np.float32)
+            padded = np.zeros((k, cin_pad, cout_pad), kernel.dtype if int8 else np.float32)
             padded[:, :c_in, :c_out] = kernel
-            w = cp.asarray(padded.astype(ml_dtypes.bfloat16).view(np.uint16))
+            w = cp.asarray(padded if int8 else padded.astype(ml_dtypes.bfloat16).view(np.uint16))
             bias = f32(p["bias"])
+            scale = f32(p["kernel_scale"]) if int8 else None
             k_slice = k_slice_for(launch, target_blocks)
             d = np.zeros(DESC_LEN, np.int64)
             for i, s in enumerate(launch.sources):
@@ -294,8 +304,9 @@ class CudaStep:
                 self.keep += [a for a in arrays if a is not None]
                 d[i * SRC_LEN : i * SRC_LEN + 5] = [0 if a is None else a.data.ptr for a in arrays]
                 d[i * SRC_LEN + 5] = s.channels
-            self.keep += [w, bias]
+            self.keep += [w, bias, scale]
             d[D["W"]], d[D["BIAS"]], d[D["OUT"]] = w.data.ptr, bias.data.ptr, self.buffers[launch.out].data.ptr
+            d[D["SCALE"]] = scale.data.ptr if int8 else 0
             d[D["SAVE"]] = self.buffers[launch.save].data.ptr if launch.save else 0
             d[D["NSRC"]], d[D["CIN"]], d[D["CIN_PAD"]], d[D["COUT"]], d[D["COUT_PAD"]] = (
                 len(launch.sources), c_in, cin_pad, c_out, cout_pad)  # fmt: skip
@@ -307,7 +318,9 @@ class CudaStep:
             d[D["NPHASES"]] = max(launch.phases) + 1
             rows.append(d)
             grid = (cout_pad // (16 * nw), cin_pad // k_slice)
-            self.grids.append((nw, grid, smem_bytes(nw, k_slice), k_slice, 2 * kernel.size))
+            self.grids.append(
+                ((nw, int8), grid, smem_bytes(nw, k_slice, int8), k_slice, kernel.size * (1 if int8 else 2))
+            )
         self.desc = cp.asarray(np.stack(rows))
         for kern in self.kernels.values():
             kern.max_dynamic_shared_size_bytes = max(s for _, _, s, _, _ in self.grids)
@@ -316,8 +329,8 @@ class CudaStep:
         """One denoising step on the current stream; events: a list that receives an event after each launch."""
         cp = self.cp
         cp.cuda.runtime.memsetAsync(self.arena.data.ptr, 0, self.arena.nbytes, cp.cuda.get_current_stream().ptr)
-        for i, (nw, grid, smem, _, _) in enumerate(self.grids):
-            self.kernels[nw](grid, (32 * nw,), (self.desc[i],), shared_mem=smem)
+        for i, (kind, grid, smem, _, _) in enumerate(self.grids):
+            self.kernels[kind](grid, (32 * kind[0],), (self.desc[i],), shared_mem=smem)
             if events is not None:
                 events.append(cp.cuda.Event())
                 events[-1].record()
@@ -326,6 +339,42 @@ class CudaStep:
 def rel_err(a, b) -> float:
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))
+
+
+def time_graph(cp, stream, step, repeats: int = 30) -> float:
+    """Median ms per step of 16 steps captured as one CUDA graph."""
+    with stream:
+        stream.begin_capture()
+        for _ in range(16):
+            step.run()
+        graph = stream.end_capture()
+        graph.launch(stream)
+        times = []
+        for _ in range(repeats):
+            start, stop = cp.cuda.Event(), cp.cuda.Event()
+            start.record()
+            graph.launch(stream)
+            stop.record()
+            stop.synchronize()
+            times.append(cp.cuda.get_elapsed_time(start, stop) / 16)
+    return float(np.median(times))
+
+
+def check_step(cp, stream, step, plan, reference) -> tuple[float, dict, list[float]]:
+    """(relative error of the step's output, {buffer: relative error}, us of each launch run eagerly)."""
+    with stream:
+        step.run()
+        stream.synchronize()
+        errs = {l.out: rel_err(cp.asnumpy(step.buffers[l.out]), reference[l.out]) for l in plan}
+        events = [cp.cuda.Event()]
+        events[0].record()
+        step.run(events)
+        stream.synchronize()
+    return (
+        errs["final_conv/out"],
+        errs,
+        [cp.cuda.get_elapsed_time(a, b) * 1e3 for a, b in itertools.pairwise(events)],
+    )
 
 
 def main(argv):
@@ -340,12 +389,13 @@ def main(argv):
     import jax.numpy as jnp
 
     from configs import square
-    from dp_jax.models.unet1d import ConditionalUnet1D
+    from dp_jax.models.unet1d import ConditionalUnet1D, int8_conv_kernels
 
     args = dict(a.lstrip("-").split("=", 1) for a in argv[1:])
     targets = [int(t) for t in args.get("targets", "132,264,528").split(",")]
+    formats = args.get("formats", "bf16,int8").split(",")
     u = square.get_config("image").policy.unet
-    dims, action_dim, cond_dim = tuple(u.down_dims), 10, 2 * 64 * 2 + 9 * 2
+    dims, action_dim, cond_dim = tuple(u.down_dims), 10, 2 * (2 * 64 + 9)  # two views' keypoints + state, To = 2
     net = ConditionalUnet1D(dims, u.kernel_size, u.n_groups, u.diffusion_step_embed_dim)
     key = jax.random.PRNGKey(0)
     sample = jax.random.normal(key, (1, ROWS, action_dim))
@@ -354,117 +404,108 @@ def main(argv):
     # GroupNorm and biases off their 1 / 0 init, so that every term of the prologue shows in the check
     leaves, tree = jax.tree.flatten(params)
     keys = jax.random.split(jax.random.PRNGKey(2), len(leaves))
-    params = jax.tree.unflatten(tree, [v + 0.1 * jax.random.normal(k, v.shape) if v.ndim == 1 else v
-                                       for v, k in zip(leaves, keys)])  # fmt: skip
+    params = jax.tree.unflatten(
+        tree, [v + 0.1 * jax.random.normal(k, v.shape) if v.ndim == 1 else v for v, k in zip(leaves, keys)]
+    )
     films = net.films(params, jnp.array([37]), cond)
-    np_params = jax.tree.map(np.asarray, params)
     np_films = {n: np.asarray(f[0]) for n, f in films.items()}
     plan = unet_plan(dims, action_dim)
-    reference = run_plan(plan, np_params, np_films, np.asarray(sample[0]))
-    expected = reference["final_conv/out"][:ROWS]
-
-    bf16 = jax.tree.map(lambda v: v.astype(jnp.bfloat16), params)
     xla_net = net.clone(dtype=jnp.bfloat16)
     bf16_films = jax.tree.map(lambda f: f.astype(jnp.bfloat16), films)
-    xla_out = jax.jit(lambda p, f, x: xla_net.apply({"params": p}, x, None, None, films=f))(
-        bf16, bf16_films, sample
-    )
     result = {
         "device": cp.cuda.runtime.getDeviceProperties(0)["name"].decode(),
         "jax_version": jax.__version__,
         "cupy_version": cp.__version__,
         "commit": args.get("commit", "unknown"),
         "date": time.strftime("%Y-%m-%d"),
-        "what": "one batch-1 denoising step of the two-view image U-Net (512/1024/2048, T=16, 10-dim actions), "
-        "bf16 weights; XLA: 16 steps in a lax.scan, ms per step; CUDA: 16 steps of unet_cuda.cu's 35 launches "
-        "(and one memset) replayed as one CUDA graph, ms per step",
-        "xla_bf16_rel_err": rel_err(xla_out[0], expected),
-        "weights_mb": None,
+        "what": "one batch-1 denoising step of the two-view image U-Net (512/1024/2048, T=16, 10-dim actions); "
+        "XLA: 16 steps in a lax.scan, ms per step; CUDA: 16 steps of unet_cuda.cu's 35 launches (and one memset) "
+        "replayed as one CUDA graph, ms per step. rel_err: |out - ref| / |ref| against the float64 NumPy plan "
+        "with the same (for int8: dequantized) weights",
         "rows": [],
     }
-
-    def xla_steps(impl):
-        n = xla_net.clone(conv_impl=impl)
-
-        def steps(p, f, x):
-            def body(x, _):
-                return x + 0.01 * n.apply({"params": p}, x, None, None, films=f).astype(jnp.float32), None
-
-            return jax.lax.scan(body, x, None, length=16)[0]
-
-        fn = jax.jit(steps)
-        fn(bf16, bf16_films, sample).block_until_ready()
-        times = []
-        for _ in range(30):
-            t0 = time.perf_counter()
-            fn(bf16, bf16_films, sample).block_until_ready()
-            times.append((time.perf_counter() - t0) * 1e3 / 16)
-        return float(np.median(times))
-
-    for impl in ("im2col", "shift_add"):
-        result[f"xla_{impl}_ms_per_step"] = xla_steps(impl)
-        print(f"XLA {impl}: {result[f'xla_{impl}_ms_per_step']:.4f} ms/step", flush=True)
-
     stream = cp.cuda.Stream(non_blocking=True)
-    for target in targets:
-        step = CudaStep(plan, np_params, np_films, np.asarray(sample[0]), target)
-        result["weights_mb"] = sum(g[4] for g in step.grids) / 1e6
-        with stream:
-            step.run()
-            stream.synchronize()
-            got = cp.asnumpy(step.buffers["final_conv/out"])[:ROWS]
-            layer_errs = {l.out: rel_err(cp.asnumpy(step.buffers[l.out]), reference[l.out]) for l in plan}
-            events = [cp.cuda.Event()]
-            events[0].record()
-            step.run(events)
-            stream.synchronize()
-            launch_us = [cp.cuda.get_elapsed_time(a, b) * 1e3 for a, b in itertools.pairwise(events)]
-            stream.begin_capture()
-            for _ in range(16):
-                step.run()
-            graph = stream.end_capture()
-            graph.launch(stream)
-            stream.synchronize()
-            times = []
-            for _ in range(30):
-                start, stop = cp.cuda.Event(), cp.cuda.Event()
-                start.record()
-                graph.launch(stream)
-                stop.record()
-                stop.synchronize()
-                times.append(cp.cuda.get_elapsed_time(start, stop) / 16)
-        row = {
-            "target_blocks": target,
-            "cuda_ms_per_step": float(np.median(times)),
-            "cuda_rel_err": rel_err(got, expected),
-            "worst_layer_rel_err": max(layer_errs.items(), key=lambda kv: kv[1]),
-            "launches": [
-                {
-                    "out": l.out,
-                    "grid": list(g[1]),
-                    "warps": g[0],
-                    "k_slice": g[3],
-                    "weight_mb": g[4] / 1e6,
-                    "us_eager": us,
-                    "rel_err": layer_errs[l.out],
-                }
-                for l, g, us in zip(plan, step.grids, launch_us)
-            ],
-        }
-        result["rows"].append(row)
-        print(
-            f"CUDA target {target}: {row['cuda_ms_per_step']:.4f} ms/step, rel err {row['cuda_rel_err']:.2e} "
-            f"(XLA bf16 {result['xla_bf16_rel_err']:.2e}), worst layer {row['worst_layer_rel_err']}",
-            flush=True,
+    for fmt in formats:
+        weights = jax.jit(int8_conv_kernels)(params) if fmt == "int8" else params
+        np_params = jax.tree.map(np.asarray, weights)
+        exact = (
+            jax.tree.map(np.asarray, jax.jit(dequantized)(weights)) if fmt == "int8" else np_params
+        )  # what the kernels compute with, in float64 below
+        reference = run_plan(plan, exact, np_films, np.asarray(sample[0]))
+        xla_params = jax.tree.map(lambda v: v if v.dtype == jnp.int8 else v.astype(jnp.bfloat16), weights)
+        xla_out = jax.jit(lambda p, f, x: xla_net.apply({"params": p}, x, None, None, films=f))(
+            xla_params, bf16_films, sample
         )
-        for launch in row["launches"]:
-            print(
-                f"  {launch['out']:32s} grid {launch['grid']} k_slice {launch['k_slice']:4d} "
-                f"{launch['weight_mb']:7.2f} MB {launch['us_eager']:8.1f} us eager  err {launch['rel_err']:.1e}"
+        row = {"weights": fmt, "xla_rel_err": rel_err(xla_out[0], reference["final_conv/out"][:ROWS])}
+        for impl in ("im2col", "shift_add"):
+            row[f"xla_{impl}_ms_per_step"] = xla_steps(
+                xla_net.clone(conv_impl=impl), xla_params, bf16_films, sample
             )
-        del step
-    if "out" in args:
-        Path(args["out"]).write_text(json.dumps(result, indent=1))
+        print(f"{fmt} XLA: im2col {row['xla_im2col_ms_per_step']:.4f}, shift_add {row['xla_shift_add_ms_per_step']:.4f}"
+              f" ms/step, rel err {row['xla_rel_err']:.2e}", flush=True)  # fmt: skip
+        row["cuda"] = []
+        for target in targets:
+            step = CudaStep(plan, np_params, np_films, np.asarray(sample[0]), target)
+            err, errs, launch_us = check_step(cp, stream, step, plan, reference)
+            ms = time_graph(cp, stream, step)
+            row["weights_mb"] = sum(g[4] for g in step.grids) / 1e6
+            row["cuda"].append({
+                "target_blocks": target,
+                "ms_per_step": ms,
+                "rel_err": err,
+                "worst_layer_rel_err": max(errs.items(), key=lambda kv: kv[1]),
+                "launches": [
+                    {"out": l.out, "grid": list(g[1]), "k_slice": g[3], "weight_mb": g[4] / 1e6, "us_eager": us,
+                     "rel_err": errs[l.out]}
+                    for l, g, us in zip(plan, step.grids, launch_us)
+                ],
+            })  # fmt: skip
+            print(f"{fmt} CUDA, {target} blocks a launch: {ms:.4f} ms/step, rel err {err:.2e}, worst layer "
+                  f"{row['cuda'][-1]['worst_layer_rel_err']}; eager launches {sum(launch_us):.0f} us", flush=True)  # fmt: skip
+            del step
+        best = min(row["cuda"], key=lambda r: r["ms_per_step"])
+        for launch in best["launches"]:
+            print(f"  {launch['out']:32s} grid {launch['grid']} k_slice {launch['k_slice']:4d} "
+                  f"{launch['weight_mb']:7.2f} MB {launch['us_eager']:8.1f} us eager  err {launch['rel_err']:.1e}")  # fmt: skip
+        result["rows"].append(row)
+        if "out" in args:
+            Path(args["out"]).write_text(json.dumps(result, indent=1))
+
+
+def dequantized(params: dict) -> dict:
+    """int8 kernels times their scales (float32), the rest as is: the weights an int8 step computes with."""
+    out = {}
+    for name, value in params.items():
+        if isinstance(value, dict):
+            out[name] = dequantized(value)
+        elif name == "kernel" and "kernel_scale" in params:
+            out[name] = value.astype("float32") * params["kernel_scale"]
+        elif name != "kernel_scale":
+            out[name] = value
+    return out
+
+
+def xla_steps(net, params, films, sample, repeats: int = 30) -> float:
+    """Median ms per step of 16 XLA denoising steps in one lax.scan (each step's output feeds the next)."""
+    import time
+
+    import jax
+    import jax.numpy as jnp
+
+    def steps(p, f, x):
+        def body(x, _):
+            return x + 0.01 * net.apply({"params": p}, x, None, None, films=f).astype(jnp.float32), None
+
+        return jax.lax.scan(body, x, None, length=16)[0]
+
+    fn = jax.jit(steps)
+    fn(params, films, sample).block_until_ready()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn(params, films, sample).block_until_ready()
+        times.append((time.perf_counter() - t0) * 1e3 / 16)
+    return float(np.median(times))
 
 
 if __name__ == "__main__":
