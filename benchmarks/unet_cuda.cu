@@ -100,6 +100,10 @@ __device__ void conv_body(const long long* __restrict__ desc) {
     if (s < chunks) load_stage(s, s);
     cp_commit();
   }
+  // Launched with programmatic stream serialization, the next launch may start now (its weight copies overlap
+  // this one's tail), and this one waits here for the previous launch's sums; otherwise both are no-ops.
+  asm volatile("griddepcontrol.launch_dependents;\n" ::);
+  asm volatile("griddepcontrol.wait;\n" ::: "memory");
 
   // The source holding this block's slice (a slice never straddles two).
   int src = 0, c_base = 0;
@@ -217,3 +221,11 @@ extern "C" __global__ void __launch_bounds__(32) conv_w1(const long long* desc) 
 extern "C" __global__ void __launch_bounds__(256) conv_w8_int8(const long long* desc) { conv_body<8, true>(desc); }
 extern "C" __global__ void __launch_bounds__(32) conv_w1_int8(const long long* desc) { conv_body<1, true>(desc); }
 
+
+// Zeroes the activation arena before a step (n4 float4s), after the previous step's last launch.
+extern "C" __global__ void zero_arena(float4* arena, long long n4) {
+  asm volatile("griddepcontrol.launch_dependents;\n" ::);
+  asm volatile("griddepcontrol.wait;\n" ::: "memory");
+  for (long long i = blockIdx.x * blockDim.x + threadIdx.x; i < n4; i += static_cast<long long>(gridDim.x) * blockDim.x)
+    arena[i] = make_float4(0.f, 0.f, 0.f, 0.f);
+}

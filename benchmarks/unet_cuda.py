@@ -267,6 +267,7 @@ class CudaStep:
             for nw in (1, 8)
             for q in (False, True)
         }
+        self.zero = cp.RawKernel(source, "zero_arena", options=options)
         sizes = {}
         for launch in plan:
             sizes[launch.out] = launch.c_out
@@ -325,15 +326,45 @@ class CudaStep:
         for kern in self.kernels.values():
             kern.max_dynamic_shared_size_bytes = max(s for _, _, s, _, _ in self.grids)
 
-    def run(self, events=None):
-        """One denoising step on the current stream; events: a list that receives an event after each launch."""
+    def run(self, events=None, pdl: bool = False):
+        """One denoising step on the current stream: the arena zeroed, then every launch. events: a list that
+        receives an event after each launch. pdl: launch with programmatic stream serialization (each launch
+        starts copying its weights while the previous one finishes; cuda.bindings' cuLaunchKernelEx)."""
         cp = self.cp
-        cp.cuda.runtime.memsetAsync(self.arena.data.ptr, 0, self.arena.nbytes, cp.cuda.get_current_stream().ptr)
-        for i, (kind, grid, smem, _, _) in enumerate(self.grids):
-            self.kernels[kind](grid, (32 * kind[0],), (self.desc[i],), shared_mem=smem)
-            if events is not None:
+        launches = [(self.zero, (264,), (256,), 0, (self.arena, np.int64(self.arena.size // 4)))]
+        launches += [(self.kernels[kind], grid, (32 * kind[0],), smem, (self.desc[i],))
+                     for i, (kind, grid, smem, _, _) in enumerate(self.grids)]  # fmt: skip
+        for n, (kernel, grid, block, smem, args) in enumerate(launches):
+            if pdl:
+                launch_pdl(kernel, grid, block, smem, [a.data.ptr if hasattr(a, "data") else int(a) for a in args])
+            else:
+                kernel(grid, block, args, shared_mem=smem)
+            if events is not None and n > 0:
                 events.append(cp.cuda.Event())
                 events[-1].record()
+
+
+def launch_pdl(kernel, grid, block, smem: int, args: list[int]) -> None:
+    """kernel (a CuPy RawKernel) on the current stream with programmatic stream serialization; args: its
+    parameters as 64-bit integers (pointers, or the arena's length)."""
+    import ctypes
+
+    import cupy as cp
+    from cuda.bindings import driver
+
+    config = driver.CUlaunchConfig()
+    config.gridDimX, config.gridDimY, config.gridDimZ = (*grid, 1, 1)[:3]
+    config.blockDimX, config.blockDimY, config.blockDimZ = block[0], 1, 1
+    config.sharedMemBytes = smem
+    config.hStream = driver.CUstream(cp.cuda.get_current_stream().ptr)
+    attr = driver.CUlaunchAttribute()
+    attr.id = driver.CUlaunchAttributeID.CU_LAUNCH_ATTRIBUTE_PROGRAMMATIC_STREAM_SERIALIZATION
+    attr.value.programmaticStreamSerializationAllowed = 1
+    config.attrs, config.numAttrs = [attr], 1
+    types = tuple(ctypes.c_void_p if i == 0 else ctypes.c_longlong for i in range(len(args)))
+    (err,) = driver.cuLaunchKernelEx(config, driver.CUfunction(kernel.kernel.ptr), (tuple(args), types), 0)
+    if err != driver.CUresult.CUDA_SUCCESS:
+        raise RuntimeError(f"cuLaunchKernelEx: {err}")
 
 
 def rel_err(a, b) -> float:
@@ -341,12 +372,12 @@ def rel_err(a, b) -> float:
     return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))
 
 
-def time_graph(cp, stream, step, repeats: int = 30) -> float:
+def time_graph(cp, stream, step, pdl: bool = False, repeats: int = 30) -> float:
     """Median ms per step of 16 steps captured as one CUDA graph."""
     with stream:
         stream.begin_capture()
         for _ in range(16):
-            step.run()
+            step.run(pdl=pdl)
         graph = stream.end_capture()
         graph.launch(stream)
         times = []
@@ -360,10 +391,10 @@ def time_graph(cp, stream, step, repeats: int = 30) -> float:
     return float(np.median(times))
 
 
-def check_step(cp, stream, step, plan, reference) -> tuple[float, dict, list[float]]:
+def check_step(cp, stream, step, plan, reference, pdl: bool = False) -> tuple[float, dict, list[float]]:
     """(relative error of the step's output, {buffer: relative error}, us of each launch run eagerly)."""
     with stream:
-        step.run()
+        step.run(pdl=pdl)
         stream.synchronize()
         errs = {l.out: rel_err(cp.asnumpy(step.buffers[l.out]), reference[l.out]) for l in plan}
         events = [cp.cuda.Event()]
@@ -381,6 +412,7 @@ def main(argv):
     import json
     import os
     import time
+    import traceback
 
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     sys.path[:0] = [str(Path(__file__).resolve().parents[1])]
@@ -425,7 +457,9 @@ def main(argv):
         "rows": [],
     }
     stream = cp.cuda.Stream(non_blocking=True)
-    for fmt in formats:
+
+    def format_row(fmt: str) -> dict:
+        """The XLA and CUDA figures for one weight format (bf16 or int8)."""
         weights = jax.jit(int8_conv_kernels)(params) if fmt == "int8" else params
         np_params = jax.tree.map(np.asarray, weights)
         exact = (
@@ -448,11 +482,17 @@ def main(argv):
             step = CudaStep(plan, np_params, np_films, np.asarray(sample[0]), target)
             err, errs, launch_us = check_step(cp, stream, step, plan, reference)
             ms = time_graph(cp, stream, step)
+            try:  # each launch's weight copies overlapping the previous launch's tail
+                pdl = {"pdl_rel_err": check_step(cp, stream, step, plan, reference, pdl=True)[0],
+                       "pdl_ms_per_step": time_graph(cp, stream, step, pdl=True)}  # fmt: skip
+            except Exception as e:  # noqa: BLE001 (the row without it still counts)
+                pdl = {"pdl_error": f"{type(e).__name__}: {e}"[:300]}
             row["weights_mb"] = sum(g[4] for g in step.grids) / 1e6
             row["cuda"].append({
                 "target_blocks": target,
                 "ms_per_step": ms,
                 "rel_err": err,
+                **pdl,
                 "worst_layer_rel_err": max(errs.items(), key=lambda kv: kv[1]),
                 "launches": [
                     {"out": l.out, "grid": list(g[1]), "k_slice": g[3], "weight_mb": g[4] / 1e6, "us_eager": us,
@@ -461,13 +501,20 @@ def main(argv):
                 ],
             })  # fmt: skip
             print(f"{fmt} CUDA, {target} blocks a launch: {ms:.4f} ms/step, rel err {err:.2e}, worst layer "
-                  f"{row['cuda'][-1]['worst_layer_rel_err']}; eager launches {sum(launch_us):.0f} us", flush=True)  # fmt: skip
+                  f"{row['cuda'][-1]['worst_layer_rel_err']}; eager launches {sum(launch_us):.0f} us; {pdl}", flush=True)  # fmt: skip
             del step
         best = min(row["cuda"], key=lambda r: r["ms_per_step"])
         for launch in best["launches"]:
             print(f"  {launch['out']:32s} grid {launch['grid']} k_slice {launch['k_slice']:4d} "
                   f"{launch['weight_mb']:7.2f} MB {launch['us_eager']:8.1f} us eager  err {launch['rel_err']:.1e}")  # fmt: skip
-        result["rows"].append(row)
+        return row
+
+    for fmt in formats:
+        try:
+            result["rows"].append(format_row(fmt))
+        except Exception as e:  # noqa: BLE001 (a format that fails leaves the others)
+            traceback.print_exc()
+            result["rows"].append({"weights": fmt, "error": f"{type(e).__name__}: {e}"[:500]})
         if "out" in args:
             Path(args["out"]).write_text(json.dumps(result, indent=1))
 

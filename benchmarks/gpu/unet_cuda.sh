@@ -7,7 +7,7 @@ SHA=$1
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_min/*.whl \
   && export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 || exit
 nvidia-smi --query-gpu=name,clocks.max.sm,clocks.max.mem --format=csv,noheader
-timeout 300 python benchmarks/unet_cuda.py --targets=${2:-132,264,528} --commit=$SHA --out=$OUT/unet_cuda.json 2>&1 \
+timeout 300 python benchmarks/unet_cuda.py --targets=${2:-132,264,528} --formats=${FORMATS:-bf16,int8} --commit=$SHA --out=$OUT/unet_cuda.json 2>&1 \
   | grep -v "^ *$" | tail -150
 echo "=== reduction probe at $SECONDS s"
 timeout 150 python benchmarks/reduction_probe.py --shapes=256x16x256,256x8x512,64x16x512 \
