@@ -336,7 +336,9 @@ class CudaStep:
                      for i, (kind, grid, smem, _, _) in enumerate(self.grids)]  # fmt: skip
         for n, (kernel, grid, block, smem, args) in enumerate(launches):
             if pdl:
-                launch_pdl(kernel, grid, block, smem, [a.data.ptr if hasattr(a, "data") else int(a) for a in args])
+                launch_pdl(
+                    kernel, grid, block, smem, [a.data.ptr if isinstance(a, cp.ndarray) else int(a) for a in args]
+                )
             else:
                 kernel(grid, block, args, shared_mem=smem)
             if events is not None and n > 0:
