@@ -1,7 +1,7 @@
 #!/bin/bash
 # One device call (~2 min): benchmarks/unet_cuda.py (the batch-1 U-Net step as hand-written CUDA kernels against
 # XLA's step, checked against the NumPy plan), then the block_dot_sums reduction probe (GPU.md, next runs, item 1).
-# Carry: .whl_min. Usage: bash benchmarks/gpu/unet_cuda.sh SHA [TARGETS]   (TARGETS: blocks per launch, default 132,264,528)
+# Carry: .whl_min. PROBE=0 skips the probe. Usage: bash benchmarks/gpu/unet_cuda.sh SHA [TARGETS]   (TARGETS: blocks per launch, default 132,264,528)
 SHA=$1
 [[ $SHA =~ ^[0-9a-f]{7,40}$ ]] || { echo "usage: unet_cuda.sh SHA [TARGETS] (got SHA '$SHA')"; exit 2; }
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_min/*.whl \
@@ -9,6 +9,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 nvidia-smi --query-gpu=name,clocks.max.sm,clocks.max.mem --format=csv,noheader
 timeout 300 python benchmarks/unet_cuda.py --targets=${2:-132,264,528} --formats=${FORMATS:-bf16,int8} --commit=$SHA --out=$OUT/unet_cuda.json 2>&1 \
   | grep -v "^ *$" | tail -150
+[ "${PROBE:-1}" = 0 ] && exit
 echo "=== reduction probe at $SECONDS s"
 timeout 150 python benchmarks/reduction_probe.py --shapes=256x16x256,256x8x512,64x16x512 \
   --cases=colsum,colsum_dot,block_unet1d_mish,block_dot_sums --out=$OUT/reduction_probe_dot.json 2>&1 | tail -25
