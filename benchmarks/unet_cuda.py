@@ -1,7 +1,9 @@
 r"""The batch-1 denoising step of the U-Net as hand-written CUDA kernels, one per convolution (#5, #6): a probe of
 what such kernels could do, timed against XLA's step on the same card.
 
-  python benchmarks/unet_cuda.py --out=$OUT/unet_cuda_h100.json        # on the GPU machine (CuPy, nvcc headers)
+  python benchmarks/unet_cuda.py [--targets=132,264,528] [--formats=bf16,int8] [--out=unet_cuda.json] [--commit=SHA]
+
+runs on a GPU machine with CuPy and CUDA's headers (the lent machine's image has both; benchmarks/gpu/unet_cuda.sh).
 
 Why: at batch 1 the U-Net's step is bound by its kernel count and by how fast its skinny products stream the
 weights (benchmarks/NOTES.md: ~110-130 XLA kernels a step, weights at ~55% of the card's bandwidth). Here each of
@@ -19,10 +21,17 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
+import os
 import sys
+import time
+import traceback
 from pathlib import Path
 
 import numpy as np
+from absl import app, flags
+
+FLAGS = flags.FLAGS
 
 ROWS = 16  # rows of every stored activation: the horizon, padded (rows at or past a layer's length stay zero)
 
@@ -411,12 +420,8 @@ def check_step(cp, stream, step, plan, reference, pdl: bool = False) -> tuple[fl
 
 
 def main(argv):
-    import json
-    import os
-    import time
-    import traceback
-
-    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    del argv
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # CuPy needs the memory JAX would take
     sys.path[:0] = [str(Path(__file__).resolve().parents[1])]
     import cupy as cp
     import jax
@@ -425,9 +430,7 @@ def main(argv):
     from configs import square
     from dp_jax.models.unet1d import ConditionalUnet1D, int8_conv_kernels
 
-    args = dict(a.lstrip("-").split("=", 1) for a in argv[1:])
-    targets = [int(t) for t in args.get("targets", "132,264,528").split(",")]
-    formats = args.get("formats", "bf16,int8").split(",")
+    targets = [int(t) for t in FLAGS.targets]
     u = square.get_config("image").policy.unet
     dims, action_dim, cond_dim = tuple(u.down_dims), 10, 2 * (2 * 64 + 9)  # two views' keypoints + state, To = 2
     net = ConditionalUnet1D(dims, u.kernel_size, u.n_groups, u.diffusion_step_embed_dim)
@@ -450,11 +453,11 @@ def main(argv):
         "device": cp.cuda.runtime.getDeviceProperties(0)["name"].decode(),
         "jax_version": jax.__version__,
         "cupy_version": cp.__version__,
-        "commit": args.get("commit", "unknown"),
+        "commit": FLAGS.commit,
         "date": time.strftime("%Y-%m-%d"),
         "what": "one batch-1 denoising step of the two-view image U-Net (512/1024/2048, T=16, 10-dim actions); "
-        "XLA: 16 steps in a lax.scan, ms per step; CUDA: 16 steps of unet_cuda.cu's 35 launches (and one memset) "
-        "replayed as one CUDA graph, ms per step. rel_err: |out - ref| / |ref| against the float64 NumPy plan "
+        "XLA: 16 steps in a lax.scan, ms per step; CUDA: 16 steps of unet_cuda.cu's 35 launches (and the arena's "
+        "zeroing) replayed as one CUDA graph, ms per step (pdl_: with programmatic dependent launches). rel_err: |out - ref| / |ref| against the float64 NumPy plan "
         "with the same (for int8: dequantized) weights",
         "rows": [],
     }
@@ -511,14 +514,14 @@ def main(argv):
                   f"{launch['weight_mb']:7.2f} MB {launch['us_eager']:8.1f} us eager  err {launch['rel_err']:.1e}")  # fmt: skip
         return row
 
-    for fmt in formats:
+    for fmt in FLAGS.formats:
         try:
             result["rows"].append(format_row(fmt))
         except Exception as e:  # noqa: BLE001 (a format that fails leaves the others)
             traceback.print_exc()
             result["rows"].append({"weights": fmt, "error": f"{type(e).__name__}: {e}"[:500]})
-        if "out" in args:
-            Path(args["out"]).write_text(json.dumps(result, indent=1))
+        if FLAGS.out:
+            Path(FLAGS.out).write_text(json.dumps(result, indent=1))
 
 
 def dequantized(params: dict) -> dict:
@@ -536,8 +539,6 @@ def dequantized(params: dict) -> dict:
 
 def xla_steps(net, params, films, sample, repeats: int = 30) -> float:
     """Median ms per step of 16 XLA denoising steps in one lax.scan (each step's output feeds the next)."""
-    import time
-
     import jax
     import jax.numpy as jnp
 
@@ -557,5 +558,9 @@ def xla_steps(net, params, films, sample, repeats: int = 30) -> float:
     return float(np.median(times))
 
 
-if __name__ == "__main__":
-    main(sys.argv)
+if __name__ == "__main__":  # the flags live here: tests import this module beside others that define --out
+    flags.DEFINE_list("targets", ["132", "264", "528"], "Blocks per launch to aim for (one row each).")
+    flags.DEFINE_list("formats", ["bf16", "int8"], "Convolution kernel formats: bf16, int8.")
+    flags.DEFINE_string("out", None, "JSON output path (written after each format).")
+    flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
+    app.run(main)

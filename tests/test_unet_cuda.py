@@ -12,7 +12,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 import unet_cuda
 
-from dp_jax.models.unet1d import ConditionalUnet1D
+from dp_jax.models.unet1d import ConditionalUnet1D, int8_conv_kernels
 
 
 @pytest.mark.parametrize("down_dims", [(16, 32, 64), (32, 64)])
@@ -53,3 +53,14 @@ def test_k_slices_divide_every_source():
             k = unet_cuda.k_slice_for(launch, target)
             assert k % 16 == 0 and k <= 512
             assert all(unet_cuda.round_up(s.channels, 16) % k == 0 for s in launch.sources)
+
+
+def test_dequantized_int8_kernels_are_within_half_a_scale():
+    params = {"a": {"kernel": jax.random.normal(jax.random.PRNGKey(0), (5, 8, 4)), "bias": jnp.ones(4)}}
+    quantized = int8_conv_kernels(params)
+    back = unet_cuda.dequantized(quantized)
+    assert set(back["a"]) == {"kernel", "bias"}  # the scale folded into the kernel
+    error = np.abs(np.asarray(back["a"]["kernel"]) - np.asarray(params["a"]["kernel"]))
+    scale = np.asarray(quantized["a"]["kernel_scale"])
+    assert np.all(error <= scale / 2 + 1e-7) and error.max() > scale.min() / 10  # rounded, not exact
+    np.testing.assert_array_equal(back["a"]["bias"], params["a"]["bias"])
