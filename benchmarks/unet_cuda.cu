@@ -8,7 +8,7 @@
 // tap by tap with the streamed (k, 16, 16 * NW) weight tiles: warp w owns 16 output channels. Partial sums go to
 // the output with atomicAdd (the output is zeroed before the step); the first split adds the bias.
 //
-// The layer's description is a row of int64 (DESC_* below) so that the host needs no struct layout.
+// The layer's description is a row of int64 (the D_* indices) so that the host needs no struct layout.
 #include <cuda_bf16.h>
 #include <mma.h>
 
@@ -17,31 +17,9 @@ using namespace nvcuda;
 template <bool INT8> struct WeightType { using type = __nv_bfloat16; };
 template <> struct WeightType<true> { using type = signed char; };
 
-#define PADR 2     // shared rows before input row 0: the most negative tap offset is -2 (k = 5)
-#define AROWS 34   // shared input rows: PADR + in_stride * 15 + the largest offset + 1 <= 2 + 30 + 1 + 1
-#define STAGES 3   // weight tiles in flight per block
-#define MAXK 5     // taps at most
-#define SRC_LEN 6  // per source: x, gamma, beta, film, add, channels
-#define D_W 12
-#define D_BIAS 13
-#define D_OUT 14
-#define D_SAVE 15
-#define D_NSRC 16
-#define D_CIN 17
-#define D_CIN_PAD 18
-#define D_COUT 19
-#define D_COUT_PAD 20
-#define D_K 21
-#define D_TIN 22
-#define D_TOUT 23
-#define D_IN_STRIDE 24
-#define D_OUT_STRIDE 25
-#define D_KSLICE 26
-#define D_NGROUPS 27
-#define D_OFFSETS 28
-#define D_PHASES 33
-#define D_NPHASES 38
-#define D_SCALE 39  // int8 kernels: float32 scale per output channel (0 for bf16 kernels)
+// PADR (shared rows before input row 0), AROWS (shared input rows), STAGES (weight tiles in flight per block),
+// MAXK (taps at most), SRC_LEN and the D_* indices of the description row come from the host
+// (unet_cuda.cuda_defines), which prepends them to this source.
 
 __device__ __forceinline__ void cp_async16(void* smem, const void* gmem) {
   unsigned s = static_cast<unsigned>(__cvta_generic_to_shared(smem));

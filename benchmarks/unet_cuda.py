@@ -28,6 +28,8 @@ import time
 import traceback
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
@@ -137,12 +139,14 @@ def unet_plan(down_dims, action_dim: int, horizon: int = ROWS, kernel_size: int 
 
 
 def mish(x: np.ndarray) -> np.ndarray:
+    """unet1d.mish's formula in NumPy, so that the reference keeps float64 (unet1d.mish computes in float32)."""
     n = np.exp(np.minimum(x, 20.0))
     p = n * (n + 2.0)
     return x * p / (p + 2.0)
 
 
 def lookup(params: dict, path: str) -> dict:
+    """params["a"]["b"] for path "a/b"."""
     for key in path.split("/"):
         params = params[key]
     return params
@@ -201,7 +205,11 @@ def run_plan(plan: list[Launch], params: dict, films: dict, sample: np.ndarray) 
 # ---------------------------------------------------------------------------------------------------------------
 # The GPU side (CuPy): the kernels of unet_cuda.cu driven by a plan, checked against run_plan and timed.
 
-AROWS, STAGES, MAXK = 34, 3, 5  # as in unet_cuda.cu
+# The kernels' layout, prepended to unet_cuda.cu as #defines (cuda_defines). PADR: shared rows before input row 0
+# (the most negative tap offset, -2 at k = 5); AROWS: shared input rows, PADR + in_stride * 15 + the largest offset
+# + 1 <= 2 + 30 + 1 + 1; STAGES: weight tiles in flight per block; MAXK: taps at most; SRC_LEN: description entries
+# per source (x, gamma, beta, film, add, channels).
+PADR, AROWS, STAGES, MAXK = 2, 34, 3, 5
 DESC_LEN, SRC_LEN = 40, 6
 FIELDS = [
     "W",
@@ -224,6 +232,14 @@ FIELDS = [
 ]
 D = {name: 2 * SRC_LEN + i for i, name in enumerate(FIELDS)}  # the D_* indices of unet_cuda.cu
 D["PHASES"], D["NPHASES"], D["SCALE"] = D["OFFSETS"] + MAXK, D["OFFSETS"] + 2 * MAXK, D["OFFSETS"] + 2 * MAXK + 1
+assert max(D.values()) < DESC_LEN
+
+
+def cuda_defines() -> str:
+    """The #defines unet_cuda.cu expects: the layout constants above and the description row's indices."""
+    constants = {"PADR": PADR, "AROWS": AROWS, "STAGES": STAGES, "MAXK": MAXK, "SRC_LEN": SRC_LEN}
+    constants.update({f"D_{name}": index for name, index in D.items()})
+    return "".join(f"#define {name} {value}\n" for name, value in constants.items())
 
 
 def cuda_include_dirs() -> list[str]:
@@ -269,7 +285,7 @@ class CudaStep:
         import ml_dtypes
 
         self.cp, self.plan = cp, plan
-        source = (Path(__file__).parent / "unet_cuda.cu").read_text()
+        source = cuda_defines() + (Path(__file__).parent / "unet_cuda.cu").read_text()
         options = ("-std=c++17", *(f"-I{d}" for d in cuda_include_dirs()))
         self.kernels = {
             (nw, q): cp.RawKernel(source, f"conv_w{nw}{'_int8' if q else ''}", options=options)
@@ -421,11 +437,8 @@ def check_step(cp, stream, step, plan, reference, pdl: bool = False) -> tuple[fl
 
 def main(argv):
     del argv
-    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # CuPy needs the memory JAX would take
     sys.path[:0] = [str(Path(__file__).resolve().parents[1])]
     import cupy as cp
-    import jax
-    import jax.numpy as jnp
 
     from configs import square
     from dp_jax.models.unet1d import ConditionalUnet1D, int8_conv_kernels
@@ -539,8 +552,6 @@ def dequantized(params: dict) -> dict:
 
 def xla_steps(net, params, films, sample, repeats: int = 30) -> float:
     """Median ms per step of 16 XLA denoising steps in one lax.scan (each step's output feeds the next)."""
-    import jax
-    import jax.numpy as jnp
 
     def steps(p, f, x):
         def body(x, _):
@@ -563,4 +574,7 @@ if __name__ == "__main__":  # the flags live here: tests import this module besi
     flags.DEFINE_list("formats", ["bf16", "int8"], "Convolution kernel formats: bf16, int8.")
     flags.DEFINE_string("out", None, "JSON output path (written after each format).")
     flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
+    os.environ.setdefault(
+        "XLA_PYTHON_CLIENT_PREALLOCATE", "false"
+    )  # read at JAX's first device use; CuPy needs it
     app.run(main)

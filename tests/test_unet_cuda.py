@@ -64,3 +64,12 @@ def test_dequantized_int8_kernels_are_within_half_a_scale():
     scale = np.asarray(quantized["a"]["kernel_scale"])
     assert np.all(error <= scale / 2 + 1e-7) and error.max() > scale.min() / 10  # rounded, not exact
     np.testing.assert_array_equal(back["a"]["bias"], params["a"]["bias"])
+
+
+def test_cuda_defines_cover_every_layout_name_the_kernels_use():
+    import re
+
+    source = (Path(unet_cuda.__file__).parent / "unet_cuda.cu").read_text()
+    used = set(re.findall(r"\b(D_[A-Z_]+|PADR|AROWS|STAGES|MAXK|SRC_LEN)\b", source))
+    defined = set(re.findall(r"#define (\w+) ", unet_cuda.cuda_defines()))
+    assert used and used <= defined
