@@ -489,6 +489,16 @@ def main(argv):
             xla_params, bf16_films, sample
         )
         row = {"weights": fmt, "xla_rel_err": rel_err(xla_out[0], reference["final_conv/out"][:ROWS])}
+        if FLAGS.check_only:  # the kernels' outputs only (fast enough under compute-sanitizer)
+            step = CudaStep(plan, np_params, np_films, np.asarray(sample[0]), targets[0])
+            err, errs, _ = check_step(cp, stream, step, plan, reference)
+            row["cuda"] = [{"target_blocks": targets[0], "rel_err": err, "layer_rel_err": errs}]
+            print(
+                f"{fmt} CUDA check, {targets[0]} blocks a launch: rel err {err:.2e}, XLA {row['xla_rel_err']:.2e}"
+            )
+            for out, e in errs.items():
+                print(f"  {out:32s} err {e:.1e}")
+            return row
         for impl in ("im2col", "shift_add"):
             row[f"xla_{impl}_ms_per_step"] = xla_steps(
                 xla_net.clone(conv_impl=impl), xla_params, bf16_films, sample
@@ -574,6 +584,7 @@ if __name__ == "__main__":  # the flags live here: tests import this module besi
     flags.DEFINE_list("formats", ["bf16", "int8"], "Convolution kernel formats: bf16, int8.")
     flags.DEFINE_string("out", None, "JSON output path (written after each format).")
     flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
+    flags.DEFINE_bool("check_only", False, "Only check the kernels' outputs (first target), no timings.")
     os.environ.setdefault(
         "XLA_PYTHON_CLIENT_PREALLOCATE", "false"
     )  # read at JAX's first device use; CuPy needs it

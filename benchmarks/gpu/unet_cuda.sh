@@ -1,6 +1,7 @@
 #!/bin/bash
 # One device call (~2 min): benchmarks/unet_cuda.py (the batch-1 U-Net step as hand-written CUDA kernels against
 # XLA's step, checked against the NumPy plan), then the block_dot_sums reduction probe (GPU.md, next runs, item 1).
+# A format that fails is checked again under compute-sanitizer (--check_only, JAX on the CPU).
 # Carry: .whl_min. PROBE=0 skips the probe. Usage: bash benchmarks/gpu/unet_cuda.sh SHA [TARGETS]   (TARGETS: blocks per launch, default 132,264,528)
 SHA=$1
 [[ $SHA =~ ^[0-9a-f]{7,40}$ ]] || { echo "usage: unet_cuda.sh SHA [TARGETS] (got SHA '$SHA')"; exit 2; }
@@ -9,6 +10,12 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 nvidia-smi --query-gpu=name,clocks.max.sm,clocks.max.mem --format=csv,noheader
 timeout 300 python benchmarks/unet_cuda.py --targets=${2:-132,264,528} --formats=${FORMATS:-bf16,int8} --commit=$SHA --out=$OUT/unet_cuda.json 2>&1 \
   | grep -v "^ *$" | tail -150
+if ! grep -q '"cuda"' $OUT/unet_cuda.json 2>/dev/null || grep -q '"error"' $OUT/unet_cuda.json; then
+  echo "=== a format failed: its check under compute-sanitizer (memcheck) at $SECONDS s"
+  SAN=$(command -v compute-sanitizer || ls /usr/local/cuda*/bin/compute-sanitizer 2>/dev/null | head -1)
+  JAX_PLATFORMS=cpu timeout 200 $SAN --tool memcheck --print-limit 20 python benchmarks/unet_cuda.py --check_only --targets=132 \
+    --formats=${FORMATS:-bf16,int8} --out=$OUT/unet_cuda_memcheck.json 2>&1 | grep -v "^ *$" | tail -80
+fi
 [ "${PROBE:-1}" = 0 ] && exit
 echo "=== reduction probe at $SECONDS s"
 timeout 150 python benchmarks/reduction_probe.py --shapes=256x16x256,256x8x512,64x16x512 \
