@@ -207,3 +207,16 @@ extern "C" __global__ void zero_arena(float4* arena, long long n4) {
   for (long long i = blockIdx.x * blockDim.x + threadIdx.x; i < n4; i += static_cast<long long>(gridDim.x) * blockDim.x)
     arena[i] = make_float4(0.f, 0.f, 0.f, 0.f);
 }
+
+// One DDIM step (eta = 0) on the sample, after the step's last launch: with coef = (1 / sqrt(abar_t),
+// sqrt(1 - abar_t), sqrt(abar_prev), sqrt(1 - abar_prev), clip), x0 = (x - coef1 eps) coef0, clipped to [-1, 1]
+// when clip != 0, then x = coef2 x0 + coef3 eps (diffusion.ddim_step). n: elements of x and eps.
+extern "C" __global__ void ddim_update(const float* eps, float* x, const float* coef, long long n) {
+  asm volatile("griddepcontrol.launch_dependents;\n" ::);
+  asm volatile("griddepcontrol.wait;\n" ::: "memory");
+  const long long i = blockIdx.x * blockDim.x + threadIdx.x;
+  if (i >= n) return;
+  float x0 = (x[i] - coef[1] * eps[i]) * coef[0];
+  if (coef[4] != 0.f) x0 = fminf(fmaxf(x0, -1.f), 1.f);
+  x[i] = coef[2] * x0 + coef[3] * eps[i];
+}

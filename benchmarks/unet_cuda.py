@@ -278,9 +278,23 @@ def smem_bytes(nw: int, k_slice: int, int8: bool) -> int:
 class CudaStep:
     """The plan's launches on the GPU: weights (bf16 bits, or int8 with the scale per output channel that
     ``int8_conv_kernels`` stores as kernel_scale), biases, GroupNorm and FiLM parameters as CuPy arrays, every
-    activation buffer in one float32 arena that ``run`` zeroes before its launches."""
+    activation buffer in one float32 arena that ``run`` zeroes before its launches.
 
-    def __init__(self, plan: list[Launch], params: dict, films: dict, sample: np.ndarray, target_blocks: int):
+    films: {block: (S, 2 C)}, the FiLMs of S denoising steps (one description table per step), held in one
+    (S, F) float32 buffer ``film_arena`` whose columns follow ``film_names`` (refill it to run other FiLMs).
+    ddim: None, or (S, 5) float32 coefficients (see ``ddim_coefficients``): then each step ends with the DDIM
+    update of the sample buffer by the step's output, so S steps in a row are a whole DDIM sampler.
+    """
+
+    def __init__(
+        self,
+        plan: list[Launch],
+        params: dict,
+        films: dict,
+        sample: np.ndarray,
+        target_blocks: int,
+        ddim: np.ndarray | None = None,
+    ):
         import cupy as cp
         import ml_dtypes
 
@@ -293,6 +307,7 @@ class CudaStep:
             for q in (False, True)
         }
         self.zero = cp.RawKernel(source, "zero_arena", options=options)
+        self.ddim_kernel = cp.RawKernel(source, "ddim_update", options=options)
         sizes = {}
         for launch in plan:
             sizes[launch.out] = launch.c_out
@@ -306,36 +321,59 @@ class CudaStep:
         self.buffers["sample"] = cp.zeros((ROWS, sample.shape[1]), cp.float32)
         self.buffers["sample"][: sample.shape[0]] = cp.asarray(sample, cp.float32)
         f32 = lambda a: cp.asarray(np.asarray(a, np.float32))
-        self.keep = []  # every array a descriptor points at
-        films = {name: f32(f) for name, f in films.items()}
-        rows, self.grids = [], []
+        self.film_names = list(films)
+        widths = [np.shape(films[n])[-1] for n in self.film_names]
+        self.film_arena = cp.zeros((len(films[self.film_names[0]]), sum(widths)), cp.float32)
+        self.film_columns = dict(zip(self.film_names, np.cumsum([0, *widths[:-1]]).tolist()))
+        for name, width in zip(self.film_names, widths):
+            column = self.film_columns[name]
+            self.film_arena[:, column : column + width] = cp.asarray(films[name], cp.float32)
+        self.ddim = None if ddim is None else f32(ddim)
+        self.weights, self.grids, self.norms = [], [], {}  # per launch: (kernel, bias, scale); its grid and size
         for launch in plan:
             p = lookup(params, launch.param)
             kernel = np.asarray(p["kernel"])
             int8 = kernel.dtype == np.int8
             k, c_in, c_out = kernel.shape
             nw = warps_for(c_out)
-            cin_pad, cout_pad = round_up(c_in, 16), round_up(c_out, 16 * nw)
-            padded = np.zeros((k, cin_pad, cout_pad), kernel.dtype if int8 else np.float32)
+            padded = np.zeros(
+                (k, round_up(c_in, 16), round_up(c_out, 16 * nw)), kernel.dtype if int8 else np.float32
+            )
             padded[:, :c_in, :c_out] = kernel
             w = cp.asarray(padded if int8 else padded.astype(ml_dtypes.bfloat16).view(np.uint16))
-            bias = f32(p["bias"])
-            scale = f32(p["kernel_scale"]) if int8 else None
+            self.weights.append((w, f32(p["bias"]), f32(p["kernel_scale"]) if int8 else None))
             k_slice = k_slice_for(launch, target_blocks)
+            grid = (padded.shape[2] // (16 * nw), padded.shape[1] // k_slice)
+            self.grids.append(((nw, int8), grid, smem_bytes(nw, k_slice, int8), k_slice, kernel.size * w.itemsize))
+            for src in launch.sources:
+                if src.norm:
+                    norm = lookup(params, src.norm)
+                    self.norms[src.norm] = (f32(norm["scale"]), f32(norm["bias"]))
+        steps = range(len(self.film_arena))
+        self.desc = cp.asarray(np.stack([self._descriptions(step) for step in steps]))  # (S, launches, DESC_LEN)
+        for kern in self.kernels.values():
+            kern.max_dynamic_shared_size_bytes = max(s for _, _, s, _, _ in self.grids)
+
+    def _descriptions(self, step: int) -> np.ndarray:
+        """(launches, DESC_LEN) int64: the description rows of denoising step ``step`` (its row of FiLMs)."""
+        ptr = lambda a: 0 if a is None else a.data.ptr
+        rows = []
+        for launch, (w, bias, scale), (_, _, _, k_slice, _) in zip(self.plan, self.weights, self.grids):
+            k, cin_pad, cout_pad = w.shape
             d = np.zeros(DESC_LEN, np.int64)
             for i, s in enumerate(launch.sources):
-                norm = lookup(params, s.norm) if s.norm else None
-                arrays = [self.buffers[s.buffer], f32(norm["scale"]) if norm else None, f32(norm["bias"]) if norm else None,
-                          films[s.film] if s.film else None, self.buffers[s.add] if s.add else None]  # fmt: skip
-                self.keep += [a for a in arrays if a is not None]
-                d[i * SRC_LEN : i * SRC_LEN + 5] = [0 if a is None else a.data.ptr for a in arrays]
+                gamma, beta = self.norms[s.norm] if s.norm else (None, None)
+                film = self.film_arena[step, self.film_columns[s.film] :] if s.film else None
+                add = self.buffers[s.add] if s.add else None
+                d[i * SRC_LEN : i * SRC_LEN + 5] = [
+                    ptr(a) for a in (self.buffers[s.buffer], gamma, beta, film, add)
+                ]
                 d[i * SRC_LEN + 5] = s.channels
-            self.keep += [w, bias, scale]
-            d[D["W"]], d[D["BIAS"]], d[D["OUT"]] = w.data.ptr, bias.data.ptr, self.buffers[launch.out].data.ptr
-            d[D["SCALE"]] = scale.data.ptr if int8 else 0
-            d[D["SAVE"]] = self.buffers[launch.save].data.ptr if launch.save else 0
+            d[D["W"]], d[D["BIAS"]], d[D["OUT"]] = ptr(w), ptr(bias), ptr(self.buffers[launch.out])
+            d[D["SCALE"]] = ptr(scale)
+            d[D["SAVE"]] = ptr(self.buffers[launch.save]) if launch.save else 0
             d[D["NSRC"]], d[D["CIN"]], d[D["CIN_PAD"]], d[D["COUT"]], d[D["COUT_PAD"]] = (
-                len(launch.sources), c_in, cin_pad, c_out, cout_pad)  # fmt: skip
+                len(launch.sources), launch.c_in, cin_pad, launch.c_out, cout_pad)  # fmt: skip
             d[D["K"]], d[D["TIN"]], d[D["TOUT"]] = k, launch.t_in, launch.t_out
             d[D["IN_STRIDE"]], d[D["OUT_STRIDE"]], d[D["KSLICE"]], d[D["NGROUPS"]] = (
                 launch.in_stride, launch.out_stride, k_slice, 8)  # fmt: skip
@@ -343,22 +381,21 @@ class CudaStep:
             d[D["PHASES"] : D["PHASES"] + k] = launch.phases
             d[D["NPHASES"]] = max(launch.phases) + 1
             rows.append(d)
-            grid = (cout_pad // (16 * nw), cin_pad // k_slice)
-            self.grids.append(
-                ((nw, int8), grid, smem_bytes(nw, k_slice, int8), k_slice, kernel.size * (1 if int8 else 2))
-            )
-        self.desc = cp.asarray(np.stack(rows))
-        for kern in self.kernels.values():
-            kern.max_dynamic_shared_size_bytes = max(s for _, _, s, _, _ in self.grids)
+        return np.stack(rows)
 
-    def run(self, events=None, pdl: bool = False):
-        """One denoising step on the current stream: the arena zeroed, then every launch. events: a list that
-        receives an event after each launch. pdl: launch with programmatic stream serialization (each launch
-        starts copying its weights while the previous one finishes; cuda.bindings' cuLaunchKernelEx)."""
+    def run(self, events=None, pdl: bool = False, step: int = 0):
+        """Denoising step ``step`` on the current stream: the arena zeroed, then every launch (then the DDIM
+        update, with ddim). events: a list that receives an event after each launch. pdl: launch with
+        programmatic stream serialization (each launch starts copying its weights while the previous one
+        finishes; cuda.bindings' cuLaunchKernelEx)."""
         cp = self.cp
         launches = [(self.zero, (264,), (256,), 0, (self.arena, np.int64(self.arena.size // 4)))]
-        launches += [(self.kernels[kind], grid, (32 * kind[0],), smem, (self.desc[i],))
+        launches += [(self.kernels[kind], grid, (32 * kind[0],), smem, (self.desc[step, i],))
                      for i, (kind, grid, smem, _, _) in enumerate(self.grids)]  # fmt: skip
+        if self.ddim is not None:
+            sample = self.buffers["sample"]
+            args = (self.buffers[self.plan[-1].out], sample, self.ddim[step], np.int64(sample.size))
+            launches.append((self.ddim_kernel, (1,), (256,), 0, args))
         for n, (kernel, grid, block, smem, args) in enumerate(launches):
             if pdl:
                 launch_pdl(
@@ -392,6 +429,23 @@ def launch_pdl(kernel, grid, block, smem: int, args: list[int]) -> None:
     (err,) = driver.cuLaunchKernelEx(config, driver.CUfunction(kernel.kernel.ptr), (tuple(args), types), 0)
     if err != driver.CUresult.CUDA_SUCCESS:
         raise RuntimeError(f"cuLaunchKernelEx: {err}")
+
+
+def ddim_coefficients(alphas_cumprod: np.ndarray, num_inference_steps: int, clip_sample: bool) -> np.ndarray:
+    """(N, 5) float32: for each DDIM step in sampling order (diffusion.inference_timesteps), the ddim_update
+    kernel's (1 / sqrt(abar_t), sqrt(1 - abar_t), sqrt(abar_prev), sqrt(1 - abar_prev), clip); abar_prev = 1
+    after the last step, as diffusion.ddim_step has it."""
+    from dp_jax.diffusion import inference_timesteps
+
+    k = len(alphas_cumprod)
+    t = inference_timesteps(k, num_inference_steps)
+    prev = t - k // num_inference_steps
+    abar = np.asarray(alphas_cumprod, np.float64)[t]
+    abar_prev = np.where(prev >= 0, np.asarray(alphas_cumprod, np.float64)[np.maximum(prev, 0)], 1.0)
+    clip = np.full(len(t), float(clip_sample))
+    return np.stack(
+        [1 / np.sqrt(abar), np.sqrt(1 - abar), np.sqrt(abar_prev), np.sqrt(1 - abar_prev), clip], axis=1
+    ).astype(np.float32)
 
 
 def rel_err(a, b) -> float:
@@ -458,7 +512,8 @@ def main(argv):
         tree, [v + 0.1 * jax.random.normal(k, v.shape) if v.ndim == 1 else v for v, k in zip(leaves, keys)]
     )
     films = net.films(params, jnp.array([37]), cond)
-    np_films = {n: np.asarray(f[0]) for n, f in films.items()}
+    np_films = {n: np.asarray(f[0]) for n, f in films.items()}  # run_plan's (2 C,); CudaStep's (1, 2 C)
+    step_films = {n: np.asarray(f) for n, f in films.items()}
     plan = unet_plan(dims, action_dim)
     xla_net = net.clone(dtype=jnp.bfloat16)
     bf16_films = jax.tree.map(lambda f: f.astype(jnp.bfloat16), films)
@@ -490,7 +545,7 @@ def main(argv):
         )
         row = {"weights": fmt, "xla_rel_err": rel_err(xla_out[0], reference["final_conv/out"][:ROWS])}
         if FLAGS.check_only:  # the kernels' outputs only (fast enough under compute-sanitizer)
-            step = CudaStep(plan, np_params, np_films, np.asarray(sample[0]), targets[0])
+            step = CudaStep(plan, np_params, step_films, np.asarray(sample[0]), targets[0])
             err, errs, _ = check_step(cp, stream, step, plan, reference)
             row["cuda"] = [{"target_blocks": targets[0], "rel_err": err, "layer_rel_err": errs}]
             print(
@@ -507,7 +562,7 @@ def main(argv):
               f" ms/step, rel err {row['xla_rel_err']:.2e}", flush=True)  # fmt: skip
         row["cuda"] = []
         for target in targets:
-            step = CudaStep(plan, np_params, np_films, np.asarray(sample[0]), target)
+            step = CudaStep(plan, np_params, step_films, np.asarray(sample[0]), target)
             err, errs, launch_us = check_step(cp, stream, step, plan, reference)
             ms = time_graph(cp, stream, step)
             try:  # each launch's weight copies overlapping the previous launch's tail

@@ -73,3 +73,21 @@ def test_cuda_defines_cover_every_layout_name_the_kernels_use():
     used = set(re.findall(r"\b(D_[A-Z_]+|PADR|AROWS|STAGES|MAXK|SRC_LEN)\b", source))
     defined = set(re.findall(r"#define (\w+) ", unet_cuda.cuda_defines()))
     assert used and used <= defined
+
+
+@pytest.mark.parametrize("clip", [True, False])
+def test_ddim_coefficients_give_diffusions_ddim_steps(clip):
+    """The ddim_update kernel's formula with these coefficients, in NumPy, is diffusion.ddim_step at every step."""
+    from dp_jax import diffusion
+
+    schedule = diffusion.make_schedule("squaredcos_cap_v2", 100)
+    coef = unet_cuda.ddim_coefficients(np.asarray(schedule.alphas_cumprod), 16, clip)
+    timesteps = diffusion.inference_timesteps(100, 16)
+    rng = np.random.default_rng(0)
+    for row, t in zip(coef, timesteps):
+        x, eps = rng.normal(size=(2, 1, 16, 10)).astype(np.float32) * 1.5
+        x0 = (x - row[1] * eps) * row[0]
+        x0 = np.clip(x0, -1, 1) if row[4] else x0
+        expected = diffusion.ddim_step(schedule, eps, t, t - 100 // 16, x, clip_sample=clip)
+        np.testing.assert_allclose(row[2] * x0 + row[3] * eps, expected, rtol=1e-5, atol=1e-5)
+    assert coef[-1, 2] == 1.0 and coef[-1, 3] == 0.0  # the last step lands on abar = 1

@@ -1,6 +1,7 @@
 #!/bin/bash
-# One device call (~2 min): benchmarks/unet_cuda.py (the batch-1 U-Net step as hand-written CUDA kernels against
-# XLA's step, checked against the NumPy plan), then the block_dot_sums reduction probe (GPU.md, next runs, item 1).
+# One device call (~5 min): benchmarks/unet_cuda.py (the batch-1 U-Net step as hand-written CUDA kernels against
+# XLA's step, checked against the NumPy plan); if the kernels are right, cuda_policy.py (the DDIM-16 policy call on
+# them against predict_action); then the block_dot_sums reduction probe (GPU.md, next runs, item 1).
 # A format that fails is checked again under compute-sanitizer (--check_only, JAX on the CPU).
 # Carry: .whl_min. PROBE=0 skips the probe. Usage: bash benchmarks/gpu/unet_cuda.sh SHA [TARGETS]   (TARGETS: blocks per launch, default 132,264,528)
 SHA=$1
@@ -15,6 +16,10 @@ if ! grep -q '"cuda"' $OUT/unet_cuda.json 2>/dev/null || grep -q '"error"' $OUT/
   SAN=$(command -v compute-sanitizer || ls /usr/local/cuda*/bin/compute-sanitizer 2>/dev/null | head -1)
   JAX_PLATFORMS=cpu timeout 200 $SAN --tool memcheck --print-limit 20 python benchmarks/unet_cuda.py --check_only --targets=132 \
     --formats=${FORMATS:-bf16,int8} --out=$OUT/unet_cuda_memcheck.json 2>&1 | grep -v "^ *$" | tail -80
+elif python3 -c "import json,sys; r=json.load(open('$OUT/unet_cuda.json'))['rows']; sys.exit(0 if any(c['rel_err']<0.05 for x in r for c in x['cuda']) else 1)"; then
+  echo "=== the DDIM-16 policy call on these kernels (cuda_policy.py) at $SECONDS s"
+  timeout 240 python benchmarks/cuda_policy.py --calls=200 --formats=${FORMATS:-bf16,int8} --target=${TARGET:-264} \
+    --commit=$SHA --out=$OUT/cuda_policy.json 2>&1 | grep -v "^ *$" | tail -30
 fi
 [ "${PROBE:-1}" = 0 ] && exit
 echo "=== reduction probe at $SECONDS s"
