@@ -21,6 +21,9 @@ template <> struct WeightType<true> { using type = signed char; };
 // MAXK (taps at most), SRC_LEN and the D_* indices of the description row come from the host
 // (unet_cuda.cuda_defines), which prepends them to this source.
 
+// The PTX the kernels use, in helpers that tests/cuda_emulation/emulation.h replaces to run this file on the CPU.
+#ifndef UNET_CUDA_EMULATION
+#define DYNAMIC_SHARED(name) extern __shared__ __align__(128) unsigned char name[]
 __device__ __forceinline__ void cp_async16(void* smem, const void* gmem) {
   unsigned s = static_cast<unsigned>(__cvta_generic_to_shared(smem));
   asm volatile("cp.async.cg.shared.global [%0], [%1], 16;\n" ::"r"(s), "l"(gmem));
@@ -28,6 +31,11 @@ __device__ __forceinline__ void cp_async16(void* smem, const void* gmem) {
 __device__ __forceinline__ void cp_commit() { asm volatile("cp.async.commit_group;\n" ::); }
 template <int N>
 __device__ __forceinline__ void cp_wait() { asm volatile("cp.async.wait_group %0;\n" ::"n"(N)); }
+// Programmatic dependent launch: let the next launch start, then wait for the previous one's results (no-ops
+// when launched without programmatic stream serialization).
+__device__ __forceinline__ void pdl_launch_dependents() { asm volatile("griddepcontrol.launch_dependents;\n" ::); }
+__device__ __forceinline__ void pdl_wait() { asm volatile("griddepcontrol.wait;\n" ::: "memory"); }
+#endif
 
 __device__ __forceinline__ float mish(float x) {  // x * tanh(softplus(x)) with one exp, as unet1d.mish
   float n = __expf(fminf(x, 20.f));
@@ -47,7 +55,7 @@ __device__ void conv_body(const long long* __restrict__ desc) {
   constexpr int BLD = NTILE + 16;  // shared row pitch of a bf16 weight tile (32-byte aligned rows)
   constexpr int QLD = NTILE + 16;  // shared row pitch of an int8 weight tile (bytes)
   using Weight = typename WeightType<INT8>::type;
-  extern __shared__ __align__(128) unsigned char smem[];
+  DYNAMIC_SHARED(smem);
   __shared__ float stats[2][8];
   __shared__ float red[2][32];
 
@@ -79,9 +87,9 @@ __device__ void conv_body(const long long* __restrict__ desc) {
     cp_commit();
   }
   // Launched with programmatic stream serialization, the next launch may start now (its weight copies overlap
-  // this one's tail), and this one waits here for the previous launch's sums; otherwise both are no-ops.
-  asm volatile("griddepcontrol.launch_dependents;\n" ::);
-  asm volatile("griddepcontrol.wait;\n" ::: "memory");
+  // this one's tail), and this one waits here for the previous launch's sums.
+  pdl_launch_dependents();
+  pdl_wait();
 
   // The source holding this block's slice (a slice never straddles two).
   int src = 0, c_base = 0;
@@ -202,8 +210,8 @@ extern "C" __global__ void __launch_bounds__(32) conv_w1_int8(const long long* d
 
 // Zeroes the activation arena before a step (n4 float4s), after the previous step's last launch.
 extern "C" __global__ void zero_arena(float4* arena, long long n4) {
-  asm volatile("griddepcontrol.launch_dependents;\n" ::);
-  asm volatile("griddepcontrol.wait;\n" ::: "memory");
+  pdl_launch_dependents();
+  pdl_wait();
   for (long long i = blockIdx.x * blockDim.x + threadIdx.x; i < n4; i += static_cast<long long>(gridDim.x) * blockDim.x)
     arena[i] = make_float4(0.f, 0.f, 0.f, 0.f);
 }
@@ -212,8 +220,8 @@ extern "C" __global__ void zero_arena(float4* arena, long long n4) {
 // sqrt(1 - abar_t), sqrt(abar_prev), sqrt(1 - abar_prev), clip), x0 = (x - coef1 eps) coef0, clipped to [-1, 1]
 // when clip != 0, then x = coef2 x0 + coef3 eps (diffusion.ddim_step). n: elements of x and eps.
 extern "C" __global__ void ddim_update(const float* eps, float* x, const float* coef, long long n) {
-  asm volatile("griddepcontrol.launch_dependents;\n" ::);
-  asm volatile("griddepcontrol.wait;\n" ::: "memory");
+  pdl_launch_dependents();
+  pdl_wait();
   const long long i = blockIdx.x * blockDim.x + threadIdx.x;
   if (i >= n) return;
   float x0 = (x[i] - coef[1] * eps[i]) * coef[0];

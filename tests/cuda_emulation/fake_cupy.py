@@ -1,0 +1,69 @@
+"""A CPU stand-in for the part of CuPy that benchmarks/unet_cuda.CudaStep uses, so that its kernels
+(benchmarks/unet_cuda.cu, built with g++ against emulation.h) and its host code run in tests: arrays are NumPy
+arrays whose ``.data.ptr`` is their address, and a RawKernel is the kernel compiled into a shared library and
+called through ctypes."""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import re
+import subprocess
+import tempfile
+import types
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+float32, int64 = np.float32, np.int64
+
+
+class ndarray(np.ndarray):  # CuPy's name
+    @property
+    def data(self):
+        return types.SimpleNamespace(ptr=self.ctypes.data)
+
+
+def asarray(a, dtype=None) -> ndarray:
+    return np.ascontiguousarray(np.asarray(a, dtype)).view(ndarray)
+
+
+def zeros(shape, dtype=np.float64) -> ndarray:
+    return np.zeros(shape, dtype).view(ndarray)
+
+
+def asnumpy(a) -> np.ndarray:
+    return np.array(a)
+
+
+_LIBRARIES: dict[str, ctypes.CDLL] = {}
+
+
+def _library(source: str) -> ctypes.CDLL:
+    """The source built with g++ against emulation.h, an emu_<name> launcher per extern "C" kernel (cached)."""
+    digest = hashlib.sha256(source.encode()).hexdigest()[:16]
+    if digest not in _LIBRARIES:
+        names = re.findall(r'extern "C" __global__ void (?:__launch_bounds__\(\d+\) )?(\w+)\(', source)
+        build = Path(tempfile.mkdtemp(prefix="cuda_emulation_"))
+        (build / "kernels.cpp").write_text(source + "".join(f"\nEMU_EXPORT({n})" for n in names) + "\n")
+        command = ["g++", "-std=c++20", "-O2", "-shared", "-fPIC", "-pthread", "-include", str(HERE / "emulation.h"),
+                   f"-I{HERE}", str(build / "kernels.cpp"), "-o", str(build / "kernels.so")]  # fmt: skip
+        subprocess.run(command, check=True, capture_output=True, text=True)
+        _LIBRARIES[digest] = ctypes.CDLL(str(build / "kernels.so"))
+    return _LIBRARIES[digest]
+
+
+class RawKernel:
+    def __init__(self, source: str, name: str, options=()):
+        del options  # NVRTC's (include folders)
+        self.launcher = getattr(_library(source), f"emu_{name}")
+        self.max_dynamic_shared_size_bytes = 0
+
+    def __call__(self, grid, block, args, shared_mem: int = 0):
+        assert shared_mem <= max(self.max_dynamic_shared_size_bytes, 48 * 1024) <= 232448, shared_mem
+        grid = (*grid, 1)[:2]
+        values = [ctypes.c_void_p(a.data.ptr) if isinstance(a, np.ndarray) and a.ndim else ctypes.c_longlong(int(a))
+                  for a in args]  # fmt: skip
+        pointers = (ctypes.c_void_p * len(values))(*[ctypes.addressof(v) for v in values])
+        self.launcher(ctypes.c_uint(grid[0]), ctypes.c_uint(grid[1]), ctypes.c_uint(block[0]), pointers)

@@ -1,0 +1,80 @@
+"""benchmarks/unet_cuda.cu's kernels and CudaStep's host code, run on the CPU: the kernel source built with g++
+against tests/cuda_emulation/emulation.h (threads, barriers, warp shuffles, WMMA tiles, bf16 rounding and the
+cp.async wait rules emulated) and driven through a NumPy stand-in for CuPy, against the float64 NumPy plan.
+
+What this cannot show: the GPU's own WMMA fragment layouts, alignment faults, NVRTC and the PDL launch path; the
+GPU probe (benchmarks/unet_cuda.py) checks those on the card."""
+
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT / "benchmarks"), str(ROOT / "tests" / "cuda_emulation")]
+
+import fake_cupy
+import unet_cuda
+
+from dp_jax.models.unet1d import ConditionalUnet1D, int8_conv_kernels
+
+
+@pytest.fixture(autouse=True)
+def emulated_cupy(monkeypatch):
+    monkeypatch.setitem(sys.modules, "cupy", fake_cupy)
+
+
+def _unet(down_dims, n_steps: int):
+    """(params with every 1-D parameter off its init, {block: (n_steps, 2 C)} FiLMs, (16, 10) sample)."""
+    net = ConditionalUnet1D(down_dims, 5, 8, 32)
+    sample = jax.random.normal(jax.random.PRNGKey(1), (1, 16, 10))
+    cond = jax.random.normal(jax.random.PRNGKey(2), (n_steps, 7))
+    params = net.init(jax.random.PRNGKey(0), sample, jnp.zeros((1,), jnp.int32), cond[:1])["params"]
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.PRNGKey(3), len(leaves))
+    params = jax.tree.unflatten(
+        tree, [v + 0.1 * jax.random.normal(k, v.shape) if v.ndim == 1 else v for v, k in zip(leaves, keys)]
+    )
+    films = net.films(params, jnp.arange(n_steps) * 7, cond)
+    return params, {k: np.asarray(v) for k, v in films.items()}, np.asarray(sample[0])
+
+
+def test_bf16_step_split_k_over_eight_warp_tiles_matches_the_plan():
+    """(128, 256) channels: 8-warp blocks, input channels split over 4-8 blocks, two GroupNorm groups a slice."""
+    params, films, sample = _unet((128, 256), 1)
+    plan = unet_cuda.unet_plan((128, 256), 10)
+    step = unet_cuda.CudaStep(plan, jax.tree.map(np.asarray, params), films, sample, target_blocks=8)
+    assert {g[0][0] for g in step.grids} == {1, 8} and max(g[1][1] for g in step.grids) == 8
+    step.run()
+    rounded = jax.tree.map(
+        lambda v: np.asarray(v.astype(jnp.bfloat16).astype(jnp.float32)) if v.ndim == 3 else v, params
+    )
+    reference = unet_cuda.run_plan(
+        plan, jax.tree.map(np.asarray, rounded), {k: v[0] for k, v in films.items()}, sample
+    )
+    errors = {l.out: unet_cuda.rel_err(step.buffers[l.out], reference[l.out]) for l in plan}
+    assert max(errors.values()) < 1e-2, errors  # bf16 inputs of each product; a wrong index gives O(1)
+    for launch in plan:  # rows at or past each layer's length stay zero
+        assert not np.any(np.asarray(step.buffers[launch.out])[launch.t_out :])
+
+
+def test_int8_ddim_steps_match_the_plan_with_dequantized_kernels():
+    """Two denoising steps with their own FiLMs, each followed by the ddim_update kernel, on int8 kernels."""
+    params, films, sample = _unet((32, 64), 2)
+    quantized = jax.tree.map(np.asarray, int8_conv_kernels(params))
+    coef = np.array([[1.3, 0.6, 0.9, 0.4, 1.0], [1.1, 0.4, 1.0, 0.0, 0.0]], np.float32)
+    plan = unet_cuda.unet_plan((32, 64), 10)
+    step = unet_cuda.CudaStep(plan, quantized, films, sample, target_blocks=4, ddim=coef)
+    exact = jax.tree.map(np.asarray, unet_cuda.dequantized(quantized))
+    x = sample.astype(np.float64)
+    for i, c in enumerate(coef):
+        step.run(step=i)
+        eps = unet_cuda.run_plan(plan, exact, {k: v[i] for k, v in films.items()}, x)["final_conv/out"]
+        x0 = (x - c[1] * eps) * c[0]
+        x = c[2] * (np.clip(x0, -1, 1) if c[4] else x0) + c[3] * eps
+        assert unet_cuda.rel_err(step.buffers["final_conv/out"], eps) < 1e-2
+        assert unet_cuda.rel_err(step.buffers["sample"], x) < 1e-2
+    assert np.abs(x - sample).max() > 0.1  # the steps moved the sample
