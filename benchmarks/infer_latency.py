@@ -9,9 +9,11 @@ latency does not depend on their values. Two camera sizes: 96x96 views (center c
 (crop 216x288, the paper's real-robot setting). Each is written with ``dp_jax.export.write_artifact`` for this
 machine's platform, loaded with ``dp_jax.runtime.ExportedPolicy`` and timed per call, host to host: uint8 images
 and float32 state in, the (1, Ta, 10) action chunk back on the host. ``--quantize=int8`` exports the U-Net's
-convolution kernels as int8 (``dp_jax.models.unet1d.int8_conv_kernels``). ``--throughput_batch`` also times one call at
-that batch (actions/s, the evaluation setting). ``--trace`` profiles 3 batch-1 calls per setting and lists the
-GPU kernels that take the most device time (the row's "trace": device ms per call by stream and by kernel;
+convolution kernels as int8 (``dp_jax.models.unet1d.int8_conv_kernels``). ``--throughput_batch`` also times one call
+at that batch (actions/s, the evaluation setting). ``--backends=xla,unet_kernels`` also exports the DDIM settings
+with ``unet_kernels`` and times `dp_jax.runtime`'s kernel backend on the same artifact, its actions beside the XLA
+function's (max_abs_diff_vs_xla). ``--trace`` profiles 3 batch-1 calls per setting and lists the GPU kernels that
+take the most device time (the row's "trace": device ms per call by stream and by kernel;
 "top_kernels": each beside the shapes and bytes of its HLO instruction and the bandwidth that makes).
 """
 
@@ -45,6 +47,9 @@ _UNROLLS = flags.DEFINE_list("unrolls", ["1"], "Denoising steps per sampler-loop
 _QUANTIZE = flags.DEFINE_list("quantize", ["none"], "Weight formats: none (kernels in the compute dtype), int8.")
 _SIZES = flags.DEFINE_list("sizes", ["96x96", "240x320"], "Camera image sizes HxW.")
 _CONV_IMPLS = flags.DEFINE_list("conv_impls", ["im2col"], "U-Net convolution impls (im2col, shift_add).")
+_BACKENDS = flags.DEFINE_list(
+    "backends", ["xla"], "Runtime backends: xla, unet_kernels (DDIM settings; batch 1; CUDA and CuPy)."
+)
 _THROUGHPUT_BATCH = flags.DEFINE_integer("throughput_batch", 256, "Batch of the throughput call; 0 skips it.")
 _TRACE = flags.DEFINE_bool("trace", False, "Profile 3 batch-1 calls per setting; list the top kernels.")
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
@@ -85,6 +90,28 @@ def time_calls(policy: ExportedPolicy, obs: dict, calls: int) -> np.ndarray:
     return ms
 
 
+def trace_and_throughput(row: dict, exported: ExportedPolicy, obs_spec: dict, n_obs: int, rng, backend: str):
+    """Adds --trace's device profile and --throughput_batch's actions/s (XLA backend only) to the row."""
+    if _TRACE.value:
+        obs, key = random_obs(obs_spec, 1, n_obs, rng), np.array([3, 0], np.uint32)
+        row["trace"] = trace_summary(functools.partial(exported, obs, key), calls=3, top=40)
+        if backend == "xla":
+            row["top_kernels"] = top_kernels(row["trace"], exported.compiled_text(obs, key))
+        print(f"device ms per call by stream: {row['trace']['lines']}, kernels: {row['trace']['events']}")
+        print(f"by kind: {kinds_line(row['trace'])}")
+        for k in row.get("top_kernels", [])[:15]:
+            seen = f"{k['bytes'] / 1e6:7.1f} MB {k['gb_per_s']:5.0f} GB/s" if "bytes" in k else ""
+            print(f"  {k['us']:7.1f} us x{k['count']:<4d} {k['name'][:60]:60s} {seen}")
+    b = _THROUGHPUT_BATCH.value
+    if b and backend == "xla":
+        big = random_obs(obs_spec, b, n_obs, rng)
+        exported(big, np.array([2, 0], np.uint32))  # compile for this batch
+        t0 = time.perf_counter()
+        actions = exported(big, np.array([2, 1], np.uint32))
+        dt = time.perf_counter() - t0
+        row.update(throughput_batch=b, throughput_actions_per_s=actions.shape[0] * actions.shape[1] / dt)
+
+
 def summarize(rows: list[dict], platform: str) -> tuple[dict, dict]:
     """(best, result): the fastest DDIM-16 p50/p99 per camera size under deploy_latency.json's key names, and the
     whole result file's contents."""
@@ -100,6 +127,7 @@ def summarize(rows: list[dict], platform: str) -> tuple[dict, dict]:
             best[f"{prefix}_{name}_ddim16_unroll"] = r["unroll"]
             best[f"{prefix}_{name}_ddim16_quantize"] = r["quantize"]
             best[f"{prefix}_{name}_ddim16_conv_impl"] = r["conv_impl"]
+            best[f"{prefix}_{name}_ddim16_backend"] = r.get("backend", "xla")
     result = {
         **train.provenance(_COMMIT.value),
         "platform": platform,
@@ -139,58 +167,53 @@ def main(argv):
                 _SAMPLERS.value, map(int, _UNROLLS.value), _QUANTIZE.value
             ):
                 sampler, steps = setting[:4], int(setting[4:])
+                kernels = "unet_kernels" in _BACKENDS.value and sampler == "ddim"
                 with tempfile.TemporaryDirectory() as tmp:
                     out = write_artifact(
                         policy, params, "square", obs_spec, Path(tmp) / "policy", sampler, steps, (platform,),
-                        unroll=unroll, quantize=None if quantize == "none" else quantize,
+                        unroll=unroll, quantize=None if quantize == "none" else quantize, unet_kernels=kernels,
                     )  # fmt: skip
-                    exported = ExportedPolicy(out)
-                    ms = time_calls(exported, random_obs(obs_spec, 1, n_obs, rng), _CALLS.value)
-                    row = {
-                        "image_size": list(size),
-                        "crop": list(CROPS[size]),
-                        "views": 2,
-                        "compute_dtype": dtype,
-                        "conv_impl": conv_impl,
-                        "sampler": sampler,
-                        "steps": steps,
-                        "unroll": unroll,
-                        "quantize": quantize,
-                        "n_params": int(n_params),
-                        "p50_ms": float(np.percentile(ms, 50)),
-                        "p99_ms": float(np.percentile(ms, 99)),
-                        "mean_ms": float(ms.mean()),
-                        "calls": _CALLS.value,
-                    }
-                    if _TRACE.value:
-                        obs, key = random_obs(obs_spec, 1, n_obs, rng), np.array([3, 0], np.uint32)
-                        row["trace"] = trace_summary(functools.partial(exported, obs, key), calls=3, top=40)
-                        row["top_kernels"] = top_kernels(row["trace"], exported.compiled_text(obs, key))
+                    check = [(random_obs(obs_spec, 1, n_obs, rng), np.array([4, i], np.uint32)) for i in range(4)]
+                    xla_actions = None
+                    for backend in [b for b in _BACKENDS.value if b == "xla" or kernels]:
+                        exported = ExportedPolicy(out, backend=backend)
+                        actions = [exported(o, k) for o, k in check]
+                        ms = time_calls(exported, random_obs(obs_spec, 1, n_obs, rng), _CALLS.value)
+                        row = {
+                            "backend": backend,
+                            "image_size": list(size),
+                            "crop": list(CROPS[size]),
+                            "views": 2,
+                            "compute_dtype": dtype,
+                            "conv_impl": conv_impl,
+                            "sampler": sampler,
+                            "steps": steps,
+                            "unroll": unroll,
+                            "quantize": quantize,
+                            "n_params": int(n_params),
+                            "p50_ms": float(np.percentile(ms, 50)),
+                            "p99_ms": float(np.percentile(ms, 99)),
+                            "mean_ms": float(ms.mean()),
+                            "calls": _CALLS.value,
+                        }
+                        if backend == "xla":
+                            xla_actions = actions
+                        elif xla_actions is not None:  # the same artifact's actions: kernels against its function
+                            diff = max(np.abs(a - b).max() for a, b in zip(actions, xla_actions))
+                            spread = max(np.abs(b - b.mean()).max() for b in xla_actions)
+                            row.update(max_abs_diff_vs_xla=float(diff), xla_action_spread=float(spread))
+                        trace_and_throughput(row, exported, obs_spec, n_obs, rng, backend)
+                        rows.append(row)
+                        write_results(rows, platform)  # a run cut short keeps its rows
+                        b = row.get("throughput_batch")
                         print(
-                            f"device ms per call by stream: {row['trace']['lines']}, kernels: {row['trace']['events']}"
-                        )
-                        print(f"by kind: {kinds_line(row['trace'])}")
-                        for k in row["top_kernels"][:15]:
-                            seen = f"{k['bytes'] / 1e6:7.1f} MB {k['gb_per_s']:5.0f} GB/s" if "bytes" in k else ""
-                            print(f"  {k['us']:7.1f} us x{k['count']:<4d} {k['name'][:60]:60s} {seen}")
-                    b = _THROUGHPUT_BATCH.value
-                    if b:
-                        big = random_obs(obs_spec, b, n_obs, rng)
-                        exported(big, np.array([2, 0], np.uint32))  # compile for this batch
-                        t0 = time.perf_counter()
-                        actions = exported(big, np.array([2, 1], np.uint32))
-                        dt = time.perf_counter() - t0
-                        row.update(
-                            throughput_batch=b, throughput_actions_per_s=actions.shape[0] * actions.shape[1] / dt
-                        )
-                rows.append(row)
-                write_results(rows, platform)  # a run cut short keeps its rows
-                print(
-                    f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d} {quantize:4s} {conv_impl:9s}: "
-                    f"p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
-                    + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else ""),
-                    flush=True,
-                )
+                            f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d} {quantize:4s} {conv_impl:9s} "
+                            f"{backend:12s}: p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
+                            + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else "")
+                            + (f", max |kernels - xla| {row['max_abs_diff_vs_xla']:.3g} (actions spread "
+                               f"{row['xla_action_spread']:.3g})" if "max_abs_diff_vs_xla" in row else ""),
+                            flush=True,
+                        )  # fmt: skip
 
     best = write_results(rows, platform)
     print(json.dumps(best, indent=2))

@@ -1,7 +1,7 @@
 r"""Export a trained policy for a robot host: one serialized function, its weights and a manifest.
 
   python -m dp_jax.export --workdir=DIR [--checkpoint=STEP] --out=policy/ [--sampler=ddim --steps=16] \
-      [--platforms=cpu,cuda] [--batch_size=0] [--quantize=int8]
+      [--platforms=cpu,cuda] [--batch_size=0] [--quantize=int8] [--unet_kernels]
 
 The EMA policy's whole inference (normalization, encoders, the sampler loop, unnormalization) is exported with
 `jax.export` for the named platforms; weights go beside it in weights.npz; manifest.json carries the observation
@@ -10,7 +10,10 @@ it with jax and numpy alone. --batch_size=0 (default) exports a batch-polymorphi
 the U-Net's convolution kernels as int8 with one float32 scale per output channel
 (`dp_jax.models.unet1d.int8_conv_kernels`): the denoiser, which reads every kernel at every step, then reads half
 the bytes of bfloat16 kernels (`DiffusionPolicy.quantize_params`; `dp_jax.evaluate --quantize=int8` scores a
-checkpoint that way).
+checkpoint that way). --unet_kernels (DDIM, U-Net policies) adds what `dp_jax.runtime` needs to run the denoising
+loop on the hand-written CUDA kernels of `dp_jax.unet_kernels` at batch 1: prelude.jaxexport (the observation
+features, every step's FiLM and x_T) and, in the manifest, the U-Net's shape and the DDIM coefficients; the kernels
+read the U-Net's weights from weights.npz.
 """
 
 from __future__ import annotations
@@ -48,6 +51,7 @@ def export_policy(
     platforms=("cpu", "cuda"),
     batch_size=0,
     quantize=None,
+    unet_kernels=False,
 ):
     """Exports a training run's checkpoint (default: the latest) into out_dir. Returns out_dir."""
     policy, params, config, step = load_policy(workdir, step)
@@ -56,8 +60,63 @@ def export_policy(
     source = {"workdir": str(Path(workdir).absolute()), "step": step}
     return write_artifact(
         policy, params, config.task, obs_spec, out_dir, sampler, steps, platforms, batch_size, source,
-        quantize=quantize,
+        quantize=quantize, unet_kernels=unet_kernels,
     )  # fmt: skip
+
+
+def film_widths(unet) -> dict[str, int]:
+    """{residual block: 2 C}, sorted by name: the column blocks of the kernel prelude's FiLM array."""
+    return dict(sorted((name, 2 * dim) for name, dim in unet.residual_blocks()))
+
+
+def make_prelude(policy, steps: int):
+    """(params, raw obs {key: (1, To, ...)}, key_data (2,) uint32) -> ((S, F) float32 FiLMs of the S DDIM steps in
+    sampling order, blocks side by side as film_widths lists them; (Tp, Da) float32 x_T): the part of
+    ``policy.predict_action(params, obs, key, "ddim", steps)`` before its denoising loop, with the same numbers."""
+    from dp_jax.diffusion import inference_timesteps
+    from dp_jax.policy import PolicyNet
+
+    unet = policy.net.denoiser
+    timesteps = jnp.asarray(inference_timesteps(policy.schedule.num_train_steps, steps))
+    names = list(film_widths(unet))
+
+    def prelude(params, obs, key_data):
+        o = policy.normalize_obs({k: obs[k] for k in policy.obs_keys})
+        cond = policy.net.apply({"params": params}, o, method=PolicyNet.encode)
+        films = unet.films(params["denoiser"], timesteps, jnp.tile(cond, (steps, 1)))
+        key = jax.random.wrap_key_data(key_data)
+        x_t = jax.random.normal(jax.random.split(key)[0], (1, policy.horizon, policy.action_dim), jnp.float32)
+        return jnp.concatenate([films[n].astype(jnp.float32) for n in names], axis=1), x_t[0]
+
+    return prelude
+
+
+def unet_kernel_manifest(policy, sampler: str, steps: int) -> dict:
+    """The manifest's "unet_kernels" entry: what dp_jax.runtime needs beside prelude.jaxexport and the U-Net's
+    weights to run the DDIM loop on dp_jax.unet_kernels. Raises ValueError where the kernels do not apply."""
+    from dp_jax.unet_kernels import ROWS, ddim_coefficients
+
+    unet = policy.net.denoiser
+    if not policy.net.flat_condition:
+        raise ValueError("--unet_kernels: the kernels run a U-Net denoiser; this policy's is a transformer")
+    if sampler != "ddim":
+        raise ValueError(f"--unet_kernels: the kernels' loop is DDIM's; got --sampler={sampler}")
+    if policy.horizon != ROWS or unet.n_groups != 8:
+        raise ValueError(f"--unet_kernels: the kernels take horizon {ROWS} and 8 GroupNorm groups; this policy has "
+                         f"horizon {policy.horizon} and {unet.n_groups} groups")  # fmt: skip
+    stats = policy.stats["action"]
+    return {
+        "prelude": "prelude.jaxexport",
+        "call": "prelude(weights, *observations (batch 1), key_data) -> (films (S, F) float32, x_T (Tp, Da))",
+        "down_dims": [int(d) for d in unet.down_dims],
+        "kernel_size": int(unet.kernel_size),
+        "film_widths": film_widths(unet),
+        "ddim_coefficients": ddim_coefficients(
+            np.asarray(policy.schedule.alphas_cumprod), steps, policy.clip_sample
+        ).tolist(),
+        "action_offset": np.asarray(stats["offset"], np.float32).tolist(),
+        "action_scale": np.asarray(stats["scale"], np.float32).tolist(),
+    }
 
 
 def write_artifact(
@@ -73,13 +132,16 @@ def write_artifact(
     source=None,
     unroll=1,
     quantize=None,
+    unet_kernels=False,
 ):
     """Writes the artifact of (policy, params) into out_dir (atomically: a temporary directory renamed when
     complete). obs_spec: {name: (per-frame shape, dtype name)} in policy.obs_keys order; source: where the
     weights came from (recorded in the manifest); unroll: denoising steps per sampler-loop iteration;
-    quantize: None, or "int8" (`DiffusionPolicy.quantize_params`; U-Net policies only). Returns out_dir."""
+    quantize: None, or "int8" (`DiffusionPolicy.quantize_params`; U-Net policies only); unet_kernels: also write
+    the kernel prelude (see the module docstring). Returns out_dir."""
     sampler = sampler or policy.sampler
     steps = steps or policy.num_inference_steps
+    kernels = unet_kernel_manifest(policy, sampler, steps) if unet_kernels else None
     params = policy.quantize_params(params, quantize)
     with_paths, treedef = jax.tree_util.tree_flatten_with_path(params)
     weights = [w for _, w in with_paths]
@@ -109,6 +171,18 @@ def write_artifact(
     ]
     key_spec = jax.ShapeDtypeStruct((2,), jnp.uint32)
     exported = jax.export.export(jax.jit(infer), platforms=tuple(platforms))(weight_specs, *obs_specs, key_spec)
+    files = {"policy.jaxexport": exported.serialize()}
+    if unet_kernels:
+        prelude = make_prelude(policy, steps)
+
+        def kernel_prelude(flat_weights, *obs_and_key):
+            *obs, key_data = obs_and_key
+            return prelude(jax.tree.unflatten(treedef, flat_weights), dict(zip(obs_keys, obs)), key_data)
+
+        one = [jax.ShapeDtypeStruct((1, *s.shape[1:]), s.dtype) for s in obs_specs]
+        files["prelude.jaxexport"] = jax.export.export(jax.jit(kernel_prelude), platforms=tuple(platforms))(
+            weight_specs, *one, key_spec
+        ).serialize()
 
     out_dir = Path(out_dir)
     if out_dir.exists():
@@ -116,13 +190,15 @@ def write_artifact(
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
     try:
-        (tmp / "policy.jaxexport").write_bytes(exported.serialize())
+        for name, data in files.items():
+            (tmp / name).write_bytes(data)
         np.savez(tmp / "weights.npz", **{f"w{i}": np.asarray(w) for i, w in enumerate(weights)})
         task_info = TASKS.get(task, {"action_meaning": "see the training config", "control_hz": None})
         manifest = {
             "format": "dp_jax exported policy v1",
             "function": "policy.jaxexport",
             "weights": "weights.npz",
+            "weight_paths": ["/".join(str(k.key) for k in path) for path, _ in with_paths],
             "call": "fn(weights: list, *observations in 'observations' order, key_data (2,) uint32) -> (B, Ta, Da)",
             "observations": {k: {"shape": list(obs_spec[k][0]), "dtype": obs_spec[k][1]} for k in obs_keys},
             "action": {"dim": policy.action_dim, "meaning": task_info["action_meaning"], "dtype": "float32"},
@@ -141,8 +217,9 @@ def write_artifact(
             "jax_version": jax.__version__,
             "task": task,
             "checkpoint": source,
+            "unet_kernels": kernels,
         }
-        manifest["sha256"] = {name: sha256(tmp / name) for name in ("policy.jaxexport", "weights.npz")}
+        manifest["sha256"] = {name: sha256(tmp / name) for name in (*files, "weights.npz")}
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
         os.chmod(tmp, 0o755)
         os.replace(tmp, out_dir)
@@ -159,8 +236,9 @@ def main(argv):
     if not f.workdir or not f.out:
         raise app.UsageError("--workdir and --out are required")
     out = export_policy(
-        f.workdir, f.out, f.checkpoint, f.sampler, f.steps, f.platforms, f.batch_size, f.quantize or None
-    )
+        f.workdir, f.out, f.checkpoint, f.sampler, f.steps, f.platforms, f.batch_size, f.quantize or None,
+        f.unet_kernels,
+    )  # fmt: skip
     print(f"exported policy: {out} (load it with dp_jax.runtime.ExportedPolicy)")
 
 
@@ -173,4 +251,5 @@ if __name__ == "__main__":
     flags.DEFINE_list("platforms", ["cpu", "cuda"], "Platforms to export for.")
     flags.DEFINE_integer("batch_size", 0, "Fixed batch size; 0 exports a batch-polymorphic function.")
     flags.DEFINE_enum("quantize", "", ["", "int8"], "int8: U-Net convolution kernels as int8 (weight-only).")
+    flags.DEFINE_bool("unet_kernels", False, "Also export the prelude of the CUDA-kernel DDIM loop (batch 1).")
     cli.run(main)

@@ -5,6 +5,10 @@
 
 The artifact directory holds manifest.json (specs, horizons, sampler, hashes), policy.jaxexport (the serialized
 StableHLO of the whole inference: normalization, encoders, the sampler loop, unnormalization) and weights.npz.
+
+``ExportedPolicy(path, backend="unet_kernels")`` runs an artifact exported with ``--unet_kernels`` at batch 1 with
+its denoising loop on the hand-written CUDA kernels of `dp_jax.unet_kernels` (CuPy, the ``cuda-kernels`` extra):
+prelude.jaxexport computes the observation features, every step's FiLM and x_T, one CUDA graph runs the DDIM loop.
 """
 
 from __future__ import annotations
@@ -34,8 +38,12 @@ def sha256(path: Path) -> str:
 class ExportedPolicy:
     """An exported policy; checks the manifest's hashes on load and every observation's shape and dtype on call."""
 
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
+    def __init__(self, path: str | Path, backend: str = "xla", target_blocks: int = 264):
+        """backend: "xla" (the exported function) or "unet_kernels" (see the module docstring; target_blocks: the
+        kernels' grid size per launch)."""
+        if backend not in ("xla", "unet_kernels"):
+            raise ArtifactError(f"backend {backend!r}: expected 'xla' or 'unet_kernels'")
+        self.path, self.backend = Path(path), backend
         manifest_path = self.path / MANIFEST
         if not manifest_path.exists():
             raise ArtifactError(f"{self.path}: no {MANIFEST}; not an exported dp_jax policy")
@@ -54,6 +62,34 @@ class ExportedPolicy:
             self._weights = [jax.device_put(w[f"w{i}"].astype(aval.dtype)) for i, aval in enumerate(avals)]
         self.obs_spec = self.manifest["observations"]
         self.n_obs_steps = self.manifest["n_obs_steps"]
+        if backend == "unet_kernels":
+            self._init_kernels(target_blocks)
+
+    def _init_kernels(self, target_blocks: int) -> None:
+        """The prelude and the CUDA sampler, its U-Net weights from weights.npz as stored (float32 or int8)."""
+        from dp_jax import unet_kernels
+
+        spec = self.manifest.get("unet_kernels")
+        if not spec:
+            raise ArtifactError(f"{self.path}: exported without --unet_kernels; backend='unet_kernels' needs it")
+        self._prelude = jax.jit(jax.export.deserialize(bytearray((self.path / spec["prelude"]).read_bytes())).call)
+        denoiser: dict = {}
+        with np.load(self.path / self.manifest["weights"]) as w:
+            for i, path in enumerate(self.manifest["weight_paths"]):
+                top, *keys = path.split("/")
+                if top == "denoiser":
+                    node = denoiser
+                    for key in keys[:-1]:
+                        node = node.setdefault(key, {})
+                    node[keys[-1]] = w[f"w{i}"]
+        action = self.manifest["action"]["dim"]
+        plan = unet_kernels.unet_plan(tuple(spec["down_dims"]), action, unet_kernels.ROWS, spec["kernel_size"])
+        self._sampler = unet_kernels.CudaSampler(
+            plan, denoiser, spec["film_widths"], np.asarray(spec["ddim_coefficients"], np.float32),
+            (self.manifest["horizon"], action), target_blocks,
+        )  # fmt: skip
+        self._action_offset = np.asarray(spec["action_offset"], np.float32)
+        self._action_scale = np.asarray(spec["action_scale"], np.float32)
 
     def check(self, obs: dict) -> None:
         """Raises ArtifactError naming the first observation that does not fit the manifest."""
@@ -92,7 +128,17 @@ class ExportedPolicy:
 
         Returns the executed action chunk (B, Ta, Da) float32 in the dataset's units.
         """
-        return np.asarray(self._call(*self._arguments(obs, key_data)))
+        args = self._arguments(obs, key_data)
+        if self.backend == "xla":
+            return np.asarray(self._call(*args))
+        batch = next(iter(obs.values())).shape[0]
+        if batch != 1:
+            raise ArtifactError(f"batch {batch}: backend 'unet_kernels' runs batch 1 only")
+        films, x_t = self._prelude(*args)
+        x0 = self._sampler(films.block_until_ready(), x_t.block_until_ready())
+        start = self.n_obs_steps - 1
+        actions = (x0[start : start + self.manifest["n_action_steps"]] - self._action_offset) / self._action_scale
+        return actions[None].astype(np.float32)
 
     def compiled_text(self, obs: dict, key_data) -> str:
         """Optimized HLO text of the call at obs' batch size, as this process compiles it. For profiling: a device

@@ -1,4 +1,4 @@
-"""benchmarks/unet_cuda.py's launch plan: executed with NumPy it is the Flax U-Net's denoising step."""
+"""dp_jax.unet_kernels' launch plan: executed with NumPy it is the Flax U-Net's denoising step."""
 
 import sys
 from pathlib import Path
@@ -12,6 +12,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 import unet_cuda
 
+from dp_jax import unet_kernels
 from dp_jax.models.unet1d import ConditionalUnet1D, int8_conv_kernels
 
 
@@ -27,9 +28,9 @@ def test_plan_executed_with_numpy_is_the_unet_step(down_dims):
     films = net.films(params, jnp.array([7]), cond)
     expected = np.asarray(net.apply({"params": params}, sample, None, None, films=films))[0]
 
-    plan = unet_cuda.unet_plan(down_dims, 3)
+    plan = unet_kernels.unet_plan(down_dims, 3)
     assert len(plan) == 12 * len(down_dims) - 1  # 5 or 6 convolutions a level and mid, 2 at the head
-    buffers = unet_cuda.run_plan(
+    buffers = unet_kernels.run_plan(
         plan,
         jax.tree.map(np.asarray, params),
         {k: np.asarray(v[0]) for k, v in films.items()},
@@ -41,18 +42,18 @@ def test_plan_executed_with_numpy_is_the_unet_step(down_dims):
 
 def test_transposed_taps_follow_pytorchs_rule():
     """ConvTranspose1d(k=4, s=2, p=1): out[2m] = x[m] W1 + x[m-1] W3, out[2m+1] = x[m+1] W0 + x[m] W2."""
-    offsets, phases = unet_cuda.taps(4, 2, 1, transposed=True)
+    offsets, phases = unet_kernels.taps(4, 2, 1, transposed=True)
     assert offsets == (1, 0, 0, -1) and phases == (1, 0, 1, 0)
-    assert unet_cuda.taps(5, 1, 2, transposed=False) == ((-2, -1, 0, 1, 2), (0,) * 5)
+    assert unet_kernels.taps(5, 1, 2, transposed=False) == ((-2, -1, 0, 1, 2), (0,) * 5)
 
 
 def test_k_slices_divide_every_source():
-    plan = unet_cuda.unet_plan((512, 1024, 2048), 10)
+    plan = unet_kernels.unet_plan((512, 1024, 2048), 10)
     for launch in plan:
         for target in (132, 528):
-            k = unet_cuda.k_slice_for(launch, target)
+            k = unet_kernels.k_slice_for(launch, target)
             assert k % 16 == 0 and k <= 512
-            assert all(unet_cuda.round_up(s.channels, 16) % k == 0 for s in launch.sources)
+            assert all(unet_kernels.round_up(s.channels, 16) % k == 0 for s in launch.sources)
 
 
 def test_dequantized_int8_kernels_are_within_half_a_scale():
@@ -69,9 +70,9 @@ def test_dequantized_int8_kernels_are_within_half_a_scale():
 def test_cuda_defines_cover_every_layout_name_the_kernels_use():
     import re
 
-    source = (Path(unet_cuda.__file__).parent / "unet_cuda.cu").read_text()
+    source = (Path(unet_kernels.__file__).parent / "unet_kernels.cu").read_text()
     used = set(re.findall(r"\b(D_[A-Z_]+|PADR|AROWS|STAGES|MAXK|SRC_LEN)\b", source))
-    defined = set(re.findall(r"#define (\w+) ", unet_cuda.cuda_defines()))
+    defined = set(re.findall(r"#define (\w+) ", unet_kernels.cuda_defines()))
     assert used and used <= defined
 
 
@@ -81,7 +82,7 @@ def test_ddim_coefficients_give_diffusions_ddim_steps(clip):
     from dp_jax import diffusion
 
     schedule = diffusion.make_schedule("squaredcos_cap_v2", 100)
-    coef = unet_cuda.ddim_coefficients(np.asarray(schedule.alphas_cumprod), 16, clip)
+    coef = unet_kernels.ddim_coefficients(np.asarray(schedule.alphas_cumprod), 16, clip)
     timesteps = diffusion.inference_timesteps(100, 16)
     rng = np.random.default_rng(0)
     for row, t in zip(coef, timesteps):

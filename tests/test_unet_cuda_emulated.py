@@ -1,4 +1,5 @@
-"""benchmarks/unet_cuda.cu's kernels and CudaStep's host code, run on the CPU: the kernel source built with g++
+"""dp_jax/unet_kernels.cu's kernels and unet_kernels' host code (CudaStep, CudaSampler, the runtime's kernel
+backend), run on the CPU: the kernel source built with g++
 against tests/cuda_emulation/emulation.h (threads, barriers, warp shuffles, WMMA tiles, bf16 rounding and the
 cp.async wait rules emulated) and driven through a NumPy stand-in for CuPy, against the float64 NumPy plan.
 
@@ -19,6 +20,7 @@ sys.path[:0] = [str(ROOT / "benchmarks"), str(ROOT / "tests" / "cuda_emulation")
 import fake_cupy
 import unet_cuda
 
+from dp_jax import unet_kernels
 from dp_jax.models.unet1d import ConditionalUnet1D, int8_conv_kernels
 
 
@@ -45,14 +47,14 @@ def _unet(down_dims, n_steps: int):
 def test_bf16_step_split_k_over_eight_warp_tiles_matches_the_plan():
     """(128, 256) channels: 8-warp blocks, input channels split over 4-8 blocks, two GroupNorm groups a slice."""
     params, films, sample = _unet((128, 256), 1)
-    plan = unet_cuda.unet_plan((128, 256), 10)
-    step = unet_cuda.CudaStep(plan, jax.tree.map(np.asarray, params), films, sample, target_blocks=8)
+    plan = unet_kernels.unet_plan((128, 256), 10)
+    step = unet_kernels.CudaStep(plan, jax.tree.map(np.asarray, params), films, sample, target_blocks=8)
     assert {g[0][0] for g in step.grids} == {1, 8} and max(g[1][1] for g in step.grids) == 8
     step.run()
     rounded = jax.tree.map(
         lambda v: np.asarray(v.astype(jnp.bfloat16).astype(jnp.float32)) if v.ndim == 3 else v, params
     )
-    reference = unet_cuda.run_plan(
+    reference = unet_kernels.run_plan(
         plan, jax.tree.map(np.asarray, rounded), {k: v[0] for k, v in films.items()}, sample
     )
     errors = {l.out: unet_cuda.rel_err(step.buffers[l.out], reference[l.out]) for l in plan}
@@ -66,15 +68,53 @@ def test_int8_ddim_steps_match_the_plan_with_dequantized_kernels():
     params, films, sample = _unet((32, 64), 2)
     quantized = jax.tree.map(np.asarray, int8_conv_kernels(params))
     coef = np.array([[1.3, 0.6, 0.9, 0.4, 1.0], [1.1, 0.4, 1.0, 0.0, 0.0]], np.float32)
-    plan = unet_cuda.unet_plan((32, 64), 10)
-    step = unet_cuda.CudaStep(plan, quantized, films, sample, target_blocks=4, ddim=coef)
+    plan = unet_kernels.unet_plan((32, 64), 10)
+    step = unet_kernels.CudaStep(plan, quantized, films, sample, target_blocks=4, ddim=coef)
     exact = jax.tree.map(np.asarray, unet_cuda.dequantized(quantized))
     x = sample.astype(np.float64)
     for i, c in enumerate(coef):
         step.run(step=i)
-        eps = unet_cuda.run_plan(plan, exact, {k: v[i] for k, v in films.items()}, x)["final_conv/out"]
+        eps = unet_kernels.run_plan(plan, exact, {k: v[i] for k, v in films.items()}, x)["final_conv/out"]
         x0 = (x - c[1] * eps) * c[0]
         x = c[2] * (np.clip(x0, -1, 1) if c[4] else x0) + c[3] * eps
         assert unet_cuda.rel_err(step.buffers["final_conv/out"], eps) < 1e-2
         assert unet_cuda.rel_err(step.buffers["sample"], x) < 1e-2
     assert np.abs(x - sample).max() > 0.1  # the steps moved the sample
+
+
+def test_runtime_kernel_backend_gives_the_exported_functions_actions(tmp_path):
+    """An artifact exported with unet_kernels: its DDIM loop on the (emulated) kernels against its XLA function."""
+    from configs import pusht
+    from dp_jax import normalizer
+    from dp_jax.export import write_artifact
+    from dp_jax.policy import DiffusionPolicy
+    from dp_jax.runtime import ArtifactError, ExportedPolicy
+
+    config = pusht.get_config("smoke")
+    config.policy.unet.down_dims = (16, 32)
+    rng = np.random.default_rng(0)
+    stats = {
+        "obs": normalizer.fit_limits(rng.uniform(0, 512, (50, 20))),
+        "action": normalizer.fit_limits(rng.uniform(0, 512, (50, 2))),
+    }
+    policy = DiffusionPolicy.from_config(config, stats, action_dim=2)
+    params = policy.init(jax.random.PRNGKey(0), {"obs": jnp.zeros((1, 2, 20))})
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.PRNGKey(3), len(leaves))
+    params = jax.tree.unflatten(tree, [v + 0.1 * jax.random.normal(k, v.shape) for v, k in zip(leaves, keys)])
+    out = write_artifact(policy, params, "pusht", {"obs": ((20,), "float32")}, tmp_path / "p", "ddim", 3,
+                         platforms=("cpu",), unet_kernels=True)  # fmt: skip
+
+    kernels, xla = ExportedPolicy(out, backend="unet_kernels", target_blocks=4), ExportedPolicy(out)
+    for seed in range(2):
+        obs = {"obs": rng.uniform(0, 512, (1, 2, 20)).astype(np.float32)}
+        key_data = np.array([0, seed], np.uint32)
+        got, want = kernels(obs, key_data), xla(obs, key_data)
+        assert got.shape == want.shape == (1, 8, 2) and got.dtype == np.float32
+        np.testing.assert_allclose(got, want, atol=2.0)  # pixels of the 512-pixel workspace; bf16 products
+        assert np.abs(want - want.mean()).max() > 20  # the actions differ from one another by more than that
+    with pytest.raises(ArtifactError, match="batch 2: backend 'unet_kernels' runs batch 1 only"):
+        kernels({"obs": np.zeros((2, 2, 20), np.float32)}, np.zeros(2, np.uint32))
+    bare = write_artifact(policy, params, "pusht", {"obs": ((20,), "float32")}, tmp_path / "q", platforms=("cpu",))
+    with pytest.raises(ArtifactError, match="exported without --unet_kernels"):
+        ExportedPolicy(bare, backend="unet_kernels")

@@ -1,7 +1,8 @@
 #!/bin/bash
-# One device call (~5 min): benchmarks/unet_cuda.py (the batch-1 U-Net step as hand-written CUDA kernels against
-# XLA's step, checked against the NumPy plan); if the kernels are right, cuda_policy.py (the DDIM-16 policy call on
-# them against predict_action); then the block_dot_sums reduction probe (GPU.md, next runs, item 1).
+# One device call (~4 min): benchmarks/unet_cuda.py (the batch-1 U-Net step on dp_jax.unet_kernels' CUDA kernels
+# against XLA's step, checked against the NumPy plan); if the kernels are right, infer_latency.py's exported
+# two-view DDIM-16 policy on both runtime backends (xla, unet_kernels); then the block_dot_sums reduction probe
+# (GPU.md, next runs, item 1). Env: FORMATS (bf16,int8), STAGES (3), XLA_IMPLS (im2col,shift_add), QUANTIZE (none,int8).
 # A format that fails is checked again under compute-sanitizer (--check_only, JAX on the CPU).
 # Carry: .whl_min. PROBE=0 skips the probe. Usage: bash benchmarks/gpu/unet_cuda.sh SHA [TARGETS]   (TARGETS: blocks per launch, default 132,264,528)
 SHA=$1
@@ -9,7 +10,8 @@ SHA=$1
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_min/*.whl \
   && export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 || exit
 nvidia-smi --query-gpu=name,clocks.max.sm,clocks.max.mem --format=csv,noheader
-timeout 300 python benchmarks/unet_cuda.py --targets=${2:-132,264,528} --formats=${FORMATS:-bf16,int8} --commit=$SHA --out=$OUT/unet_cuda.json 2>&1 \
+timeout 300 python benchmarks/unet_cuda.py --targets=${2:-132,264,528} --formats=${FORMATS:-bf16,int8} \
+  --stages=${STAGES:-3} --xla_impls=${XLA_IMPLS:-im2col,shift_add} --commit=$SHA --out=$OUT/unet_cuda.json 2>&1 \
   | grep -v "^ *$" | tail -150
 if ! grep -q '"cuda"' $OUT/unet_cuda.json 2>/dev/null || grep -q '"error"' $OUT/unet_cuda.json; then
   echo "=== a format failed: its check under compute-sanitizer (memcheck) at $SECONDS s"
@@ -17,9 +19,10 @@ if ! grep -q '"cuda"' $OUT/unet_cuda.json 2>/dev/null || grep -q '"error"' $OUT/
   JAX_PLATFORMS=cpu timeout 200 $SAN --tool memcheck --print-limit 20 python benchmarks/unet_cuda.py --check_only --targets=132 \
     --formats=${FORMATS:-bf16,int8} --out=$OUT/unet_cuda_memcheck.json 2>&1 | grep -v "^ *$" | tail -80
 elif python3 -c "import json,sys; r=json.load(open('$OUT/unet_cuda.json'))['rows']; sys.exit(0 if any(c['rel_err']<0.05 for x in r for c in x['cuda']) else 1)"; then
-  echo "=== the DDIM-16 policy call on these kernels (cuda_policy.py) at $SECONDS s"
-  timeout 240 python benchmarks/cuda_policy.py --calls=200 --formats=${FORMATS:-bf16,int8} --target=${TARGET:-264} \
-    --commit=$SHA --out=$OUT/cuda_policy.json 2>&1 | grep -v "^ *$" | tail -30
+  echo "=== the exported DDIM-16 policy on both runtime backends (infer_latency.py) at $SECONDS s"
+  timeout 240 python benchmarks/infer_latency.py --backends=xla,unet_kernels --samplers=ddim16 --sizes=96x96 \
+    --dtypes=bfloat16 --quantize=${QUANTIZE:-none,int8} --throughput_batch=0 --calls=200 --commit=$SHA \
+    --out=$OUT/infer_latency_kernels.json 2>&1 | grep -v "^ *$" | tail -30
 fi
 [ "${PROBE:-1}" = 0 ] && exit
 echo "=== reduction probe at $SECONDS s"

@@ -1,7 +1,7 @@
-"""A CPU stand-in for the part of CuPy that benchmarks/unet_cuda.CudaStep uses, so that its kernels
-(benchmarks/unet_cuda.cu, built with g++ against emulation.h) and its host code run in tests: arrays are NumPy
-arrays whose ``.data.ptr`` is their address, and a RawKernel is the kernel compiled into a shared library and
-called through ctypes."""
+"""A CPU stand-in for the part of CuPy that dp_jax.unet_kernels uses, so that its kernels (dp_jax/unet_kernels.cu,
+built with g++ against emulation.h) and its host code run in tests: arrays are NumPy arrays whose ``.data.ptr`` is
+their address; a RawKernel is the kernel compiled into a shared library and called through ctypes; a stream runs
+each launch at once, or records it while capturing, and the captured graph replays the launches."""
 
 from __future__ import annotations
 
@@ -33,8 +33,50 @@ def zeros(shape, dtype=np.float64) -> ndarray:
     return np.zeros(shape, dtype).view(ndarray)
 
 
-def asnumpy(a) -> np.ndarray:
+def asnumpy(a, stream=None) -> np.ndarray:
     return np.array(a)
+
+
+def from_dlpack(a) -> ndarray:
+    return asarray(np.from_dlpack(a))
+
+
+_capture: list | None = None  # the launches recorded while a stream captures
+
+
+class Graph:
+    def __init__(self, launches: list):
+        self.launches = launches
+
+    def launch(self, stream=None):
+        for kernel, args in self.launches:
+            kernel(*args)
+
+
+class Stream:
+    def __init__(self, non_blocking: bool = False):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def begin_capture(self):
+        global _capture
+        _capture = []
+
+    def end_capture(self) -> Graph:
+        global _capture
+        graph, _capture = Graph(_capture), None
+        return graph
+
+    def synchronize(self):
+        pass
+
+
+cuda = types.SimpleNamespace(Stream=Stream)
 
 
 _LIBRARIES: dict[str, ctypes.CDLL] = {}
@@ -61,6 +103,12 @@ class RawKernel:
         self.max_dynamic_shared_size_bytes = 0
 
     def __call__(self, grid, block, args, shared_mem: int = 0):
+        if _capture is not None:
+            _capture.append((self._launch, (grid, block, args, shared_mem)))
+        else:
+            self._launch(grid, block, args, shared_mem)
+
+    def _launch(self, grid, block, args, shared_mem: int):
         assert shared_mem <= max(self.max_dynamic_shared_size_bytes, 48 * 1024) <= 232448, shared_mem
         grid = (*grid, 1)[:2]
         values = [ctypes.c_void_p(a.data.ptr) if isinstance(a, np.ndarray) and a.ndim else ctypes.c_longlong(int(a))

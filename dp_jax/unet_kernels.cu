@@ -101,7 +101,7 @@ __device__ void conv_body(const long long* __restrict__ desc) {
   const float* film = ptr<const float>(s, 3);
   const float* add = ptr<const float>(s, 4);
   const int channels = val(s, 5), c0 = gc0 - c_base;
-  const int gs = channels / val(d, D_NGROUPS);
+  const int gs = gamma != nullptr ? channels / val(d, D_NGROUPS) : 1;  // GroupNorm group size
   const int g_lo = c0 / gs;
 
   if (gamma != nullptr) {  // GroupNorm statistics of every group the slice touches, over the whole group
