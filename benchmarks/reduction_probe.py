@@ -12,8 +12,8 @@ case below is one such computation on a bf16 (B, T, C) activation, timed alone a
                  f32 multiply and a reduction)
   block_jax_mish GroupNorm(8) -> Mish forward and the gradient of h, scale and bias, as autodiff gives it
   block_unet1d_mish  the same with dp_jax's one-exp Mish (unet1d.mish) instead of jax.nn.mish
-  block_dot_sums the same gradients from a hand-written backward whose per-channel sums over B*T are GEMMs
-                 with a (16, B*T) matrix of ones (session 33's probe: XLA's column sums take time in proportion
+  block_dot_sums the same gradients from unet1d.group_norm_mish, whose hand-written backward makes the
+                 per-channel sums over B*T GEMMs with a (16, B*T) matrix of ones (session 33's probe: XLA's column sums take time in proportion
                  to the rows, ~4 us per 1000 rows whatever C, so a (4096, 256) sum is 8x a copy of it)
 For each: device time per call (sum of its kernels' traced time), kernels per call, the bytes h and the gradient
 take to read once, and the GB/s that makes.
@@ -61,52 +61,10 @@ def block_vjp(activation):
     return case
 
 
-def group_norm_mish_dot_sums(x, scale, bias, ones, groups: int = 8, eps: float = 1e-5):
-    """mish(GroupNorm(groups)(x) * scale + bias) for x (B, T, C), with a hand-written gradient whose sums over the
-    B*T rows (the scale and bias gradients) are matrix products with ``ones`` (16, B*T), not XLA reductions.
-    Statistics in float32 as flax's GroupNorm keeps them; output in x's dtype."""
-
-    def stats(x):
-        b, t, c = x.shape
-        xg = x.astype(jnp.float32).reshape(b, t, groups, c // groups)
-        mean = xg.mean((1, 3), keepdims=True)
-        rstd = jax.lax.rsqrt(jnp.square(xg - mean).mean((1, 3), keepdims=True) + eps)
-        return ((xg - mean) * rstd).reshape(x.shape), rstd
-
-    @jax.custom_vjp
-    def f(x, scale, bias):
-        xhat, _ = stats(x)
-        return unet1d.mish((xhat * scale + bias).astype(x.dtype))
-
-    def f_fwd(x, scale, bias):
-        return f(x, scale, bias), (x, scale, bias)
-
-    def f_bwd(res, g):
-        x, scale, bias = res
-        b, t, c = x.shape
-        xhat, rstd = stats(x)
-        y = (xhat * scale + bias).astype(x.dtype)
-        _, dmish = unet1d.mish_and_derivative(y)
-        dy = (g * dmish).astype(x.dtype)  # (B, T, C)
-        rows = lambda v: v.reshape(b * t, c)
-        dbias = jnp.dot(ones, rows(dy), preferred_element_type=jnp.float32)[0]
-        dscale = jnp.dot(ones, rows(dy * xhat.astype(x.dtype)), preferred_element_type=jnp.float32)[0]
-        dxhat = (dy.astype(jnp.float32) * scale).reshape(b, t, groups, c // groups)
-        xg = xhat.reshape(dxhat.shape)
-        dx = rstd * (dxhat - dxhat.mean((1, 3), keepdims=True) - xg * (dxhat * xg).mean((1, 3), keepdims=True))
-        return dx.reshape(x.shape).astype(x.dtype), dscale.astype(scale.dtype), dbias.astype(bias.dtype)
-
-    f.defvjp(f_fwd, f_bwd)
-    return f(x, scale, bias)
-
-
 def block_vjp_dot_sums(h, g, params):
-    """block_vjp's gradients from group_norm_mish_dot_sums, with its matrix of ones built from g at run time."""
-    # (16, B*T) rows of ones, built at run time: XLA turns a product with a constant, or with a single vector, back
-    # into a reduction; 16 equal rows keep it a GEMM (row 0 is used).
-    ones = (g[..., :16] * 0 + 1).reshape(-1, 16).T
+    """block_vjp's gradients from unet1d.group_norm_mish (config.policy.unet.norm_impl = "dot_sums")."""
     p = params["params"]
-    _, pullback = jax.vjp(lambda s, b, x: group_norm_mish_dot_sums(x, s, b, ones), p["scale"], p["bias"], h)
+    _, pullback = jax.vjp(lambda s, b, x: unet1d.group_norm_mish(x, s, b, 8), p["scale"], p["bias"], h)
     ds, db, dh = pullback(g)
     return {"params": {"bias": db, "scale": ds}}, dh
 

@@ -1,7 +1,7 @@
 r"""Where a training step's time goes: the whole step against its parts, and how the step is launched.
 
   XLA_FLAGS=... python benchmarks/step_profile.py --dataset_dir=.carry --variants=keypoint --dtypes=bfloat16 \
-      [--parts=scan,single,grad,update] [--steps_per_call=50] [--conv=xla|matmul] [--mish=unet1d,jax] \
+      [--parts=scan,single,grad,update] [--steps_per_call=50] [--conv=xla|matmul] [--mish=unet1d,jax] [--norm=flax,dot_sums] \
       [--out=profile.json]
 
 For each variant it times (ms per optimizer step, steady state, median of --repeats):
@@ -46,6 +46,11 @@ _MISH = flags.DEFINE_list(
     "mish", ["unet1d"], "The U-Net's Mish, one row each: unet1d (unet1d.mish, one exp) or jax (jax.nn.mish)."
 )
 _MISH_FNS = {"unet1d": unet1d.mish, "jax": jax.nn.mish}
+_NORM = flags.DEFINE_list(
+    "norm",
+    ["flax"],
+    "The U-Net's GroupNorm + Mish gradient, one row each: flax, dot_sums (config.policy.unet.norm_impl).",
+)
 
 
 class XlaConv1d(unet1d.Conv1d):
@@ -74,10 +79,11 @@ def median_ms(fn, repeats: int, steps: int) -> float:
     return statistics.median(times)
 
 
-def profile(variant: str, dtype: str, mish: str) -> dict:
+def profile(variant: str, dtype: str, mish: str, norm: str) -> dict:
     config = pusht.get_config(variant)
     config.dataset.path = dataset_path(variant)
     config.policy.compute_dtype = dtype
+    config.policy.unet.norm_impl = norm
     steps = _STEPS_PER_CALL.value
     config.train.num_steps = 100 * steps
     mesh = training.make_mesh()
@@ -92,6 +98,7 @@ def profile(variant: str, dtype: str, mish: str) -> dict:
         "dtype": dtype,
         "conv": _CONV.value,
         "mish": mish,
+        "norm": norm,
         "batch_size": config.train.batch_size,
     }
 
@@ -172,7 +179,7 @@ def profile(variant: str, dtype: str, mish: str) -> dict:
                     seen = f"{k['bytes'] / 1e6:8.1f} MB {k['gb_per_s']:6.0f} GB/s <- {k['operand_types']}"
                 print(f"    {k['us']:8.1f} us x{k['count']:<5d} {k['name'][:48]:48s} {seen[:150]}")
         print(
-            f"{variant:22s} {dtype:9s} {_CONV.value:6s} {mish:6s} {part:7s} {ms:8.3f} ms/step  "
+            f"{variant:22s} {dtype:9s} {_CONV.value:6s} {mish:6s} {norm:8s} {part:7s} {ms:8.3f} ms/step  "
             f"{row[part]['kernels']['kernels']} kernels (modeled {row[part]['kernels']['modeled_ms']:.2f} ms)",
             flush=True,
         )
@@ -187,9 +194,9 @@ def main(argv):
     for name in _MISH.value:
         if name not in _MISH_FNS:
             raise app.UsageError(f"--mish: unknown {name!r}; expected one of {', '.join(_MISH_FNS)}")
-    for variant, dtype, mish in itertools.product(_VARIANTS.value, _DTYPES.value, _MISH.value):
+    for variant, dtype, mish, norm in itertools.product(_VARIANTS.value, _DTYPES.value, _MISH.value, _NORM.value):
         unet1d.mish = _MISH_FNS[mish]  # looked up when the U-Net is traced
-        result["rows"].append(profile(variant, dtype, mish))
+        result["rows"].append(profile(variant, dtype, mish, norm))
         if _OUT.value:  # after every row, so a run cut off by its time limit keeps the rows it measured
             train.write_json_atomic(Path(_OUT.value), result)
 

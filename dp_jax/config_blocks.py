@@ -37,6 +37,10 @@ def policy(
     # same arithmetic, different GPU kernels. On an H100 shift_add made the bf16 two-view policy call 9% faster and
     # the int8 one and the training step no faster (benchmarks/NOTES.md, session 28).
     p.unet.conv_impl = "im2col"
+    # GroupNorm + Mish's gradient: "flax" (autodiff) or "dot_sums" (its per-channel sums as matrix products,
+    # dp_jax.models.unet1d.group_norm_mish; the same parameters). On an H200 the block backward alone was 2.5x
+    # faster at 4096 rows (benchmarks/NOTES.md, session 35); the training step is not yet timed with it.
+    p.unet.norm_impl = "flax"
     p.transformer = ml_collections.ConfigDict()
     p.transformer.n_layer = 8
     p.transformer.n_head = 4

@@ -27,7 +27,7 @@ import numpy as np
 
 from dp_jax import diffusion, normalizer
 from dp_jax.models.transformer import TransformerDenoiser
-from dp_jax.models.unet1d import CONV_IMPLS, ConditionalUnet1D, int8_conv_kernels
+from dp_jax.models.unet1d import CONV_IMPLS, NORM_IMPLS, ConditionalUnet1D, int8_conv_kernels
 from dp_jax.models.vision import ResNet18Encoder, center_crop, random_crop
 
 Params = Any
@@ -100,11 +100,14 @@ class DiffusionPolicy:
         p = config.policy
         dtype = DTYPES[p.compute_dtype]
         if p.backbone == "unet":
-            conv_impl = p.unet.get("conv_impl", "im2col")  # runs saved before the option have none
-            if conv_impl not in CONV_IMPLS:
-                raise ValueError(
-                    f"config.policy.unet.conv_impl={conv_impl!r}: expected one of {', '.join(CONV_IMPLS)}"
-                )
+            conv_impl = p.unet.get("conv_impl", "im2col")  # runs saved before the options have none
+            norm_impl = p.unet.get("norm_impl", "flax")
+            for name, value, allowed in (
+                ("conv_impl", conv_impl, CONV_IMPLS),
+                ("norm_impl", norm_impl, NORM_IMPLS),
+            ):
+                if value not in allowed:
+                    raise ValueError(f"config.policy.unet.{name}={value!r}: expected one of {', '.join(allowed)}")
             denoiser = ConditionalUnet1D(
                 down_dims=tuple(p.unet.down_dims),
                 kernel_size=p.unet.kernel_size,
@@ -112,6 +115,7 @@ class DiffusionPolicy:
                 diffusion_step_embed_dim=p.unet.diffusion_step_embed_dim,
                 dtype=dtype,
                 conv_impl=conv_impl,
+                norm_impl=norm_impl,
             )
         elif p.backbone == "transformer":
             t = p.transformer

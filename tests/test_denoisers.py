@@ -13,6 +13,7 @@ import numpy as np
 import optax
 import pytest
 
+from configs import pusht
 from dp_jax.models.transformer import TransformerDenoiser, weight_decay_mask
 from dp_jax.models.unet1d import (
     CONV_IMPLS,
@@ -22,6 +23,7 @@ from dp_jax.models.unet1d import (
     mish,
     sinusoidal_embedding,
 )
+from dp_jax.policy import DiffusionPolicy
 
 # The CPU test box compiles RBG keys much faster than threefry; model init is
 # jitted for the same reason (one compile instead of one per parameter shape).
@@ -169,6 +171,35 @@ def test_unet_conv_impls_compute_the_same(small_unet):
     )
     with pytest.raises(ValueError, match="conv impl 'fft'"):
         model.clone(conv_impl="fft").apply(params, sample, t, cond)
+
+
+def test_unet_norm_impls_compute_the_same_output_and_gradients(small_unet):
+    """dot_sums' hand-written GroupNorm + Mish gradient is autodiff's of flax's GroupNorm and mish, on the same
+    parameters (GroupNorm's off its 1 / 0 init), up to float32 rounding; an unknown impl is refused by name."""
+    model, params, sample, cond, _ = small_unet
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.PRNGKey(4), len(leaves))
+    params = jax.tree.unflatten(tree, [v + 0.3 * jax.random.normal(k, v.shape) for v, k in zip(leaves, keys)])
+    t = jnp.array([3, 90])
+
+    def value_and_grad(m):
+        def loss(p, x):
+            return jnp.sum(jnp.sin(m.apply(p, x, t, cond)))
+
+        return jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(params, sample)
+
+    ours = value_and_grad(model.clone(norm_impl="dot_sums"))
+    reference = value_and_grad(model)
+    assert jax.tree.structure(ours) == jax.tree.structure(reference)
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(reference), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5 * np.abs(b).max())
+    norm_grads = ours[1][0]["params"]["down1_res0"]["block0"]["GroupNorm_0"]
+    assert np.abs(np.asarray(norm_grads["scale"])).min() > 0  # every channel's sum is there
+
+    config = pusht.get_config("smoke")
+    config.policy.unet.norm_impl = "batch"
+    with pytest.raises(ValueError, match="config.policy.unet.norm_impl='batch': expected one of flax, dot_sums"):
+        DiffusionPolicy.from_config(config, {}, 2)
 
 
 def test_unet_bf16_compute_keeps_f32_params():

@@ -1,4 +1,4 @@
-"""benchmarks/reduction_probe.py's hand-written GroupNorm + Mish backward against autodiff of the U-Net's block."""
+"""unet1d.group_norm_mish's GroupNorm + Mish backward (reduction_probe's block_dot_sums case) against autodiff."""
 
 import sys
 from pathlib import Path

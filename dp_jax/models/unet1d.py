@@ -202,19 +202,88 @@ class ConvTranspose1d(nn.Module):
         return _scale_and_bias(self, correlate1d(dilated, jnp.flip(kernel, axis=0), impl=self.conv_impl), bias)
 
 
+NORM_IMPLS = ("flax", "dot_sums")
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def group_norm_mish(x: jax.Array, scale: jax.Array, bias: jax.Array, groups: int, eps: float = 1e-5) -> jax.Array:
+    """mish(GroupNorm(groups)(x) * scale + bias) for x (B, T, C), scale and bias (C,): statistics over (T, C /
+    groups) in float32, output in x's dtype. Its gradient is written by hand so that the two per-channel sums over
+    the B*T rows (the scale and bias gradients) are matrix products with a matrix of ones, not XLA's column
+    reductions, which take time in proportion to the rows (benchmarks/NOTES.md, sessions 33 and 35: the whole
+    block's backward 60 -> 24 us at 256 x 16 x 256 on an H200)."""
+    xhat, _ = _group_stats(x, groups, eps)
+    return mish((xhat * scale + bias).astype(x.dtype))
+
+
+def _group_stats(x: jax.Array, groups: int, eps: float) -> tuple[jax.Array, jax.Array]:
+    """(x normalized per (example, group), float32 (B, T, C); 1 / std, (B, 1, groups, 1))."""
+    b, t, c = x.shape
+    xg = x.astype(jnp.float32).reshape(b, t, groups, c // groups)
+    mean = xg.mean((1, 3), keepdims=True)
+    rstd = jax.lax.rsqrt(jnp.square(xg - mean).mean((1, 3), keepdims=True) + eps)
+    return ((xg - mean) * rstd).reshape(x.shape), rstd
+
+
+def _group_norm_mish_fwd(x, scale, bias, groups, eps):
+    return group_norm_mish(x, scale, bias, groups, eps), (x, scale, bias)
+
+
+def _group_norm_mish_bwd(groups, eps, residuals, g):
+    x, scale, bias = residuals
+    b, t, c = x.shape
+    xhat, rstd = _group_stats(x, groups, eps)
+    _, dmish = mish_and_derivative((xhat * scale + bias).astype(x.dtype))
+    dy = (g * dmish).astype(x.dtype)
+    # Up to 16 rows of ones, each built from a column of g at run time: against a constant or a single row XLA
+    # turns the product back into a reduction (seen in the HLO). Row 0 of each product is the sum.
+    ones = (g.reshape(b * t, c)[:, :16] * 0 + 1).astype(x.dtype).T
+    dbias = jnp.dot(ones, dy.reshape(b * t, c), preferred_element_type=jnp.float32)[0]
+    dscale = jnp.dot(ones, (dy * xhat.astype(x.dtype)).reshape(b * t, c), preferred_element_type=jnp.float32)[0]
+    dxhat = (dy.astype(jnp.float32) * scale).reshape(b, t, groups, c // groups)
+    xg = xhat.reshape(dxhat.shape)
+    dx = rstd * (dxhat - dxhat.mean((1, 3), keepdims=True) - xg * (dxhat * xg).mean((1, 3), keepdims=True))
+    return dx.reshape(x.shape).astype(x.dtype), dscale.astype(scale.dtype), dbias.astype(bias.dtype)
+
+
+group_norm_mish.defvjp(_group_norm_mish_fwd, _group_norm_mish_bwd)
+
+
+class GroupNormMish(nn.Module):
+    """mish(GroupNorm(x)) by ``group_norm_mish``, with flax.linen.GroupNorm's parameters (scale ones, bias zeros,
+    float32), so a checkpoint loads into either implementation. (B, T, C) -> (B, T, C) in ``dtype``."""
+
+    num_groups: int = 8
+    epsilon: float = 1e-5
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        c = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
+        return group_norm_mish(x.astype(self.dtype), scale, bias, self.num_groups, self.epsilon)
+
+
 class Conv1dBlock(nn.Module):
-    """Conv1d(k, padding k//2) -> GroupNorm(n_groups) -> Mish. (B, T, C_in) -> (B, T, features)."""
+    """Conv1d(k, padding k//2) -> GroupNorm(n_groups) -> Mish. (B, T, C_in) -> (B, T, features).
+
+    norm_impl: "flax" (flax.linen.GroupNorm, then mish; autodiff's gradient) or "dot_sums" (GroupNormMish: the
+    same parameters, a hand-written gradient whose per-channel sums are matrix products)."""
 
     features: int
     kernel_size: int
     n_groups: int = 8
     dtype: Dtype = jnp.float32
     conv_impl: str = "im2col"
+    norm_impl: str = "flax"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         x = Conv1d(self.features, self.kernel_size, dtype=self.dtype, conv_impl=self.conv_impl)(x)
         # epsilon matches torch.nn.GroupNorm (Flax's default is 1e-6).
+        if self.norm_impl == "dot_sums":
+            return GroupNormMish(self.n_groups, 1e-5, self.dtype, name="GroupNorm_0")(x)
         x = nn.GroupNorm(num_groups=self.n_groups, epsilon=1e-5, dtype=self.dtype)(x)
         return mish(x)
 
@@ -232,12 +301,13 @@ class ConditionalResidualBlock1D(nn.Module):
     n_groups: int = 8
     dtype: Dtype = jnp.float32
     conv_impl: str = "im2col"
+    norm_impl: str = "flax"  # see Conv1dBlock
 
     @nn.compact
     def __call__(self, x: jax.Array, cond: jax.Array | None, film: jax.Array | None = None) -> jax.Array:
         """film: (B, 2 * features) precomputed ``cond_encoder(mish(cond))`` (then cond is not read), or None."""
         conv_block = functools.partial(
-            Conv1dBlock, self.features, self.kernel_size, self.n_groups, self.dtype, self.conv_impl
+            Conv1dBlock, self.features, self.kernel_size, self.n_groups, self.dtype, self.conv_impl, self.norm_impl
         )
         h = conv_block(name="block0")(x)
         if film is None:
@@ -273,6 +343,7 @@ class ConditionalUnet1D(nn.Module):
     diffusion_step_embed_dim: int = 256
     dtype: Dtype = jnp.float32
     conv_impl: str = "im2col"  # how the k-tap convolutions become GEMMs, see correlate1d
+    norm_impl: str = "flax"  # GroupNorm + Mish and its gradient, see Conv1dBlock
 
     def residual_blocks(self) -> list[tuple[str, int]]:
         """(name, channels) of every residual block, in call order."""
@@ -346,7 +417,7 @@ class ConditionalUnet1D(nn.Module):
 
         def res_block(features, name):
             block = ConditionalResidualBlock1D(
-                features, self.kernel_size, self.n_groups, self.dtype, self.conv_impl, name=name
+                features, self.kernel_size, self.n_groups, self.dtype, self.conv_impl, self.norm_impl, name=name
             )
             return lambda x: block(x, cond, films.get(name))
 
@@ -369,6 +440,7 @@ class ConditionalUnet1D(nn.Module):
             x = ConvTranspose1d(dim, 4, 2, 1, self.dtype, self.conv_impl, name=f"up{i}_upsample")(x)
 
         x = Conv1dBlock(
-            self.down_dims[0], self.kernel_size, self.n_groups, self.dtype, self.conv_impl, name="final_block"
-        )(x)
+            self.down_dims[0], self.kernel_size, self.n_groups, self.dtype, self.conv_impl, self.norm_impl,
+            name="final_block",
+        )(x)  # fmt: skip
         return Conv1d(action_dim, 1, dtype=self.dtype, name="final_conv")(x)
