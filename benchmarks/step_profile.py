@@ -49,7 +49,7 @@ _MISH_FNS = {"unet1d": unet1d.mish, "jax": jax.nn.mish}
 _NORM = flags.DEFINE_list(
     "norm",
     ["flax"],
-    "The U-Net's GroupNorm + Mish gradient, one row each: flax, dot_sums (config.policy.unet.norm_impl).",
+    "GroupNorm + Mish's (U-Net) or LayerNorm's (transformer) gradient, one row each: flax, dot_sums (norm_impl).",
 )
 
 
@@ -83,7 +83,7 @@ def profile(variant: str, dtype: str, mish: str, norm: str) -> dict:
     config = pusht.get_config(variant)
     config.dataset.path = dataset_path(variant)
     config.policy.compute_dtype = dtype
-    config.policy.unet.norm_impl = norm
+    config.policy.unet.norm_impl = config.policy.transformer.norm_impl = norm
     steps = _STEPS_PER_CALL.value
     config.train.num_steps = 100 * steps
     mesh = training.make_mesh()

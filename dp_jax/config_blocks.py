@@ -47,6 +47,9 @@ def policy(
     p.transformer.n_emb = 256
     p.transformer.p_drop_emb = 0.0
     p.transformer.p_drop_attn = p_drop_attn
+    # LayerNorm's gradient: "flax" (autodiff) or "dot_sums" (its scale and bias sums as matrix products,
+    # dp_jax.models.transformer.layer_norm; the same parameters). Not yet timed in a training step.
+    p.transformer.norm_impl = "flax"
     p.transformer.causal_attn = True
     p.compute_dtype = "float32"  # or "bfloat16": bf16 compute, fp32 master weights and EMA
     return p

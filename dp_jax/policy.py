@@ -119,6 +119,10 @@ class DiffusionPolicy:
             )
         elif p.backbone == "transformer":
             t = p.transformer
+            if t.get("norm_impl", "flax") not in NORM_IMPLS:
+                raise ValueError(
+                    f"config.policy.transformer.norm_impl={t.norm_impl!r}: expected one of {', '.join(NORM_IMPLS)}"
+                )
             denoiser = TransformerDenoiser(
                 horizon=config.horizon,
                 n_obs_steps=config.n_obs_steps,
@@ -129,6 +133,7 @@ class DiffusionPolicy:
                 p_drop_attn=t.p_drop_attn,
                 causal_attn=t.causal_attn,
                 dtype=dtype,
+                norm_impl=t.get("norm_impl", "flax"),
             )
         else:
             raise ValueError(

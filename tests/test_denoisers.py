@@ -410,3 +410,29 @@ def test_weight_decay_mask():
     np.testing.assert_allclose(new["pos_emb"], params["pos_emb"])
     np.testing.assert_allclose(new["ln_f"]["scale"], params["ln_f"]["scale"])
     np.testing.assert_allclose(new["head"]["kernel"], 0.9 * params["head"]["kernel"], rtol=1e-6)
+
+
+def test_transformer_norm_impls_compute_the_same_output_and_gradients():
+    """dot_sums' hand-written LayerNorm gradient is autodiff's of flax's LayerNorm, dropout on, on the same
+    parameters (LayerNorm's off its 1 / 0 init), up to float32 rounding."""
+    model, params, sample, cond, _ = small_transformer()
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.PRNGKey(5), len(leaves))
+    params = jax.tree.unflatten(tree, [v + 0.3 * jax.random.normal(k, v.shape) for v, k in zip(leaves, keys)])
+    t, rngs = jnp.array([4]), {"dropout": jax.random.key(3, impl="rbg")}
+
+    def value_and_grad(m):
+        def loss(p, x):
+            return jnp.sum(jnp.sin(3 * m.apply(p, x, t, cond, train=True, rngs=rngs)))
+
+        return jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(params, sample)
+
+    ours = value_and_grad(model.clone(norm_impl="dot_sums"))
+    reference = value_and_grad(model)
+    assert jax.tree.structure(ours) == jax.tree.structure(reference)
+    scale = max(np.abs(np.asarray(b)).max() for b in jax.tree.leaves(reference))  # some are ~0: the key biases
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(reference), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5 * scale)
+    assert np.abs(np.asarray(ours[1][0]["params"]["ln_f"]["scale"])).min() > 1e-3 * scale
+    with pytest.raises(ValueError, match="norm impl 'rms'"):
+        model.clone(norm_impl="rms").apply(params, sample, t, cond)

@@ -9,6 +9,7 @@ dropout=p_drop_attn)``.
 Parameters are always float32; ``dtype`` only sets the compute dtype.
 """
 
+import functools
 from functools import partial
 from typing import Any
 
@@ -16,7 +17,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from dp_jax.models.unet1d import mish, sinusoidal_embedding
+from dp_jax.models.unet1d import NORM_IMPLS, mish, sinusoidal_embedding
 
 Dtype = Any
 
@@ -28,8 +29,67 @@ def _dense(features: int, dtype: Dtype, name: str | None = None) -> nn.Dense:
     return nn.Dense(features, dtype=dtype, kernel_init=_normal_init, bias_init=nn.initializers.zeros, name=name)
 
 
-def _layer_norm(dtype: Dtype, name: str | None = None) -> nn.LayerNorm:
-    # epsilon matches torch.nn.LayerNorm (Flax's default is 1e-6).
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float = 1e-5) -> jax.Array:
+    """LayerNorm over the last axis of x (..., E) with scale and bias (E,): statistics in float32, output in x's
+    dtype. Its gradient is written by hand so that the scale and bias gradients, sums over every token, are
+    matrix products with a matrix of ones rather than XLA column reductions (which take time in proportion to
+    the rows: benchmarks/NOTES.md, sessions 33 and 35; inside the training scan XLA fused them with the dropout
+    masks into 230 us kernels)."""
+    xhat, _ = _token_stats(x, eps)
+    return (xhat * scale + bias).astype(x.dtype)
+
+
+def _token_stats(x: jax.Array, eps: float) -> tuple[jax.Array, jax.Array]:
+    """(x normalized over its last axis, float32; 1 / std, float32 (..., 1))."""
+    x32 = x.astype(jnp.float32)
+    mean = x32.mean(-1, keepdims=True)
+    rstd = jax.lax.rsqrt(jnp.square(x32 - mean).mean(-1, keepdims=True) + eps)
+    return (x32 - mean) * rstd, rstd
+
+
+def _layer_norm_fwd(x, scale, bias, eps):
+    return layer_norm(x, scale, bias, eps), (x, scale, bias)
+
+
+def _layer_norm_bwd(eps, residuals, g):
+    x, scale, bias = residuals
+    xhat, rstd = _token_stats(x, eps)
+    rows = g.reshape(-1, g.shape[-1])
+    # Up to 16 rows of ones, each built from a column of g at run time (against a constant or a single row XLA
+    # turns the product back into a reduction); row 0 of each product is the sum over the tokens.
+    ones = (rows[:, :16] * 0 + 1).T
+    dbias = jnp.dot(ones, rows, preferred_element_type=jnp.float32)[0]
+    dscale = jnp.dot(ones, (g * xhat.astype(g.dtype)).reshape(rows.shape), preferred_element_type=jnp.float32)[0]
+    dxhat = g.astype(jnp.float32) * scale
+    dx = rstd * (dxhat - dxhat.mean(-1, keepdims=True) - xhat * (dxhat * xhat).mean(-1, keepdims=True))
+    return dx.astype(x.dtype), dscale.astype(scale.dtype), dbias.astype(bias.dtype)
+
+
+layer_norm.defvjp(_layer_norm_fwd, _layer_norm_bwd)
+
+
+class LayerNormDotSums(nn.Module):
+    """``layer_norm`` with flax.linen.LayerNorm's parameters (scale ones, bias zeros, float32), so a checkpoint
+    loads into either implementation. (..., E) -> (..., E) in ``dtype``."""
+
+    epsilon: float = 1e-5
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        scale = self.param("scale", nn.initializers.ones, (x.shape[-1],), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (x.shape[-1],), jnp.float32)
+        return layer_norm(x, scale, bias, self.epsilon).astype(self.dtype)
+
+
+def _layer_norm(dtype: Dtype, name: str | None = None, norm_impl: str = "flax") -> nn.Module:
+    """LayerNorm, epsilon as torch.nn.LayerNorm's (Flax's default is 1e-6). norm_impl: "flax" (nn.LayerNorm,
+    autodiff's gradient) or "dot_sums" (LayerNormDotSums)."""
+    if norm_impl not in NORM_IMPLS:
+        raise ValueError(f"norm impl {norm_impl!r}: expected one of {', '.join(NORM_IMPLS)}")
+    if norm_impl == "dot_sums":
+        return LayerNormDotSums(1e-5, dtype, name=name)
     return nn.LayerNorm(epsilon=1e-5, dtype=dtype, name=name)
 
 
@@ -89,6 +149,7 @@ class DecoderLayer(nn.Module):
     n_head: int
     p_drop_attn: float = 0.3
     dtype: Dtype = jnp.float32
+    norm_impl: str = "flax"  # see _layer_norm
 
     @nn.compact
     def __call__(
@@ -103,11 +164,11 @@ class DecoderLayer(nn.Module):
         drop = lambda y: nn.Dropout(self.p_drop_attn)(y, deterministic=not train)
         attn = partial(MultiHeadAttention, self.n_head, self.p_drop_attn, self.dtype)
 
-        h = _layer_norm(self.dtype, "norm1")(x)
+        h = _layer_norm(self.dtype, "norm1", self.norm_impl)(x)
         x = x + drop(attn(name="self_attn")(h, h, tgt_mask, train))
-        h = _layer_norm(self.dtype, "norm2")(x)
+        h = _layer_norm(self.dtype, "norm2", self.norm_impl)(x)
         x = x + drop(attn(name="cross_attn")(h, memory, memory_mask, train))
-        h = _layer_norm(self.dtype, "norm3")(x)
+        h = _layer_norm(self.dtype, "norm3", self.norm_impl)(x)
         # torch's activation='gelu' is the exact (erf) GELU.
         h = drop(jax.nn.gelu(_dense(4 * embed, self.dtype, "linear1")(h), approximate=False))
         return x + drop(_dense(embed, self.dtype, "linear2")(h))
@@ -130,6 +191,7 @@ class TransformerDenoiser(nn.Module):
     p_drop_attn: float = 0.3
     causal_attn: bool = True
     dtype: Dtype = jnp.float32
+    norm_impl: str = "flax"  # LayerNorm's gradient, see _layer_norm
 
     @nn.compact
     def __call__(self, sample: jax.Array, timestep: jax.Array, cond: jax.Array, train: bool = False) -> jax.Array:
@@ -171,10 +233,10 @@ class TransformerDenoiser(nn.Module):
             memory_mask = t >= jnp.arange(n_cond)[None, :] - 1  # (T, 1 + To)
 
         for i in range(self.n_layer):
-            x = DecoderLayer(self.n_head, self.p_drop_attn, self.dtype, name=f"layer{i}")(
+            x = DecoderLayer(self.n_head, self.p_drop_attn, self.dtype, self.norm_impl, name=f"layer{i}")(
                 x, memory, tgt_mask, memory_mask, train
             )
-        x = _layer_norm(self.dtype, "ln_f")(x)
+        x = _layer_norm(self.dtype, "ln_f", self.norm_impl)(x)
         return _dense(action_dim, self.dtype, "head")(x)
 
 
