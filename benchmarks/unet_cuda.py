@@ -127,7 +127,7 @@ def main(argv):
         "commit": FLAGS.commit,
         "date": time.strftime("%Y-%m-%d"),
         "what": "one batch-1 denoising step of the two-view image U-Net (512/1024/2048, T=16, 10-dim actions); "
-        "XLA: 16 steps in a lax.scan, ms per step; CUDA: 16 steps of unet_cuda.cu's 35 launches (and the arena's "
+        "XLA: 16 steps in a lax.scan, ms per step; CUDA: 16 steps of dp_jax/unet_kernels.cu's 35 launches (and the arena's "
         "zeroing) replayed as one CUDA graph, ms per step (pdl_: with programmatic dependent launches). rel_err: |out - ref| / |ref| against the float64 NumPy plan "
         "with the same (for int8: dequantized) weights",
         "rows": [],

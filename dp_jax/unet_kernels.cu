@@ -1,4 +1,4 @@
-// One convolution of the batch-1 U-Net denoising step (benchmarks/unet_cuda.py): a split-K tensor-core product
+// One convolution of the batch-1 U-Net denoising step (dp_jax/unet_kernels.py): a split-K tensor-core product
 // whose prologue builds its own input slice.
 //
 // Every activation is a float32 (16, C) buffer of sums (rows at or past the layer's length are zero). A block owns
@@ -19,7 +19,7 @@ template <> struct WeightType<true> { using type = signed char; };
 
 // PADR (shared rows before input row 0), AROWS (shared input rows), STAGES (weight tiles in flight per block),
 // MAXK (taps at most), SRC_LEN and the D_* indices of the description row come from the host
-// (unet_cuda.cuda_defines), which prepends them to this source.
+// (unet_kernels.cuda_defines), which prepends them to this source.
 
 // The PTX the kernels use, in helpers that tests/cuda_emulation/emulation.h replaces to run this file on the CPU.
 #ifndef UNET_CUDA_EMULATION

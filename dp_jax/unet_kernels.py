@@ -192,7 +192,7 @@ def run_plan(plan: list[Launch], params: dict, films: dict, sample: np.ndarray) 
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# The GPU side (CuPy): the kernels of unet_cuda.cu driven by a plan, checked against run_plan and timed.
+# The GPU side (CuPy): the kernels of unet_kernels.cu driven by a plan.
 
 # The kernels' layout, prepended to unet_kernels.cu as #defines (cuda_defines). PADR: shared rows before input row 0
 # (the most negative tap offset, -2 at k = 5); AROWS: shared input rows, PADR + in_stride * 15 + the largest offset

@@ -1,4 +1,4 @@
-// Just enough of CUDA to run benchmarks/unet_cuda.cu on the CPU with g++ (C++20), for tests: one std::thread per
+// Just enough of CUDA to run dp_jax/unet_kernels.cu on the CPU with g++ (C++20), for tests: one std::thread per
 // CUDA thread, the blocks of a launch one after another (so a function's static arrays are its block's shared
 // memory), std::barrier for __syncthreads and __syncwarp, warp shuffles through a per-warp exchange, WMMA fragments
 // as whole 16x16 float tiles that each thread of a warp computes alike, bf16 rounded to nearest even, and cp.async
