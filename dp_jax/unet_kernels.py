@@ -7,7 +7,9 @@ weights (benchmarks/NOTES.md: ~110-130 XLA kernels a step, weights at ~55% of th
 the 35 convolutions of the two-view image U-Net is one launch that builds its own input while its first weight
 tiles are in flight: GroupNorm statistics of the groups it reads, normalization, Mish, FiLM and the residual add,
 all from the float32 sums that earlier launches left behind. Its blocks split the input channels (split-K) and add
-their partial products into the output with atomics, so no launch waits on a separate reduction.
+their partial products into the output with atomics, so no launch waits on a separate reduction. Measured on an
+H200 (benchmarks/NOTES.md, session 35): correct to 2.5-4.8e-3 per launch, and a step that ties XLA's (0.372
+against 0.373 ms with 4 tile buffers and PDL); the 2048-channel convolutions stream at only ~2 TB/s.
 
 `unet_plan` lists the launches for a U-Net config (the same lazy-input bookkeeping the kernels follow), and
 `run_plan` executes that list with NumPy in float64: tests check it against the Flax module, and the kernels
