@@ -177,7 +177,7 @@ def main(argv):
                     xla_actions = None
                     for backend in [b for b in _BACKENDS.value if b == "xla" or kernels]:
                         exported = ExportedPolicy(out, backend=backend)
-                        actions = [exported(o, k) for o, k in check]
+                        actions = [exported(o, k) for o, k in check] if kernels else None  # to compare backends
                         ms = time_calls(exported, random_obs(obs_spec, 1, n_obs, rng), _CALLS.value)
                         row = {
                             "backend": backend,

@@ -59,3 +59,34 @@ def write_untrained_checkpoint():
         return workdir
 
     return write
+
+
+@pytest.fixture(scope="session")
+def smoke_unet_policy():
+    """Factory: (down_dims=None) -> (policy, params, rng) of the Push-T smoke config's U-Net policy (20 low-dim
+    observations, 2-dim actions, uniform statistics over the 512-pixel workspace), every parameter moved off its
+    init (GroupNorm's 1 / 0 included), so that each term of the network shows in a comparison; rng: the NumPy
+    generator that drew the statistics, for the test's observations."""
+    import jax.numpy as jnp
+
+    from configs import pusht
+    from dp_jax import normalizer
+    from dp_jax.policy import DiffusionPolicy
+
+    def make(down_dims=None):
+        config = pusht.get_config("smoke")
+        if down_dims is not None:
+            config.policy.unet.down_dims = down_dims
+        rng = np.random.default_rng(0)
+        stats = {
+            "obs": normalizer.fit_limits(rng.uniform(0, 512, (50, 20))),
+            "action": normalizer.fit_limits(rng.uniform(0, 512, (50, 2))),
+        }
+        policy = DiffusionPolicy.from_config(config, stats, action_dim=2)
+        params = policy.init(jax.random.PRNGKey(0), {"obs": jnp.zeros((1, 2, 20))})
+        leaves, tree = jax.tree.flatten(params)
+        keys = jax.random.split(jax.random.PRNGKey(3), len(leaves))
+        params = jax.tree.unflatten(tree, [v + 0.1 * jax.random.normal(k, v.shape) for v, k in zip(leaves, keys)])
+        return policy, params, rng
+
+    return make

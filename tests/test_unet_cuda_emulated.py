@@ -82,26 +82,12 @@ def test_int8_ddim_steps_match_the_plan_with_dequantized_kernels():
     assert np.abs(x - sample).max() > 0.1  # the steps moved the sample
 
 
-def test_runtime_kernel_backend_gives_the_exported_functions_actions(tmp_path):
+def test_runtime_kernel_backend_gives_the_exported_functions_actions(tmp_path, smoke_unet_policy):
     """An artifact exported with unet_kernels: its DDIM loop on the (emulated) kernels against its XLA function."""
-    from configs import pusht
-    from dp_jax import normalizer
     from dp_jax.export import write_artifact
-    from dp_jax.policy import DiffusionPolicy
     from dp_jax.runtime import ArtifactError, ExportedPolicy
 
-    config = pusht.get_config("smoke")
-    config.policy.unet.down_dims = (16, 32)
-    rng = np.random.default_rng(0)
-    stats = {
-        "obs": normalizer.fit_limits(rng.uniform(0, 512, (50, 20))),
-        "action": normalizer.fit_limits(rng.uniform(0, 512, (50, 2))),
-    }
-    policy = DiffusionPolicy.from_config(config, stats, action_dim=2)
-    params = policy.init(jax.random.PRNGKey(0), {"obs": jnp.zeros((1, 2, 20))})
-    leaves, tree = jax.tree.flatten(params)
-    keys = jax.random.split(jax.random.PRNGKey(3), len(leaves))
-    params = jax.tree.unflatten(tree, [v + 0.1 * jax.random.normal(k, v.shape) for v, k in zip(leaves, keys)])
+    policy, params, rng = smoke_unet_policy((16, 32))
     out = write_artifact(policy, params, "pusht", {"obs": ((20,), "float32")}, tmp_path / "p", "ddim", 3,
                          platforms=("cpu",), unet_kernels=True)  # fmt: skip
 

@@ -2,7 +2,6 @@
 plan steps and the ddim_update formula, in float64 NumPy: the policy's own predict_action."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -13,18 +12,8 @@ from dp_jax.policy import DiffusionPolicy
 from dp_jax.unet_kernels import ROWS, run_plan, unet_plan
 
 
-def test_prelude_then_plan_steps_is_predict_action():
-    config = pusht.get_config("smoke")  # a (32, 64, 128) U-Net over Tp = 16, low-dim observations
-    rng = np.random.default_rng(0)
-    stats = {
-        "obs": normalizer.fit_limits(rng.uniform(0, 512, (50, 20))),
-        "action": normalizer.fit_limits(rng.uniform(0, 512, (50, 2))),
-    }
-    policy = DiffusionPolicy.from_config(config, stats, action_dim=2)
-    params = policy.init(jax.random.PRNGKey(0), {"obs": jnp.zeros((1, 2, 20))})
-    leaves, tree = jax.tree.flatten(params)  # every parameter off its init, GroupNorm's 1 / 0 included
-    keys = jax.random.split(jax.random.PRNGKey(3), len(leaves))
-    params = jax.tree.unflatten(tree, [v + 0.1 * jax.random.normal(k, v.shape) for v, k in zip(leaves, keys)])
+def test_prelude_then_plan_steps_is_predict_action(smoke_unet_policy):
+    policy, params, rng = smoke_unet_policy()  # a (32, 64, 128) U-Net over Tp = 16, low-dim observations
     obs = {"obs": rng.uniform(0, 512, (1, 2, 20)).astype(np.float32)}
     key_data = np.array([0, 5], np.uint32)
 

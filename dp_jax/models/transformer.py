@@ -17,7 +17,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from dp_jax.models.unet1d import NORM_IMPLS, mish, sinusoidal_embedding
+from dp_jax.models.unet1d import NORM_IMPLS, channel_sums_as_gemms, mish, sinusoidal_embedding
 
 Dtype = Any
 
@@ -55,12 +55,7 @@ def _layer_norm_fwd(x, scale, bias, eps):
 def _layer_norm_bwd(eps, residuals, g):
     x, scale, bias = residuals
     xhat, rstd = _token_stats(x, eps)
-    rows = g.reshape(-1, g.shape[-1])
-    # Up to 16 rows of ones, each built from a column of g at run time (against a constant or a single row XLA
-    # turns the product back into a reduction); row 0 of each product is the sum over the tokens.
-    ones = (rows[:, :16] * 0 + 1).T
-    dbias = jnp.dot(ones, rows, preferred_element_type=jnp.float32)[0]
-    dscale = jnp.dot(ones, (g * xhat.astype(g.dtype)).reshape(rows.shape), preferred_element_type=jnp.float32)[0]
+    dbias, dscale = channel_sums_as_gemms(g, g * xhat.astype(g.dtype))
     dxhat = g.astype(jnp.float32) * scale
     dx = rstd * (dxhat - dxhat.mean(-1, keepdims=True) - xhat * (dxhat * xhat).mean(-1, keepdims=True))
     return dx.astype(x.dtype), dscale.astype(scale.dtype), dbias.astype(bias.dtype)

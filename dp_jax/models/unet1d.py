@@ -225,6 +225,16 @@ def _group_stats(x: jax.Array, groups: int, eps: float) -> tuple[jax.Array, jax.
     return ((xg - mean) * rstd).reshape(x.shape), rstd
 
 
+def channel_sums_as_gemms(*arrays: jax.Array) -> list[jax.Array]:
+    """Each (..., C) array summed over all but its last axis, (C,) float32, as a matrix product with rows of ones
+    (the norms' scale and bias gradients; XLA's column reductions take time in proportion to the rows). The ones
+    are up to 16 rows, each built at run time from a column of the first array: against a constant or a single row
+    XLA turns the product back into a reduction (seen in the HLO). Row 0 of each product is the sum."""
+    first = arrays[0].reshape(-1, arrays[0].shape[-1])
+    ones = (first[:, :16] * 0 + 1).T
+    return [jnp.dot(ones, a.reshape(first.shape), preferred_element_type=jnp.float32)[0] for a in arrays]
+
+
 def _group_norm_mish_fwd(x, scale, bias, groups, eps):
     return group_norm_mish(x, scale, bias, groups, eps), (x, scale, bias)
 
@@ -235,11 +245,7 @@ def _group_norm_mish_bwd(groups, eps, residuals, g):
     xhat, rstd = _group_stats(x, groups, eps)
     _, dmish = mish_and_derivative((xhat * scale + bias).astype(x.dtype))
     dy = (g * dmish).astype(x.dtype)
-    # Up to 16 rows of ones, each built from a column of g at run time: against a constant or a single row XLA
-    # turns the product back into a reduction (seen in the HLO). Row 0 of each product is the sum.
-    ones = (g.reshape(b * t, c)[:, :16] * 0 + 1).astype(x.dtype).T
-    dbias = jnp.dot(ones, dy.reshape(b * t, c), preferred_element_type=jnp.float32)[0]
-    dscale = jnp.dot(ones, (dy * xhat.astype(x.dtype)).reshape(b * t, c), preferred_element_type=jnp.float32)[0]
+    dbias, dscale = channel_sums_as_gemms(dy, dy * xhat.astype(x.dtype))
     dxhat = (dy.astype(jnp.float32) * scale).reshape(b, t, groups, c // groups)
     xg = xhat.reshape(dxhat.shape)
     dx = rstd * (dxhat - dxhat.mean((1, 3), keepdims=True) - xg * (dxhat * xg).mean((1, 3), keepdims=True))
