@@ -39,8 +39,9 @@ def policy(
     p.unet.conv_impl = "im2col"
     # GroupNorm + Mish's gradient: "flax" (autodiff) or "dot_sums" (its per-channel sums as matrix products,
     # dp_jax.models.unet1d.group_norm_mish; the same parameters). On an H200 the block backward alone was 2.5x
-    # faster at 4096 rows (benchmarks/NOTES.md, session 35); the training step is not yet timed with it.
-    p.unet.norm_impl = "flax"
+    # faster at 4096 rows, and in the bf16 training scan the Push-T keypoint step 1.29x (4.11 -> 3.17 ms) and the
+    # image step 1.02x (benchmarks/NOTES.md, session 36).
+    p.unet.norm_impl = "dot_sums"
     p.transformer = ml_collections.ConfigDict()
     p.transformer.n_layer = 8
     p.transformer.n_head = 4
@@ -48,8 +49,9 @@ def policy(
     p.transformer.p_drop_emb = 0.0
     p.transformer.p_drop_attn = p_drop_attn
     # LayerNorm's gradient: "flax" (autodiff) or "dot_sums" (its scale and bias sums as matrix products,
-    # dp_jax.models.transformer.layer_norm; the same parameters). Not yet timed in a training step.
-    p.transformer.norm_impl = "flax"
+    # dp_jax.models.transformer.layer_norm; the same parameters). On an H200 the bf16 keypoint transformer step in
+    # its training scan 1.61x faster (5.17 -> 3.21 ms; benchmarks/NOTES.md, session 36).
+    p.transformer.norm_impl = "dot_sums"
     p.transformer.causal_attn = True
     p.compute_dtype = "float32"  # or "bfloat16": bf16 compute, fp32 master weights and EMA
     return p
