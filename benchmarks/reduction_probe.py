@@ -12,7 +12,7 @@ case below is one such computation on a bf16 (B, T, C) activation, timed alone a
                  f32 multiply and a reduction)
   block_jax_mish GroupNorm(8) -> Mish forward and the gradient of h, scale and bias, as autodiff gives it
   block_unet1d_mish  the same with dp_jax's one-exp Mish (unet1d.mish) instead of jax.nn.mish
-  block_dot_sums the same gradients from unet1d.group_norm_mish, whose hand-written backward makes the
+  block_dot_sums the same gradients from unet1d.group_norm_act, whose hand-written backward makes the
                  per-channel sums over B*T GEMMs with a (16, B*T) matrix of ones (session 33's probe: XLA's column sums take time in proportion
                  to the rows, ~4 us per 1000 rows whatever C, so a (4096, 256) sum is 8x a copy of it)
 For each: device time per call (sum of its kernels' traced time), kernels per call, the bytes h and the gradient
@@ -62,9 +62,11 @@ def block_vjp(activation):
 
 
 def block_vjp_dot_sums(h, g, params):
-    """block_vjp's gradients from unet1d.group_norm_mish (config.policy.unet.norm_impl = "dot_sums")."""
+    """block_vjp's gradients from unet1d.group_norm_act (config.policy.unet.norm_impl = "dot_sums")."""
     p = params["params"]
-    _, pullback = jax.vjp(lambda s, b, x: unet1d.group_norm_mish(x, s, b, 8), p["scale"], p["bias"], h)
+    _, pullback = jax.vjp(
+        lambda s, b, x: unet1d.group_norm_act(x, s, b, 8, 1e-5, "mish"), p["scale"], p["bias"], h
+    )
     ds, db, dh = pullback(g)
     return {"params": {"bias": db, "scale": ds}}, dh
 

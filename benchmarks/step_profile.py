@@ -2,7 +2,7 @@ r"""Where a training step's time goes: the whole step against its parts, and how
 
   XLA_FLAGS=... python benchmarks/step_profile.py --dataset_dir=.carry --variants=keypoint --dtypes=bfloat16 \
       [--parts=scan,single,grad,update] [--steps_per_call=50] [--conv=xla|matmul] [--mish=unet1d,jax] [--norm=flax,dot_sums] \
-      [--out=profile.json]
+      [--encoder_norm=flax,dot_sums] [--out=profile.json]
 
 For each variant it times (ms per optimizer step, steady state, median of --repeats):
   scan        the training step as `dp_jax.train` runs it: config.train.steps_per_call steps in one lax.scan
@@ -48,8 +48,13 @@ _MISH = flags.DEFINE_list(
 _MISH_FNS = {"unet1d": unet1d.mish, "jax": jax.nn.mish}
 _NORM = flags.DEFINE_list(
     "norm",
-    ["flax"],
+    ["dot_sums"],
     "GroupNorm + Mish's (U-Net) or LayerNorm's (transformer) gradient, one row each: flax, dot_sums (norm_impl).",
+)
+_ENCODER_NORM = flags.DEFINE_list(
+    "encoder_norm",
+    ["flax"],
+    "The ResNets' GroupNorm gradient (image variants), one row each: flax, dot_sums (encoder_norm_impl).",
 )
 
 
@@ -79,11 +84,12 @@ def median_ms(fn, repeats: int, steps: int) -> float:
     return statistics.median(times)
 
 
-def profile(variant: str, dtype: str, mish: str, norm: str) -> dict:
+def profile(variant: str, dtype: str, mish: str, norm: str, encoder_norm: str) -> dict:
     config = pusht.get_config(variant)
     config.dataset.path = dataset_path(variant)
     config.policy.compute_dtype = dtype
     config.policy.unet.norm_impl = config.policy.transformer.norm_impl = norm
+    config.policy.encoder_norm_impl = encoder_norm
     steps = _STEPS_PER_CALL.value
     config.train.num_steps = 100 * steps
     mesh = training.make_mesh()
@@ -99,6 +105,7 @@ def profile(variant: str, dtype: str, mish: str, norm: str) -> dict:
         "conv": _CONV.value,
         "mish": mish,
         "norm": norm,
+        "encoder_norm": encoder_norm,
         "batch_size": config.train.batch_size,
     }
 
@@ -179,7 +186,7 @@ def profile(variant: str, dtype: str, mish: str, norm: str) -> dict:
                     seen = f"{k['bytes'] / 1e6:8.1f} MB {k['gb_per_s']:6.0f} GB/s <- {k['operand_types']}"
                 print(f"    {k['us']:8.1f} us x{k['count']:<5d} {k['name'][:48]:48s} {seen[:150]}")
         print(
-            f"{variant:22s} {dtype:9s} {_CONV.value:6s} {mish:6s} {norm:8s} {part:7s} {ms:8.3f} ms/step  "
+            f"{variant:22s} {dtype:9s} {_CONV.value:6s} {mish:6s} {norm:8s} {encoder_norm:8s} {part:7s} {ms:8.3f} ms/step  "
             f"{row[part]['kernels']['kernels']} kernels (modeled {row[part]['kernels']['modeled_ms']:.2f} ms)",
             flush=True,
         )
@@ -194,9 +201,10 @@ def main(argv):
     for name in _MISH.value:
         if name not in _MISH_FNS:
             raise app.UsageError(f"--mish: unknown {name!r}; expected one of {', '.join(_MISH_FNS)}")
-    for variant, dtype, mish, norm in itertools.product(_VARIANTS.value, _DTYPES.value, _MISH.value, _NORM.value):
+    combinations = itertools.product(_VARIANTS.value, _DTYPES.value, _MISH.value, _NORM.value, _ENCODER_NORM.value)
+    for variant, dtype, mish, norm, encoder_norm in combinations:
         unet1d.mish = _MISH_FNS[mish]  # looked up when the U-Net is traced
-        result["rows"].append(profile(variant, dtype, mish, norm))
+        result["rows"].append(profile(variant, dtype, mish, norm, encoder_norm))
         if _OUT.value:  # after every row, so a run cut off by its time limit keeps the rows it measured
             train.write_json_atomic(Path(_OUT.value), result)
 

@@ -38,7 +38,7 @@ def policy(
     # the int8 one and the training step no faster (benchmarks/NOTES.md, session 28).
     p.unet.conv_impl = "im2col"
     # GroupNorm + Mish's gradient: "flax" (autodiff) or "dot_sums" (its per-channel sums as matrix products,
-    # dp_jax.models.unet1d.group_norm_mish; the same parameters). On an H200 the block backward alone was 2.5x
+    # dp_jax.models.unet1d.group_norm_act; the same parameters). On an H200 the block backward alone was 2.5x
     # faster at 4096 rows, and in the bf16 training scan the Push-T keypoint step 1.29x (4.11 -> 3.17 ms) and the
     # image step 1.02x (benchmarks/NOTES.md, session 36).
     p.unet.norm_impl = "dot_sums"
@@ -53,6 +53,9 @@ def policy(
     # its training scan 1.61x faster (5.17 -> 3.21 ms; benchmarks/NOTES.md, session 36).
     p.transformer.norm_impl = "dot_sums"
     p.transformer.causal_attn = True
+    # The ResNets' GroupNorm gradient: "flax" (autodiff) or "dot_sums" (dp_jax.models.unet1d.group_norm_act, as the
+    # U-Net's; the same parameters). Not yet timed in a training step.
+    p.encoder_norm_impl = "flax"
     p.compute_dtype = "float32"  # or "bfloat16": bf16 compute, fp32 master weights and EMA
     return p
 

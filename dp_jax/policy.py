@@ -45,9 +45,12 @@ class PolicyNet(nn.Module):
     image_keys: tuple[str, ...] = ()
     lowdim_keys: tuple[str, ...] = ()
     dtype: Any = jnp.float32
+    encoder_norm_impl: str = "flax"  # the ResNets' GroupNorm gradient (vision.ResNet18Encoder.norm_impl)
 
     def setup(self):
-        self.encoders = {k: ResNet18Encoder(dtype=self.dtype) for k in self.image_keys}
+        self.encoders = {
+            k: ResNet18Encoder(dtype=self.dtype, norm_impl=self.encoder_norm_impl) for k in self.image_keys
+        }
 
     @property
     def flat_condition(self) -> bool:
@@ -139,8 +142,17 @@ class DiffusionPolicy:
             raise ValueError(
                 f"config.policy.backbone: unknown backbone {p.backbone!r} (use 'unet' or 'transformer')"
             )
+        encoder_norm_impl = p.get("encoder_norm_impl", "flax")
+        if encoder_norm_impl not in NORM_IMPLS:
+            raise ValueError(
+                f"config.policy.encoder_norm_impl={encoder_norm_impl!r}: expected one of {', '.join(NORM_IMPLS)}"
+            )
         net = PolicyNet(
-            denoiser=denoiser, image_keys=tuple(p.image_keys), lowdim_keys=tuple(p.lowdim_keys), dtype=dtype
+            denoiser=denoiser,
+            image_keys=tuple(p.image_keys),
+            lowdim_keys=tuple(p.lowdim_keys),
+            dtype=dtype,
+            encoder_norm_impl=encoder_norm_impl,
         )
         d = config.diffusion
         return cls(

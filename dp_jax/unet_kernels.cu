@@ -61,7 +61,7 @@ __device__ void conv_body(const long long* __restrict__ desc) {
 
   const long long* __restrict__ d = desc;
   const Weight* w = ptr<const Weight>(d, D_W);
-  const int cin = val(d, D_CIN), cin_pad = val(d, D_CIN_PAD), cout = val(d, D_COUT), cout_pad = val(d, D_COUT_PAD);
+  const int cin = val(d, D_CIN), cin_pad = val(d, D_CIN_PAD), cout = val(d, D_COUT);
   const int k = val(d, D_K), t_in = val(d, D_TIN), t_out = val(d, D_TOUT), k_slice = val(d, D_KSLICE);
   const int ald = k_slice + 16;  // shared row pitch of the input slice
   __nv_bfloat16* As = reinterpret_cast<__nv_bfloat16*>(smem);
@@ -69,12 +69,17 @@ __device__ void conv_body(const long long* __restrict__ desc) {
   signed char* Qs = reinterpret_cast<signed char*>(Bs + MAXK * 16 * BLD);
   const int n0 = blockIdx.x * NTILE, gc0 = blockIdx.y * k_slice, chunks = k_slice / 16;
 
+  // The weights are stored tile by tile (CudaStep.pack_tiles): the (k, 16, NTILE) tile of column tile blockIdx.x
+  // and input chunk c starts at element (blockIdx.x * cin_pad / 16 + c) * k * 16 * NTILE, so a stage is one
+  // contiguous read and a block streams one contiguous range.
+  const Weight* w_block = w + (static_cast<size_t>(blockIdx.x) * (cin_pad / 16) + gc0 / 16) * k * 16 * NTILE;
   auto load_stage = [&](int chunk, int buf) {
     constexpr int PER = 16 / sizeof(Weight), PIECES = NTILE / PER;  // 16-byte pieces per tile row
     const int total = k * 16 * PIECES;
+    const Weight* tile = w_block + static_cast<size_t>(chunk) * total * PER;
     for (int i = threadIdx.x; i < total; i += blockDim.x) {
       const int row = i / PIECES, piece = i % PIECES, j = row / 16, r = row % 16;
-      const Weight* g = w + (static_cast<size_t>(j) * cin_pad + gc0 + chunk * 16 + r) * cout_pad + n0 + piece * PER;
+      const Weight* g = tile + i * PER;
       if constexpr (INT8)
         cp_async16(Qs + ((buf * MAXK + j) * 16 + r) * QLD + piece * PER, g);
       else

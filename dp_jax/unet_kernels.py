@@ -211,7 +211,6 @@ FIELDS = [
     "CIN",
     "CIN_PAD",
     "COUT",
-    "COUT_PAD",
     "K",
     "TIN",
     "TOUT",
@@ -258,6 +257,15 @@ def k_slice_for(launch: Launch, target_blocks: int) -> int:
     n_tiles = round_up(launch.c_out, 16) // (16 * warps_for(launch.c_out))
     options = [k for k in range(16, 513, 16) if all(w % k == 0 for w in widths)]
     return min(options, key=lambda k: abs(np.log(n_tiles * sum(widths) / k / target_blocks)))
+
+
+def pack_tiles(kernel: np.ndarray, n_tile: int) -> np.ndarray:
+    """(k, C_in, C_out) -> (C_out / n_tile, C_in / 16, k, 16, n_tile), C_in a multiple of 16 and C_out of n_tile:
+    each block's weight tile for one chunk of 16 input channels (all k taps) contiguous, and the chunks of a column
+    tile one after another, so a block's weights are one contiguous range of memory."""
+    k, c_in, c_out = kernel.shape
+    tiles = kernel.reshape(k, c_in // 16, 16, c_out // n_tile, n_tile)
+    return np.ascontiguousarray(tiles.transpose(3, 1, 0, 2, 4))
 
 
 def smem_bytes(nw: int, k_slice: int, int8: bool, stages: int = STAGES) -> int:
@@ -334,12 +342,12 @@ class CudaStep:
                 (k, round_up(c_in, 16), round_up(c_out, 16 * nw)), kernel.dtype if int8 else np.float32
             )
             padded[:, :c_in, :c_out] = kernel
-            w = cp.asarray(padded if int8 else padded.astype(ml_dtypes.bfloat16).view(np.uint16))
-            self.weights.append((w, f32(p["bias"]), f32(p["kernel_scale"]) if int8 else None))
+            tiles = pack_tiles(padded if int8 else padded.astype(ml_dtypes.bfloat16).view(np.uint16), 16 * nw)
+            self.weights.append((cp.asarray(tiles), f32(p["bias"]), f32(p["kernel_scale"]) if int8 else None))
             k_slice = k_slice_for(launch, target_blocks)
             grid = (padded.shape[2] // (16 * nw), padded.shape[1] // k_slice)
             self.grids.append(
-                ((nw, int8), grid, smem_bytes(nw, k_slice, int8, stages), k_slice, kernel.size * w.itemsize)
+                ((nw, int8), grid, smem_bytes(nw, k_slice, int8, stages), k_slice, kernel.size * tiles.itemsize)
             )
             for src in launch.sources:
                 if src.norm:
@@ -355,7 +363,7 @@ class CudaStep:
         ptr = lambda a: 0 if a is None else a.data.ptr
         rows = []
         for launch, (w, bias, scale), (_, _, _, k_slice, _) in zip(self.plan, self.weights, self.grids):
-            k, cin_pad, cout_pad = w.shape
+            _, chunks, k, _, _ = w.shape  # pack_tiles: (C_out / N_t, C_in / 16, k, 16, N_t)
             d = np.zeros(DESC_LEN, np.int64)
             for i, s in enumerate(launch.sources):
                 gamma, beta = self.norms[s.norm] if s.norm else (None, None)
@@ -368,8 +376,8 @@ class CudaStep:
             d[D["W"]], d[D["BIAS"]], d[D["OUT"]] = ptr(w), ptr(bias), ptr(self.buffers[launch.out])
             d[D["SCALE"]] = ptr(scale)
             d[D["SAVE"]] = ptr(self.buffers[launch.save]) if launch.save else 0
-            d[D["NSRC"]], d[D["CIN"]], d[D["CIN_PAD"]], d[D["COUT"]], d[D["COUT_PAD"]] = (
-                len(launch.sources), launch.c_in, cin_pad, launch.c_out, cout_pad)  # fmt: skip
+            d[D["NSRC"]], d[D["CIN"]], d[D["CIN_PAD"]], d[D["COUT"]] = (
+                len(launch.sources), launch.c_in, 16 * chunks, launch.c_out)  # fmt: skip
             d[D["K"]], d[D["TIN"]], d[D["TOUT"]] = k, launch.t_in, launch.t_out
             d[D["IN_STRIDE"]], d[D["OUT_STRIDE"]], d[D["KSLICE"]], d[D["NGROUPS"]] = (
                 launch.in_stride, launch.out_stride, k_slice, 8)  # fmt: skip
@@ -461,11 +469,12 @@ class CudaSampler:
     plan: unet_plan's launches; params: the denoiser's nested parameters (bf16-able float kernels, or int8 with
     kernel_scale); film_widths: {block: 2 C} in the column order of the films given to __call__; ddim: (S, 5)
     ddim_coefficients; sample_shape: (Tp, Da); target_blocks: grid size to aim each launch at (k_slice_for);
-    pdl: programmatic dependent launches between the graph's kernels.
+    pdl: programmatic dependent launches between the graph's kernels (on an H200 they took back ~45 of the ~55
+    us a step that dependent launches cost; benchmarks/NOTES.md, session 35).
     """
 
     def __init__(self, plan, params, film_widths: dict, ddim: np.ndarray, sample_shape, target_blocks: int = 264,
-                 pdl: bool = False):  # fmt: skip
+                 pdl: bool = True):  # fmt: skip
         import cupy as cp
 
         self.cp = cp

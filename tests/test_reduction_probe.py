@@ -1,4 +1,4 @@
-"""unet1d.group_norm_mish's GroupNorm + Mish backward (reduction_probe's block_dot_sums case) against autodiff."""
+"""unet1d.group_norm_act's GroupNorm + Mish backward (reduction_probe's block_dot_sums case) against autodiff."""
 
 import sys
 from pathlib import Path

@@ -56,6 +56,17 @@ def test_k_slices_divide_every_source():
             assert all(unet_kernels.round_up(s.channels, 16) % k == 0 for s in launch.sources)
 
 
+def test_packed_tiles_put_each_blocks_chunk_in_one_contiguous_range():
+    """Element (j, c, n) of a (k, C_in, C_out) kernel lands at flat index
+    ((n // N_t * C_in / 16 + c // 16) * k + j) * 16 * N_t + (c % 16) * N_t + n % N_t, as unet_kernels.cu reads it."""
+    k, c_in, c_out, n_tile = 3, 48, 64, 32
+    kernel = np.arange(k * c_in * c_out).reshape(k, c_in, c_out)
+    flat = unet_kernels.pack_tiles(kernel, n_tile).ravel()
+    j, c, n = np.meshgrid(np.arange(k), np.arange(c_in), np.arange(c_out), indexing="ij")
+    index = ((n // n_tile * (c_in // 16) + c // 16) * k + j) * 16 * n_tile + (c % 16) * n_tile + n % n_tile
+    np.testing.assert_array_equal(flat[index], kernel)
+
+
 def test_dequantized_int8_kernels_are_within_half_a_scale():
     params = {"a": {"kernel": jax.random.normal(jax.random.PRNGKey(0), (5, 8, 4)), "bias": jnp.ones(4)}}
     quantized = int8_conv_kernels(params)

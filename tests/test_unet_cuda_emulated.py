@@ -26,7 +26,14 @@ from dp_jax.models.unet1d import ConditionalUnet1D, int8_conv_kernels
 
 @pytest.fixture(autouse=True)
 def emulated_cupy(monkeypatch):
+    """CuPy replaced; a programmatic dependent launch (the driver's cuLaunchKernelEx) becomes a plain launch,
+    which is what it amounts to when launches run one at a time (the kernels' PDL waits are no-ops here)."""
     monkeypatch.setitem(sys.modules, "cupy", fake_cupy)
+    monkeypatch.setattr(
+        unet_kernels,
+        "launch_pdl",
+        lambda kernel, grid, block, smem, args: kernel(grid, block, args, shared_mem=smem),
+    )
 
 
 def _unet(down_dims, n_steps: int):

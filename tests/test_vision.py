@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from dp_jax.models.unet1d import group_norm_act
 from dp_jax.models.vision import (
     ResNet18Encoder,
     center_crop,
@@ -16,6 +17,7 @@ from dp_jax.models.vision import (
     spatial_soft_argmax,
 )
 
+KEY = jax.random.PRNGKey(0)
 STAGES = ((64, 1), (128, 2), (256, 2), (512, 2))  # (channels, stride) of torchvision's ResNet-18 stages
 
 
@@ -169,6 +171,48 @@ def test_group_norms_use_channels_over_16_groups(model, params):
         grouped = np.asarray(out).reshape(out.shape[0], -1, c // 16, 16)
         np.testing.assert_allclose(grouped.mean(axis=(1, 3)), 0.0, atol=1e-4)
         np.testing.assert_allclose(grouped.var(axis=(1, 3)), 1.0, atol=1e-2)
+
+
+@pytest.mark.parametrize("activation", ["relu", "none"])
+def test_group_norm_act_gradient_is_autodiffs_of_flax_group_norm_on_images(activation):
+    """group_norm_act's hand-written gradient on (B, H, W, C) against autodiff of nn.GroupNorm then the activation,
+    with the scale and bias off their init."""
+    x = 2.0 * jax.random.normal(jax.random.PRNGKey(0), (3, 5, 7, 32)) + 0.5
+    g = jax.random.normal(jax.random.PRNGKey(1), x.shape)
+    norm = nn.GroupNorm(num_groups=2, epsilon=1e-5)
+    params = jax.tree.map(lambda v: v + 0.3 * jax.random.normal(jax.random.PRNGKey(2), v.shape), norm.init(KEY, x))
+    act = {"relu": nn.relu, "none": lambda v: v}[activation]
+    want, pullback = jax.vjp(lambda p, h: act(norm.apply(p, h)), params, x)
+    scale, bias = params["params"]["scale"], params["params"]["bias"]
+    got, ours = jax.vjp(lambda s, b, h: group_norm_act(h, s, b, 2, 1e-5, activation), scale, bias, x)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    (want_p, want_x), (got_s, got_b, got_x) = pullback(g), ours(g)
+    np.testing.assert_allclose(got_s, want_p["params"]["scale"], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(got_b, want_p["params"]["bias"], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(got_x, want_x, rtol=1e-4, atol=1e-5)
+    if activation == "relu":
+        assert 0.2 < float(jnp.mean(got == 0)) < 0.8  # the mask matters
+
+
+def test_encoder_norm_impls_share_parameters_and_gradients():
+    """ResNet18Encoder(norm_impl="dot_sums") on flax's parameters: the same features and parameter gradients
+    (GroupNorms off their 1 / 0 init), and an unknown impl refused by name."""
+    images = jax.random.uniform(jax.random.PRNGKey(3), (2, 32, 32, 3), minval=-1, maxval=1)
+    params = ResNet18Encoder().init(KEY, images)
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.PRNGKey(4), len(leaves))
+    params = jax.tree.unflatten(tree, [v + 0.2 * jax.random.normal(k, v.shape) if v.ndim == 1 else v
+                                       for v, k in zip(leaves, keys)])  # fmt: skip
+
+    def value_and_grad(model):
+        return jax.jit(jax.value_and_grad(lambda p: jnp.sum(jnp.sin(model.apply(p, images)))))(params)
+
+    ours, reference = value_and_grad(ResNet18Encoder(norm_impl="dot_sums")), value_and_grad(ResNet18Encoder())
+    assert jax.tree.structure(ours) == jax.tree.structure(reference)
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(reference), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-4 * np.abs(b).max())
+    with pytest.raises(ValueError, match="norm impl 'batch'"):
+        ResNet18Encoder(norm_impl="batch").init(KEY, images)
 
 
 def test_bfloat16_compute_keeps_float32_params():

@@ -205,21 +205,28 @@ class ConvTranspose1d(nn.Module):
 NORM_IMPLS = ("flax", "dot_sums")
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
-def group_norm_mish(x: jax.Array, scale: jax.Array, bias: jax.Array, groups: int, eps: float = 1e-5) -> jax.Array:
-    """mish(GroupNorm(groups)(x) * scale + bias) for x (B, T, C), scale and bias (C,): statistics over (T, C /
-    groups) in float32, output in x's dtype. Its gradient is written by hand so that the two per-channel sums over
-    the B*T rows (the scale and bias gradients) are matrix products with a matrix of ones, not XLA's column
-    reductions, which take time in proportion to the rows (benchmarks/NOTES.md, sessions 33 and 35: the whole
-    block's backward 60 -> 24 us at 256 x 16 x 256 on an H200)."""
+NORM_ACTIVATIONS = ("mish", "relu", "none")
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5))
+def group_norm_act(
+    x: jax.Array, scale: jax.Array, bias: jax.Array, groups: int, eps: float, activation: str
+) -> jax.Array:
+    """activation(GroupNorm(groups)(x) * scale + bias) for x (B, ..., C), scale and bias (C,); activation "mish",
+    "relu" or "none". Statistics over all but the batch axis within each group of C / groups channels, in float32;
+    output in x's dtype. Its gradient is written by hand so that the two per-channel sums over the rows (the scale
+    and bias gradients) are matrix products with a matrix of ones, not XLA's column reductions, which take time in
+    proportion to the rows (benchmarks/NOTES.md, sessions 33, 35 and 36: the U-Net block's backward 60 -> 24 us at
+    256 x 16 x 256 on an H200, the Push-T keypoint training step 1.29x)."""
     xhat, _ = _group_stats(x, groups, eps)
-    return mish((xhat * scale + bias).astype(x.dtype))
+    y = (xhat * scale + bias).astype(x.dtype)
+    return {"mish": mish, "relu": jax.nn.relu, "none": lambda v: v}[activation](y)
 
 
 def _group_stats(x: jax.Array, groups: int, eps: float) -> tuple[jax.Array, jax.Array]:
-    """(x normalized per (example, group), float32 (B, T, C); 1 / std, (B, 1, groups, 1))."""
-    b, t, c = x.shape
-    xg = x.astype(jnp.float32).reshape(b, t, groups, c // groups)
+    """(x normalized per (example, group), float32 of x's shape; 1 / std, (B, 1, groups, 1))."""
+    b, c = x.shape[0], x.shape[-1]
+    xg = x.astype(jnp.float32).reshape(b, -1, groups, c // groups)
     mean = xg.mean((1, 3), keepdims=True)
     rstd = jax.lax.rsqrt(jnp.square(xg - mean).mean((1, 3), keepdims=True) + eps)
     return ((xg - mean) * rstd).reshape(x.shape), rstd
@@ -235,46 +242,54 @@ def channel_sums_as_gemms(*arrays: jax.Array) -> list[jax.Array]:
     return [jnp.dot(ones, a.reshape(first.shape), preferred_element_type=jnp.float32)[0] for a in arrays]
 
 
-def _group_norm_mish_fwd(x, scale, bias, groups, eps):
-    return group_norm_mish(x, scale, bias, groups, eps), (x, scale, bias)
+def _group_norm_act_fwd(x, scale, bias, groups, eps, activation):
+    return group_norm_act(x, scale, bias, groups, eps, activation), (x, scale, bias)
 
 
-def _group_norm_mish_bwd(groups, eps, residuals, g):
+def _group_norm_act_bwd(groups, eps, activation, residuals, g):
     x, scale, bias = residuals
-    b, t, c = x.shape
+    b, c = x.shape[0], x.shape[-1]
     xhat, rstd = _group_stats(x, groups, eps)
-    _, dmish = mish_and_derivative((xhat * scale + bias).astype(x.dtype))
-    dy = (g * dmish).astype(x.dtype)
+    y = (xhat * scale + bias).astype(x.dtype)
+    if activation == "mish":
+        dy = (g * mish_and_derivative(y)[1]).astype(x.dtype)
+    elif activation == "relu":
+        dy = jnp.where(y > 0, g, 0).astype(x.dtype)
+    else:
+        dy = g.astype(x.dtype)
     dbias, dscale = channel_sums_as_gemms(dy, dy * xhat.astype(x.dtype))
-    dxhat = (dy.astype(jnp.float32) * scale).reshape(b, t, groups, c // groups)
+    dxhat = (dy.astype(jnp.float32) * scale).reshape(b, -1, groups, c // groups)
     xg = xhat.reshape(dxhat.shape)
     dx = rstd * (dxhat - dxhat.mean((1, 3), keepdims=True) - xg * (dxhat * xg).mean((1, 3), keepdims=True))
     return dx.reshape(x.shape).astype(x.dtype), dscale.astype(scale.dtype), dbias.astype(bias.dtype)
 
 
-group_norm_mish.defvjp(_group_norm_mish_fwd, _group_norm_mish_bwd)
+group_norm_act.defvjp(_group_norm_act_fwd, _group_norm_act_bwd)
 
 
-class GroupNormMish(nn.Module):
-    """mish(GroupNorm(x)) by ``group_norm_mish``, with flax.linen.GroupNorm's parameters (scale ones, bias zeros,
-    float32), so a checkpoint loads into either implementation. (B, T, C) -> (B, T, C) in ``dtype``."""
+class GroupNormAct(nn.Module):
+    """activation(GroupNorm(x)) by ``group_norm_act``, with flax.linen.GroupNorm's parameters (scale ones, bias
+    zeros, float32), so a checkpoint loads into either implementation. (B, ..., C) -> (B, ..., C) in ``dtype``."""
 
     num_groups: int = 8
     epsilon: float = 1e-5
+    activation: str = "mish"
     dtype: Dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
+        if self.activation not in NORM_ACTIVATIONS:
+            raise ValueError(f"activation {self.activation!r}: expected one of {', '.join(NORM_ACTIVATIONS)}")
         c = x.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
-        return group_norm_mish(x.astype(self.dtype), scale, bias, self.num_groups, self.epsilon)
+        return group_norm_act(x.astype(self.dtype), scale, bias, self.num_groups, self.epsilon, self.activation)
 
 
 class Conv1dBlock(nn.Module):
     """Conv1d(k, padding k//2) -> GroupNorm(n_groups) -> Mish. (B, T, C_in) -> (B, T, features).
 
-    norm_impl: "flax" (flax.linen.GroupNorm, then mish; autodiff's gradient) or "dot_sums" (GroupNormMish: the
+    norm_impl: "flax" (flax.linen.GroupNorm, then mish; autodiff's gradient) or "dot_sums" (GroupNormAct: the
     same parameters, a hand-written gradient whose per-channel sums are matrix products)."""
 
     features: int
@@ -289,7 +304,7 @@ class Conv1dBlock(nn.Module):
         x = Conv1d(self.features, self.kernel_size, dtype=self.dtype, conv_impl=self.conv_impl)(x)
         # epsilon matches torch.nn.GroupNorm (Flax's default is 1e-6).
         if self.norm_impl == "dot_sums":
-            return GroupNormMish(self.n_groups, 1e-5, self.dtype, name="GroupNorm_0")(x)
+            return GroupNormAct(self.n_groups, 1e-5, "mish", self.dtype, name="GroupNorm_0")(x)
         x = nn.GroupNorm(num_groups=self.n_groups, epsilon=1e-5, dtype=self.dtype)(x)
         return mish(x)
 

@@ -20,6 +20,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from dp_jax.models.unet1d import NORM_IMPLS, GroupNormAct
+
 Dtype = Any
 
 # torchvision initialises ResNet convs with kaiming_normal_(mode="fan_out", nonlinearity="relu").
@@ -28,9 +30,15 @@ _conv_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
 _GROUP_SIZE = 16  # channels per GroupNorm group: 64 channels -> 4 groups, 512 -> 32.
 
 
-def _group_norm(channels: int, dtype: Dtype, name: str) -> nn.GroupNorm:
-    """GroupNorm that stands in for a BatchNorm over ``channels`` channels."""
-    return nn.GroupNorm(num_groups=channels // _GROUP_SIZE, epsilon=1e-5, dtype=dtype, name=name)
+def _norm(x: jax.Array, dtype: Dtype, name: str, norm_impl: str, relu: bool) -> jax.Array:
+    """The GroupNorm that stands in for a BatchNorm over x's (..., C) channels, then ReLU if ``relu``. norm_impl:
+    "flax" (flax.linen.GroupNorm; autodiff's gradient) or "dot_sums" (unet1d.GroupNormAct: the same parameters, a
+    hand-written gradient whose per-channel sums are matrix products)."""
+    groups = x.shape[-1] // _GROUP_SIZE
+    if norm_impl == "dot_sums":
+        return GroupNormAct(groups, 1e-5, "relu" if relu else "none", dtype, name=name)(x)
+    y = nn.GroupNorm(num_groups=groups, epsilon=1e-5, dtype=dtype, name=name)(x)
+    return nn.relu(y) if relu else y
 
 
 def _conv(features: int, kernel: int, stride: int, padding: int, dtype: Dtype, name: str) -> nn.Conv:
@@ -63,17 +71,18 @@ class BasicBlock(nn.Module):
     features: int
     stride: int = 1
     dtype: Dtype = jnp.float32
+    norm_impl: str = "flax"  # see _norm
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         residual = x
         y = _conv(self.features, 3, self.stride, 1, self.dtype, "conv1")(x)
-        y = nn.relu(_group_norm(self.features, self.dtype, "norm1")(y))
+        y = _norm(y, self.dtype, "norm1", self.norm_impl, relu=True)
         y = _conv(self.features, 3, 1, 1, self.dtype, "conv2")(y)
-        y = _group_norm(self.features, self.dtype, "norm2")(y)
+        y = _norm(y, self.dtype, "norm2", self.norm_impl, relu=False)
         if self.stride != 1 or x.shape[-1] != self.features:
             residual = _conv(self.features, 1, self.stride, 0, self.dtype, "downsample_conv")(x)
-            residual = _group_norm(self.features, self.dtype, "downsample_norm")(residual)
+            residual = _norm(residual, self.dtype, "downsample_norm", self.norm_impl, relu=False)
         return nn.relu(y + residual)
 
 
@@ -136,19 +145,22 @@ class ResNet18Encoder(nn.Module):
     num_keypoints: int = 32
     feature_dim: int = 64
     dtype: Dtype = jnp.float32
+    norm_impl: str = "flax"  # GroupNorm's gradient: "flax" or "dot_sums" (see _norm)
 
     @nn.compact
     def __call__(self, images: jax.Array) -> jax.Array:
+        if self.norm_impl not in NORM_IMPLS:
+            raise ValueError(f"norm impl {self.norm_impl!r}: expected one of {', '.join(NORM_IMPLS)}")
         x = images.astype(self.dtype)
         x = _conv(64, 7, 2, 3, self.dtype, "stem_conv")(x)
-        x = nn.relu(_group_norm(64, self.dtype, "stem_norm")(x))
+        x = _norm(x, self.dtype, "stem_norm", self.norm_impl, relu=True)
         self.sow("intermediates", "stem", x)
         # flax pads max_pool with -inf, the same as PyTorch's MaxPool2d(3, 2, padding=1).
         x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
         self.sow("intermediates", "maxpool", x)
         for stage, (features, stride) in enumerate(((64, 1), (128, 2), (256, 2), (512, 2)), start=1):
-            x = BasicBlock(features, stride, self.dtype, name=f"layer{stage}_block1")(x)
-            x = BasicBlock(features, 1, self.dtype, name=f"layer{stage}_block2")(x)
+            x = BasicBlock(features, stride, self.dtype, self.norm_impl, name=f"layer{stage}_block1")(x)
+            x = BasicBlock(features, 1, self.dtype, self.norm_impl, name=f"layer{stage}_block2")(x)
             self.sow("intermediates", f"layer{stage}", x)
         keypoints = SpatialSoftmax(self.num_keypoints, self.dtype, name="spatial_softmax")(x)
         flat = keypoints.reshape(keypoints.shape[0], -1)  # (B, 2K), ordered x0, y0, x1, y1, ...
