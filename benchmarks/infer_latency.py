@@ -78,16 +78,26 @@ def random_obs(obs_spec: dict, batch: int, n_obs_steps: int, rng) -> dict:
     }
 
 
-def time_calls(policy: ExportedPolicy, obs: dict, calls: int) -> np.ndarray:
-    """Wall-clock ms of each call (the result is on the host when the call returns)."""
+def time_calls(fn, obs: dict, calls: int) -> np.ndarray:
+    """Wall-clock ms of each fn(obs, key_data) call, a fresh key each (fn returns its result computed: the
+    policy's actions on the host, or the prelude's device arrays ready)."""
     for i in range(5):
-        policy(obs, np.array([0, i], np.uint32))
+        fn(obs, np.array([0, i], np.uint32))
     ms = np.empty(calls)
     for i in range(calls):
         t0 = time.perf_counter()
-        policy(obs, np.array([1, i], np.uint32))
+        fn(obs, np.array([1, i], np.uint32))
         ms[i] = (time.perf_counter() - t0) * 1e3
     return ms
+
+
+def kernel_phases(exported: ExportedPolicy, obs: dict, calls: int) -> dict:
+    """Where a "unet_kernels" call's time goes: p50 ms of its prelude (the XLA part: encoders, FiLMs, x_T, until
+    computed) and of its sampler graph alone (the CUDA graph, its input copies and x_0 back to the host)."""
+    films, x_t = exported.prelude(obs, np.array([5, 0], np.uint32))
+    prelude_ms = time_calls(exported.prelude, obs, calls)
+    sampler_ms = time_calls(lambda *_: exported.sampler(films, x_t), obs, calls)
+    return {"prelude_p50_ms": float(np.median(prelude_ms)), "sampler_p50_ms": float(np.median(sampler_ms))}
 
 
 def trace_and_throughput(row: dict, exported: ExportedPolicy, obs_spec: dict, n_obs: int, rng, backend: str):
@@ -196,6 +206,8 @@ def main(argv):
                             "mean_ms": float(ms.mean()),
                             "calls": _CALLS.value,
                         }
+                        if backend == "unet_kernels":
+                            row.update(kernel_phases(exported, random_obs(obs_spec, 1, n_obs, rng), _CALLS.value))
                         if backend == "xla":
                             xla_actions = actions
                         elif xla_actions is not None:  # the same artifact's actions: kernels against its function
@@ -211,7 +223,9 @@ def main(argv):
                             f"{backend:12s}: p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
                             + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else "")
                             + (f", max |kernels - xla| {row['max_abs_diff_vs_xla']:.3g} (actions spread "
-                               f"{row['xla_action_spread']:.3g})" if "max_abs_diff_vs_xla" in row else ""),
+                               f"{row['xla_action_spread']:.3g})" if "max_abs_diff_vs_xla" in row else "")
+                            + (f"; prelude p50 {row['prelude_p50_ms']:.2f} ms, sampler graph p50 "
+                               f"{row['sampler_p50_ms']:.2f} ms" if "prelude_p50_ms" in row else ""),
                             flush=True,
                         )  # fmt: skip
 

@@ -8,7 +8,8 @@ StableHLO of the whole inference: normalization, encoders, the sampler loop, unn
 
 ``ExportedPolicy(path, backend="unet_kernels")`` runs an artifact exported with ``--unet_kernels`` at batch 1 with
 its denoising loop on the hand-written CUDA kernels of `dp_jax.unet_kernels` (CuPy, the ``cuda-kernels`` extra):
-prelude.jaxexport computes the observation features, every step's FiLM and x_T, one CUDA graph runs the DDIM loop.
+prelude.jaxexport computes the observation features, every step's FiLM and x_T (`ExportedPolicy.prelude`), one
+CUDA graph runs the DDIM loop (`ExportedPolicy.sampler`, a `unet_kernels.CudaSampler`); each can be timed alone.
 """
 
 from __future__ import annotations
@@ -84,7 +85,7 @@ class ExportedPolicy:
                     node[keys[-1]] = w[f"w{i}"]
         action = self.manifest["action"]["dim"]
         plan = unet_kernels.unet_plan(tuple(spec["down_dims"]), action, unet_kernels.ROWS, spec["kernel_size"])
-        self._sampler = unet_kernels.CudaSampler(
+        self.sampler = unet_kernels.CudaSampler(
             plan, denoiser, spec["film_widths"], np.asarray(spec["ddim_coefficients"], np.float32),
             (self.manifest["horizon"], action), target_blocks,
         )  # fmt: skip
@@ -128,17 +129,24 @@ class ExportedPolicy:
 
         Returns the executed action chunk (B, Ta, Da) float32 in the dataset's units.
         """
-        args = self._arguments(obs, key_data)
         if self.backend == "xla":
-            return np.asarray(self._call(*args))
+            return np.asarray(self._call(*self._arguments(obs, key_data)))
+        x0 = self.sampler(*self.prelude(obs, key_data))
+        start = self.n_obs_steps - 1
+        actions = (x0[start : start + self.manifest["n_action_steps"]] - self._action_offset) / self._action_scale
+        return actions[None].astype(np.float32)
+
+    def prelude(self, obs: dict, key_data) -> tuple[jax.Array, jax.Array]:
+        """Backend "unet_kernels": the prelude's (films (S, F) float32, x_T (Tp, Da) float32) on the device,
+        computed, for a batch-1 observation (what ``sampler`` takes)."""
+        if self.backend != "unet_kernels":
+            raise ArtifactError(f"prelude: backend {self.backend!r} has none (it is the 'unet_kernels' backend's)")
+        args = self._arguments(obs, key_data)
         batch = next(iter(obs.values())).shape[0]
         if batch != 1:
             raise ArtifactError(f"batch {batch}: backend 'unet_kernels' runs batch 1 only")
         films, x_t = self._prelude(*args)
-        x0 = self._sampler(films.block_until_ready(), x_t.block_until_ready())
-        start = self.n_obs_steps - 1
-        actions = (x0[start : start + self.manifest["n_action_steps"]] - self._action_offset) / self._action_scale
-        return actions[None].astype(np.float32)
+        return films.block_until_ready(), x_t.block_until_ready()
 
     def compiled_text(self, obs: dict, key_data) -> str:
         """Optimized HLO text of the call at obs' batch size, as this process compiles it. For profiling: a device

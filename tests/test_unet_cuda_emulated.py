@@ -106,6 +106,10 @@ def test_runtime_kernel_backend_gives_the_exported_functions_actions(tmp_path, s
         assert got.shape == want.shape == (1, 8, 2) and got.dtype == np.float32
         np.testing.assert_allclose(got, want, atol=2.0)  # pixels of the 512-pixel workspace; bf16 products
         assert np.abs(want - want.mean()).max() > 20  # the actions differ from one another by more than that
+    films, x_t = kernels.prelude(obs, key_data)  # the two phases a profile times alone
+    assert films.shape[0] == 3 and x_t.shape == (16, 2)  # a row of FiLMs per DDIM step; x_T
+    with pytest.raises(ArtifactError, match="prelude: backend 'xla' has none"):
+        xla.prelude(obs, key_data)
     with pytest.raises(ArtifactError, match="batch 2: backend 'unet_kernels' runs batch 1 only"):
         kernels({"obs": np.zeros((2, 2, 20), np.float32)}, np.zeros(2, np.uint32))
     bare = write_artifact(policy, params, "pusht", {"obs": ((20,), "float32")}, tmp_path / "q", platforms=("cpu",))
