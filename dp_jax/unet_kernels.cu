@@ -69,9 +69,9 @@ __device__ void conv_body(const long long* __restrict__ desc) {
   signed char* Qs = reinterpret_cast<signed char*>(Bs + MAXK * 16 * BLD);
   const int n0 = blockIdx.x * NTILE, gc0 = blockIdx.y * k_slice, chunks = k_slice / 16;
 
-  // The weights are stored tile by tile (CudaStep.pack_tiles): the (k, 16, NTILE) tile of column tile blockIdx.x
-  // and input chunk c starts at element (blockIdx.x * cin_pad / 16 + c) * k * 16 * NTILE, so a stage is one
-  // contiguous read and a block streams one contiguous range.
+  // The weights are stored tile by tile (unet_kernels.pack_tiles): the (k, 16, NTILE) tile of column tile
+  // blockIdx.x and input chunk c starts at element (blockIdx.x * cin_pad / 16 + c) * k * 16 * NTILE, so a stage
+  // is one contiguous read and a block streams one contiguous range.
   const Weight* w_block = w + (static_cast<size_t>(blockIdx.x) * (cin_pad / 16) + gc0 / 16) * k * 16 * NTILE;
   auto load_stage = [&](int chunk, int buf) {
     constexpr int PER = 16 / sizeof(Weight), PIECES = NTILE / PER;  // 16-byte pieces per tile row

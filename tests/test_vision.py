@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from configs import pusht
 from dp_jax.models.unet1d import group_norm_act
 from dp_jax.models.vision import (
     ResNet18Encoder,
@@ -16,6 +17,7 @@ from dp_jax.models.vision import (
     random_crop,
     spatial_soft_argmax,
 )
+from dp_jax.policy import DiffusionPolicy
 
 KEY = jax.random.PRNGKey(0)
 STAGES = ((64, 1), (128, 2), (256, 2), (512, 2))  # (channels, stride) of torchvision's ResNet-18 stages
@@ -213,6 +215,12 @@ def test_encoder_norm_impls_share_parameters_and_gradients():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-4 * np.abs(b).max())
     with pytest.raises(ValueError, match="norm impl 'batch'"):
         ResNet18Encoder(norm_impl="batch").init(KEY, images)
+    config = pusht.get_config("smoke")
+    config.policy.encoder_norm_impl = "batch"
+    with pytest.raises(
+        ValueError, match="config.policy.encoder_norm_impl='batch': expected one of flax, dot_sums"
+    ):
+        DiffusionPolicy.from_config(config, {}, 2)
 
 
 def test_bfloat16_compute_keeps_float32_params():
