@@ -2,7 +2,7 @@
 # One device call (~4 min): benchmarks/unet_cuda.py (the batch-1 U-Net step on dp_jax.unet_kernels' CUDA kernels
 # against XLA's step, checked against the NumPy plan); if the kernels are right, infer_latency.py's exported
 # two-view DDIM-16 policy on both runtime backends (xla, unet_kernels); then the block_dot_sums reduction probe
-# (GPU.md, next runs, item 1). Env: FORMATS (bf16,int8), STAGES (3), XLA_IMPLS (im2col,shift_add), QUANTIZE (none,int8).
+# (session 35's probe; PROBE=0 skips it). Env: FORMATS (bf16,int8), STAGES (3), XLA_IMPLS (im2col,shift_add), QUANTIZE (none,int8).
 # A format that fails is checked again under compute-sanitizer (--check_only, JAX on the CPU).
 # Carry: .whl_min. PROBE=0 skips the probe. Usage: bash benchmarks/gpu/unet_cuda.sh SHA [TARGETS]   (TARGETS: blocks per launch, default 132,264,528)
 SHA=$1
