@@ -166,15 +166,17 @@ __device__ void conv_body(const long long* __restrict__ desc) {
     if (ch + STAGES - 1 < chunks) load_stage(ch + STAGES - 1, (ch + STAGES - 1) % STAGES);
     cp_commit();
     const __nv_bfloat16* tile = Bs + (INT8 ? 0 : (ch % STAGES) * MAXK * 16 * BLD) + warp * 16;
-    if constexpr (INT8) {  // this chunk's int8 tile to bf16 (exact: |q| <= 127); the scale acts on the output
-      const signed char* q = Qs + (ch % STAGES) * MAXK * 16 * QLD;
-      for (int i = threadIdx.x; i < k * 16 * (NTILE / 4); i += blockDim.x) {
-        const int row = i / (NTILE / 4), c = (i % (NTILE / 4)) * 4;
+    if constexpr (INT8) {  // this warp's 16 columns of the chunk's int8 tile to bf16 (exact: |q| <= 127; the
+      // scale acts on the output). Only this warp reads them, so a warp barrier suffices.
+      const signed char* q = Qs + (ch % STAGES) * MAXK * 16 * QLD + warp * 16;
+      for (int i = lane; i < k * 16 * 4; i += 32) {
+        const int row = i / 4, c = (i % 4) * 4;
         const char4 v = *reinterpret_cast<const char4*>(q + row * QLD + c);
-        __nv_bfloat16* o = Bs + row * BLD + c;
-        o[0] = __int2bfloat16_rn(v.x), o[1] = __int2bfloat16_rn(v.y), o[2] = __int2bfloat16_rn(v.z), o[3] = __int2bfloat16_rn(v.w);
+        __nv_bfloat16* o = Bs + row * BLD + warp * 16 + c;
+        o[0] = __int2bfloat16_rn(v.x), o[1] = __int2bfloat16_rn(v.y);
+        o[2] = __int2bfloat16_rn(v.z), o[3] = __int2bfloat16_rn(v.w);
       }
-      __syncthreads();
+      __syncwarp();
     }
 #pragma unroll
     for (int j = 0; j < MAXK; ++j) {

@@ -71,12 +71,14 @@ def test_bf16_step_split_k_over_eight_warp_tiles_matches_the_plan():
 
 
 def test_int8_ddim_steps_match_the_plan_with_dequantized_kernels():
-    """Two denoising steps with their own FiLMs, each followed by the ddim_update kernel, on int8 kernels."""
-    params, films, sample = _unet((32, 64), 2)
+    """Two denoising steps with their own FiLMs, each followed by the ddim_update kernel, on int8 kernels: the
+    128-channel launches in 8-warp blocks (each warp widens its own columns of a tile), the 32-channel in one."""
+    params, films, sample = _unet((32, 128), 2)
     quantized = jax.tree.map(np.asarray, int8_conv_kernels(params))
     coef = np.array([[1.3, 0.6, 0.9, 0.4, 1.0], [1.1, 0.4, 1.0, 0.0, 0.0]], np.float32)
-    plan = unet_kernels.unet_plan((32, 64), 10)
+    plan = unet_kernels.unet_plan((32, 128), 10)
     step = unet_kernels.CudaStep(plan, quantized, films, sample, target_blocks=4, ddim=coef)
+    assert {kind for kind, *_ in step.grids} == {(1, True), (8, True)}
     exact = jax.tree.map(np.asarray, unet_cuda.dequantized(quantized))
     x = sample.astype(np.float64)
     for i, c in enumerate(coef):
