@@ -77,13 +77,12 @@ __device__ void conv_body(const long long* __restrict__ desc) {
     constexpr int PER = 16 / sizeof(Weight), PIECES = NTILE / PER;  // 16-byte pieces per tile row
     const int total = k * 16 * PIECES;
     const Weight* tile = w_block + static_cast<size_t>(chunk) * total * PER;
-    for (int i = threadIdx.x; i < total; i += blockDim.x) {
-      const int row = i / PIECES, piece = i % PIECES, j = row / 16, r = row % 16;
-      const Weight* g = tile + i * PER;
+    for (int i = threadIdx.x; i < total; i += blockDim.x) {  // piece i: tile row i / PIECES (tap * 16 + channel)
+      const int row = buf * MAXK * 16 + i / PIECES, col = (i % PIECES) * PER;
       if constexpr (INT8)
-        cp_async16(Qs + ((buf * MAXK + j) * 16 + r) * QLD + piece * PER, g);
+        cp_async16(Qs + row * QLD + col, tile + i * PER);
       else
-        cp_async16(Bs + ((buf * MAXK + j) * 16 + r) * BLD + piece * PER, g);
+        cp_async16(Bs + row * BLD + col, tile + i * PER);
     }
   };
 #pragma unroll
