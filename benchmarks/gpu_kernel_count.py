@@ -102,7 +102,7 @@ def train_step_hlo(variant: str, dtype: str, mesh) -> str:
 
 
 def two_view_unet_config():
-    """configs/square.py:image's U-Net config with the --set overrides (e.g. policy.unet.conv_impl=shift_add)."""
+    """configs/square.py:image's U-Net config with the --set overrides (e.g. policy.unet.norm_impl=flax)."""
     return override(square.get_config("image"), _SET.value).policy.unet
 
 
@@ -111,7 +111,13 @@ def denoise_step_hlo(mesh, int8: bool = False) -> str:
     with their scales, as `dp_jax.export --quantize=int8` stores them)."""
     u = two_view_unet_config()
     net = ConditionalUnet1D(
-        tuple(u.down_dims), u.kernel_size, u.n_groups, u.diffusion_step_embed_dim, jnp.bfloat16, u.conv_impl
+        tuple(u.down_dims),
+        u.kernel_size,
+        u.n_groups,
+        u.diffusion_step_embed_dim,
+        jnp.bfloat16,
+        u.conv_impl,
+        u.norm_impl,
     )
     x = jnp.zeros((1, 16, 10))
     params = jax.eval_shape(
@@ -134,7 +140,8 @@ def denoise_step_hlo(mesh, int8: bool = False) -> str:
 def policy_call_hlo(mesh) -> str:
     """The whole batch-1 call of the two-view 96x96 bf16 DDIM-16 policy that infer_latency.py times: encoders,
     FiLMs and sampler loop, as `dp_jax.export` exports it; its loop body is counted once."""
-    policy, obs_spec, n_obs = two_view_policy((96, 96), "bfloat16", two_view_unet_config().conv_impl)
+    u = two_view_unet_config()
+    policy, obs_spec, n_obs = two_view_policy((96, 96), "bfloat16", u.conv_impl, u.norm_impl)
     obs = {k: jax.ShapeDtypeStruct((1, n_obs, *s), d) for k, (s, d) in obs_spec.items()}
     params = jax.eval_shape(policy.init, jax.random.PRNGKey(0), obs)
     params = jax.tree.map(lambda p: jax.ShapeDtypeStruct(p.shape, jnp.bfloat16), params)  # as exported

@@ -1,8 +1,9 @@
 #!/bin/bash
 # One device call (~1 min a row): the exported two-view latency (bf16 DDIM 16 at 96x96, unroll 1; QUANTIZE=int8,
-# the default, with int8 U-Net kernels as #5 times it, or none) with a kernel trace, under each XLA flag set below,
-# then from each patched tree .ab/<name>/ there is (default flags). The trace gives device ms and kernels per call,
-# and its top kernels beside their HLO shapes, bytes and achieved bandwidth (the row's top_kernels).
+# the default, with int8 U-Net kernels as #5 times it, or none; NORMS=flax,dot_sums times the U-Net norms side by
+# side) with a kernel trace, under each XLA flag set below, then from each patched tree .ab/<name>/ there is
+# (default flags). The trace gives device ms and kernels per call, and its top kernels beside their HLO shapes,
+# bytes and achieved bandwidth (the row's top_kernels).
 # Carry: .whl_min (.ab too if present; GPU.md says how to make a tree there). At most 8 files come back.
 # Usage: [QUANTIZE=int8|none] bash benchmarks/gpu/latency_trace.sh SHA [NAME ...]   (NAMEs: flag sets; default: default)
 SHA=$1; shift
@@ -18,10 +19,10 @@ declare -A SETS=(  # name -> XLA_FLAGS. The fusion flags that merge reductions w
 )
 NAMES=${*:-default}
 A="--samplers=ddim16 --dtypes=bfloat16 --calls=200 --throughput_batch=0 --sizes=96x96 --unrolls=1 --trace --commit=$SHA"
-A="$A --quantize=${QUANTIZE:-int8}"
+A="$A --quantize=${QUANTIZE:-int8} --norm_impls=${NORMS:-dot_sums}"
 row() {  # name script flags: one timed run; its kernels, top 5 kernels and p50 printed, its JSON in $OUT
   echo "=== $1 at $SECONDS s, XLA_FLAGS=$3"
-  XLA_FLAGS=$3 timeout 90 python $2 $A --out=$OUT/lat_$1.json > /tmp/lat_$1.log 2>&1
+  XLA_FLAGS=$3 timeout 150 python $2 $A --out=$OUT/lat_$1.json > /tmp/lat_$1.log 2>&1
   grep "kernels:\|by kind\|Error\|nknown" /tmp/lat_$1.log | tail -3; grep "us x" /tmp/lat_$1.log | head -8
   grep "unroll .*p50" /tmp/lat_$1.log
 }

@@ -224,11 +224,16 @@ def group_norm_act(
 
 
 def _group_stats(x: jax.Array, groups: int, eps: float) -> tuple[jax.Array, jax.Array]:
-    """(x normalized per (example, group), float32 of x's shape; 1 / std, (B, 1, groups, 1))."""
+    """(x normalized per (example, group), float32 of x's shape; 1 / std, (B, 1, groups, 1)).
+
+    One pass, as flax.linen.GroupNorm's default: the variance is E[x^2] - E[x]^2 (clipped at 0), so both sums read
+    x side by side and XLA makes them one reduction kernel. The two-pass E[(x - E[x])^2] costs a second kernel per
+    norm, ~400 launches in a batch-1 DDIM-16 call of the two-view U-Net (benchmarks/NOTES.md, session 37)."""
     b, c = x.shape[0], x.shape[-1]
     xg = x.astype(jnp.float32).reshape(b, -1, groups, c // groups)
     mean = xg.mean((1, 3), keepdims=True)
-    rstd = jax.lax.rsqrt(jnp.square(xg - mean).mean((1, 3), keepdims=True) + eps)
+    variance = jnp.maximum(jnp.square(xg).mean((1, 3), keepdims=True) - jnp.square(mean), 0.0)
+    rstd = jax.lax.rsqrt(variance + eps)
     return ((xg - mean) * rstd).reshape(x.shape), rstd
 
 
