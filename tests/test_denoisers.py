@@ -249,17 +249,18 @@ def numpy_conv_transpose1d(x, w, b, stride, padding):
 
 
 @pytest.mark.parametrize("conv_impl", CONV_IMPLS)
-def test_conv_transpose1d_matches_torch(conv_impl):
+@pytest.mark.parametrize("k, stride, padding", [(4, 2, 1), (3, 3, 0), (5, 2, 2)])  # (4, 2, 1): the U-Net's
+def test_conv_transpose1d_matches_torch(conv_impl, k, stride, padding):
     x = RNG.normal(size=(2, 5, 3)).astype(np.float32)
-    layer = ConvTranspose1d(4, kernel_size=4, stride=2, padding=1, conv_impl=conv_impl)
+    layer = ConvTranspose1d(4, kernel_size=k, stride=stride, padding=padding, conv_impl=conv_impl)
     params = layer.init(KEY, x)
     kernel = params["params"]["kernel"]
-    assert kernel.shape == (4, 3, 4) and n_params(params) == conv(3, 4, 4)
+    assert kernel.shape == (k, 3, 4) and n_params(params) == conv(3, 4, k)
     bias = RNG.normal(size=4).astype(np.float32)
     out = np.asarray(layer.apply({"params": {"kernel": kernel, "bias": bias}}, x))
-    assert out.shape == (2, 10, 4)  # exactly 2T
+    assert out.shape == (2, 4 * stride - 2 * padding + k, 4)  # (T - 1) * s - 2p + k; 2T for the U-Net's
     np.testing.assert_allclose(
-        out, numpy_conv_transpose1d(x, np.asarray(kernel), bias, 2, 1), rtol=1e-5, atol=1e-5
+        out, numpy_conv_transpose1d(x, np.asarray(kernel), bias, stride, padding), rtol=1e-5, atol=1e-5
     )
 
 
@@ -328,8 +329,9 @@ def small_transformer(causal_attn=True):
     model = TransformerDenoiser(horizon=T, n_obs_steps=TO, n_layer=2, n_head=2, n_emb=16, causal_attn=causal_attn)
     if not causal_attn:
         return (model, *small_transformer(True)[1:4], jax.jit(model.apply, static_argnames="train"))
-    sample = RNG.normal(size=(1, T, DA)).astype(np.float32)
-    cond = RNG.normal(size=(1, TO, DC)).astype(np.float32)
+    rng = np.random.default_rng(0)  # its own: the same data whichever tests ran before in this process
+    sample = rng.normal(size=(1, T, DA)).astype(np.float32)
+    cond = rng.normal(size=(1, TO, DC)).astype(np.float32)
     params = init(model, sample, jnp.array([4]), cond)
     return model, params, sample, cond, jax.jit(model.apply, static_argnames="train")
 

@@ -185,7 +185,6 @@ class ConvTranspose1d(nn.Module):
         kernel = self.param("kernel", init, (self.kernel_size, x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
         x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
-        batch, length, channels = x.shape
         if self.conv_impl == "shift_add":  # tap j of input i lands on position i*stride + j, then trim padding
             k = self.kernel_size
             taps, zero = tap_products(x, kernel), jnp.zeros((), x.dtype)
@@ -194,12 +193,14 @@ class ConvTranspose1d(nn.Module):
                 for j in range(k)
             )  # (B, (T - 1) * stride + k, features)
             return _scale_and_bias(self, full[:, self.padding : full.shape[1] - self.padding], bias)
-        dilated = (
-            jnp.zeros((batch, (length - 1) * self.stride + 1, channels), x.dtype).at[:, :: self.stride].set(x)
-        )
-        edge = self.kernel_size - 1 - self.padding
-        dilated = jnp.pad(dilated, ((0, 0), (edge, edge), (0, 0)))
-        return _scale_and_bias(self, correlate1d(dilated, jnp.flip(kernel, axis=0), impl=self.conv_impl), bias)
+        # im2col: the input dilated by stride and padded by k-1-padding in one lax.pad, which XLA fuses into the
+        # concatenation. Tap j reads the view shifted by k-1-j, so the kernel is used as stored: a flipped copy
+        # (jnp.flip) would be its own kernel, run again at every denoising step (benchmarks/NOTES.md, session 37).
+        k, edge = self.kernel_size, self.kernel_size - 1 - self.padding
+        dilated = jax.lax.pad(x, jnp.zeros((), x.dtype), ((0, 0, 0), (edge, edge, self.stride - 1), (0, 0, 0)))
+        t_out = dilated.shape[1] - k + 1
+        cols = jnp.concatenate([dilated[:, k - 1 - j : k - 1 - j + t_out] for j in range(k)], axis=-1)
+        return _scale_and_bias(self, cols @ kernel.reshape(-1, self.features), bias)
 
 
 NORM_IMPLS = ("flax", "dot_sums")
