@@ -1,8 +1,8 @@
 r"""The batch-1 U-Net denoising step on `dp_jax.unet_kernels`' hand-written CUDA kernels against XLA's step, on the
 same card (#5, #6), every launch's output checked against the float64 NumPy plan.
 
-  python benchmarks/unet_cuda.py [--targets=132,264,528] [--stages=3] [--formats=bf16,int8] [--out=unet_cuda.json]
-      [--xla_impls=im2col,shift_add] [--commit=SHA] [--check_only]
+  python benchmarks/unet_cuda.py [--targets=132,264,528] [--stages=3] [--warps=8,1] [--formats=bf16,int8]
+      [--out=unet_cuda.json] [--xla_impls=im2col,shift_add] [--commit=SHA] [--check_only]
 
 runs on a GPU machine with CuPy and CUDA's headers (the lent machine's image has both; benchmarks/gpu/unet_cuda.sh).
 """
@@ -164,8 +164,10 @@ def main(argv):
         print(f"{fmt} XLA: " + ", ".join(f"{i} {row[f'xla_{i}_ms_per_step']:.4f}" for i in FLAGS.xla_impls)
               + f" ms/step, rel err {row['xla_rel_err']:.2e}", flush=True)  # fmt: skip
         row["cuda"] = []
-        for stages, target in itertools.product(map(int, FLAGS.stages), targets):
-            step = CudaStep(plan, np_params, step_films, np.asarray(sample[0]), target, stages=stages)
+        for stages, target, warps in itertools.product(map(int, FLAGS.stages), targets, map(int, FLAGS.warps)):
+            step = CudaStep(
+                plan, np_params, step_films, np.asarray(sample[0]), target, stages=stages, max_warps=warps
+            )
             err, errs, launch_us = check_step(cp, stream, step, plan, reference)
             ms = time_graph(cp, stream, step)
             alone_us = time_launches(cp, stream, step)
@@ -178,6 +180,7 @@ def main(argv):
             row["cuda"].append({
                 "stages": stages,
                 "target_blocks": target,
+                "max_warps": warps,
                 "ms_per_step": ms,
                 "rel_err": err,
                 **pdl,
@@ -188,11 +191,12 @@ def main(argv):
                     for l, g, us, alone in zip(plan, step.grids, launch_us, alone_us)
                 ],
             })  # fmt: skip
-            print(f"{fmt} CUDA, {stages} stages, {target} blocks a launch: {ms:.4f} ms/step, rel err {err:.2e}, worst layer "
+            print(f"{fmt} CUDA, {stages} stages, {target} blocks a launch, {warps}-warp blocks: {ms:.4f} ms/step, rel err {err:.2e}, worst layer "
                   f"{row['cuda'][-1]['worst_layer_rel_err']}; launches alone {sum(alone_us):.0f} us; {pdl}", flush=True)  # fmt: skip
             del step
         best = min(row["cuda"], key=lambda r: min(r["ms_per_step"], r.get("pdl_ms_per_step", np.inf)))
-        print(f"  launches of the fastest ({best['stages']} stages, {best['target_blocks']} blocks a launch):")
+        print(f"  launches of the fastest ({best['stages']} stages, {best['target_blocks']} blocks a launch, "
+              f"{best['max_warps']}-warp blocks):")  # fmt: skip
         for launch in best["launches"]:
             print(f"  {launch['out']:32s} grid {launch['grid']} k_slice {launch['k_slice']:4d} "
                   f"{launch['weight_mb']:7.2f} MB {launch['us_alone']:7.1f} us alone "
@@ -243,7 +247,8 @@ def xla_steps(net, params, films, sample, repeats: int = 30) -> float:
 
 if __name__ == "__main__":  # the flags live here: tests import this module beside others that define --out
     flags.DEFINE_list("targets", ["132", "264", "528"], "Blocks per launch to aim for (one row each).")
-    flags.DEFINE_list("stages", ["3"], "Weight-tile buffers per block (one row per stages x target).")
+    flags.DEFINE_list("stages", ["3"], "Weight-tile buffers per block (one row per stages x target x warps).")
+    flags.DEFINE_list("warps", ["8"], "Warps a block for launches of 128+ output channels: 8 and/or 1.")
     flags.DEFINE_list("xla_impls", ["im2col", "shift_add"], "XLA U-Net conv_impls to time beside the kernels.")
     flags.DEFINE_list("formats", ["bf16", "int8"], "Convolution kernel formats: bf16, int8.")
     flags.DEFINE_string("out", None, "JSON output path (written after each format).")

@@ -247,15 +247,21 @@ def round_up(n: int, m: int) -> int:
     return -(-n // m) * m
 
 
-def warps_for(c_out: int) -> int:
-    return 8 if c_out >= 128 else 1
+WARPS = (1, 8)  # warps a block: each warp computes 16 output channels (the kernels unet_kernels.cu defines)
 
 
-def k_slice_for(launch: Launch, target_blocks: int) -> int:
+def warps_for(c_out: int, max_warps: int = 8) -> int:
+    """Warps a block for a launch of c_out output channels: max_warps (1 or 8) from 128 channels up, else 1."""
+    if max_warps not in WARPS:
+        raise ValueError(f"max_warps={max_warps}: expected one of {WARPS}")
+    return max_warps if c_out >= 128 else 1
+
+
+def k_slice_for(launch: Launch, target_blocks: int, max_warps: int = 8) -> int:
     """Input channels per block: the multiple of 16 dividing every source's channels (the padded C_in for one
     source) whose grid comes nearest target_blocks, at most 512 (shared memory)."""
     widths = [round_up(s.channels, 16) for s in launch.sources]
-    n_tiles = round_up(launch.c_out, 16) // (16 * warps_for(launch.c_out))
+    n_tiles = round_up(launch.c_out, 16) // (16 * warps_for(launch.c_out, max_warps))
     options = [k for k in range(16, 513, 16) if all(w % k == 0 for w in widths)]
     return min(options, key=lambda k: abs(np.log(n_tiles * sum(widths) / k / target_blocks)))
 
@@ -286,6 +292,8 @@ class CudaStep:
     ddim: None, or (S, 5) float32 coefficients (see ``ddim_coefficients``): then each step ends with the DDIM
     update of the sample buffer by the step's output, so S steps in a row are a whole DDIM sampler.
     stages: weight-tile buffers per block (stages - 1 tiles in flight while one is multiplied).
+    max_warps: warps a block (8: 128 output channels a block; 1: 16, so 8x the blocks for the same split of the
+    input channels), for launches of 128 output channels or more (``warps_for``).
     """
 
     def __init__(
@@ -297,6 +305,7 @@ class CudaStep:
         target_blocks: int,
         ddim: np.ndarray | None = None,
         stages: int = STAGES,
+        max_warps: int = 8,
     ):
         import cupy as cp
         import ml_dtypes
@@ -306,7 +315,7 @@ class CudaStep:
         options = ("-std=c++17", *(f"-I{d}" for d in cuda_include_dirs()))
         self.kernels = {
             (nw, q): cp.RawKernel(source, f"conv_w{nw}{'_int8' if q else ''}", options=options)
-            for nw in (1, 8)
+            for nw in WARPS
             for q in (False, True)
         }
         self.zero = cp.RawKernel(source, "zero_arena", options=options)
@@ -338,14 +347,14 @@ class CudaStep:
             kernel = np.asarray(p["kernel"])
             int8 = kernel.dtype == np.int8
             k, c_in, c_out = kernel.shape
-            nw = warps_for(c_out)
+            nw = warps_for(c_out, max_warps)
             padded = np.zeros(
                 (k, round_up(c_in, 16), round_up(c_out, 16 * nw)), kernel.dtype if int8 else np.float32
             )
             padded[:, :c_in, :c_out] = kernel
             tiles = pack_tiles(padded if int8 else padded.astype(ml_dtypes.bfloat16).view(np.uint16), 16 * nw)
             self.weights.append((cp.asarray(tiles), f32(p["bias"]), f32(p["kernel_scale"]) if int8 else None))
-            k_slice = k_slice_for(launch, target_blocks)
+            k_slice = k_slice_for(launch, target_blocks, max_warps)
             grid = (padded.shape[2] // (16 * nw), padded.shape[1] // k_slice)
             self.grids.append(
                 ((nw, int8), grid, smem_bytes(nw, k_slice, int8, stages), k_slice, kernel.size * tiles.itemsize)

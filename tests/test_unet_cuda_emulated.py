@@ -51,12 +51,16 @@ def _unet(down_dims, n_steps: int):
     return params, {k: np.asarray(v) for k, v in films.items()}, np.asarray(sample[0])
 
 
-def test_bf16_step_split_k_over_eight_warp_tiles_matches_the_plan():
-    """(128, 256) channels: 8-warp blocks, input channels split over 4-8 blocks, two GroupNorm groups a slice."""
+@pytest.mark.parametrize("max_warps", unet_kernels.WARPS)
+def test_bf16_step_split_k_matches_the_plan(max_warps):
+    """(128, 256) channels: the 128+ channel launches in 8-warp blocks, or in 1-warp blocks (16 channels a block,
+    XLA's batch-1 GEMM shape); input channels split over up to 8 blocks, two GroupNorm groups a slice."""
     params, films, sample = _unet((128, 256), 1)
     plan = unet_kernels.unet_plan((128, 256), 10)
-    step = unet_kernels.CudaStep(plan, jax.tree.map(np.asarray, params), films, sample, target_blocks=8)
-    assert {g[0][0] for g in step.grids} == {1, 8} and max(g[1][1] for g in step.grids) == 8
+    step = unet_kernels.CudaStep(
+        plan, jax.tree.map(np.asarray, params), films, sample, target_blocks=64 // max_warps, max_warps=max_warps
+    )
+    assert {g[0][0] for g in step.grids} == {1, max_warps} and max(g[1][1] for g in step.grids) == 8
     step.run()
     rounded = jax.tree.map(
         lambda v: np.asarray(v.astype(jnp.bfloat16).astype(jnp.float32)) if v.ndim == 3 else v, params
