@@ -1,7 +1,8 @@
 r"""Batch-1 inference latency of the exported two-view image CNN policy, as a robot host runs it.
 
   python benchmarks/infer_latency.py [--calls=300] [--samplers=ddim16,ddim10,ddpm100] [--dtypes=float32,bfloat16] \
-      [--unrolls=1,16] [--quantize=none,int8] [--norm_impls=flax,dot_sums] [--throughput_batch=256] [--out=latency.json] [--commit=SHA]
+      [--unrolls=1,16] [--quantize=none,int8] [--norm_impls=flax,dot_sums] [--throughput_batch=256] \
+      [--out=latency.json] [--commit=SHA]
 
 The policy is the robomimic image CNN of configs/square.py:image (two ResNet-18 views with GroupNorm and
 SpatialSoftmax, eef pose + gripper, the 512/1024/2048 U-Net, 10-dim actions) with freshly initialised weights:

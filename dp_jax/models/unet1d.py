@@ -229,7 +229,7 @@ def _group_stats(x: jax.Array, groups: int, eps: float) -> tuple[jax.Array, jax.
 
     One pass, as flax.linen.GroupNorm's default: the variance is E[x^2] - E[x]^2 (clipped at 0), so both sums read
     x side by side and XLA makes them one reduction kernel. The two-pass E[(x - E[x])^2] costs a second kernel per
-    norm, ~400 launches in a batch-1 DDIM-16 call of the two-view U-Net (benchmarks/NOTES.md, session 37)."""
+    norm, ~370 launches in a batch-1 DDIM-16 call of the two-view U-Net (benchmarks/NOTES.md, session 37)."""
     b, c = x.shape[0], x.shape[-1]
     xg = x.astype(jnp.float32).reshape(b, -1, groups, c // groups)
     mean = xg.mean((1, 3), keepdims=True)
