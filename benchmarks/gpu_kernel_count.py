@@ -111,14 +111,9 @@ def denoise_step_hlo(mesh, int8: bool = False) -> str:
     with their scales, as `dp_jax.export --quantize=int8` stores them)."""
     u = two_view_unet_config()
     net = ConditionalUnet1D(
-        tuple(u.down_dims),
-        u.kernel_size,
-        u.n_groups,
-        u.diffusion_step_embed_dim,
-        jnp.bfloat16,
-        u.conv_impl,
-        u.norm_impl,
-    )
+        tuple(u.down_dims), u.kernel_size, u.n_groups, u.diffusion_step_embed_dim, jnp.bfloat16,
+        conv_impl=u.conv_impl, norm_impl=u.norm_impl,
+    )  # fmt: skip
     x = jnp.zeros((1, 16, 10))
     params = jax.eval_shape(
         lambda: net.init(jax.random.PRNGKey(0), x, jnp.zeros((1,), jnp.int32), jnp.zeros((1, TWO_VIEW_COND_DIM)))

@@ -54,7 +54,8 @@ def policy(
     p.transformer.norm_impl = "dot_sums"
     p.transformer.causal_attn = True
     # The ResNets' GroupNorm gradient: "flax" (autodiff) or "dot_sums" (dp_jax.models.unet1d.group_norm_act, as the
-    # U-Net's; the same parameters). Not yet timed in a training step.
+    # U-Net's; the same parameters). The Push-T image step on an H200: 7.40 against 7.23 ms for flax (0.98x;
+    # benchmarks/NOTES.md, session 37).
     p.encoder_norm_impl = "flax"
     p.compute_dtype = "float32"  # or "bfloat16": bf16 compute, fp32 master weights and EMA
     return p

@@ -9,8 +9,9 @@ tiles are in flight: GroupNorm statistics of the groups it reads, normalization,
 all from the float32 sums that earlier launches left behind. Its blocks split the input channels (split-K) and add
 their partial products into the output with atomics, so no launch waits on a separate reduction. Measured on an
 H200 (benchmarks/NOTES.md, session 35): correct to 2.5-4.8e-3 per launch, and a step that ties XLA's (0.372
-against 0.373 ms with 4 tile buffers and PDL); the 2048-channel convolutions streamed at only ~2 TB/s, reading
-their weights as (k, C_in, C_out) rows. The weights are now stored tile by tile (`pack_tiles`), not yet timed.
+against 0.373 ms with 4 tile buffers and PDL); the 2048-channel convolutions streamed at only ~2 TB/s. With the
+weights stored tile by tile (`pack_tiles`, session 37) they stream at 2.15 TB/s and the step is 0.365 against XLA's
+0.371 ms, where XLA's own GEMM streams the same weights at 3.6 TB/s.
 
 `unet_plan` lists the launches for a U-Net config (the same lazy-input bookkeeping the kernels follow), and
 `run_plan` executes that list with NumPy in float64: tests check it against the Flax module, and the kernels

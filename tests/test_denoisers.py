@@ -20,6 +20,7 @@ from dp_jax.models.unet1d import (
     ConditionalUnet1D,
     Conv1d,
     ConvTranspose1d,
+    correlate1d,
     mish,
     sinusoidal_embedding,
 )
@@ -246,6 +247,16 @@ def numpy_conv_transpose1d(x, w, b, stride, padding):
             if 0 <= o < t_out:
                 y[:, o] += x[:, i] @ w[j]
     return y
+
+
+@pytest.mark.parametrize("impl", CONV_IMPLS)
+@pytest.mark.parametrize("k, stride", [(5, 1), (3, 2), (4, 2)])
+def test_correlate1d_flip_is_the_kernel_reversed_in_time(impl, k, stride):
+    rng = np.random.default_rng(7)
+    x = rng.normal(size=(2, 9, 3)).astype(np.float32)
+    w = rng.normal(size=(k, 3, 4)).astype(np.float32)
+    out = np.asarray(correlate1d(x, w, stride, impl, pad=k // 2, flip=True))
+    np.testing.assert_allclose(out, numpy_conv1d(x, w[::-1], 0.0, stride), rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("conv_impl", CONV_IMPLS)

@@ -111,7 +111,9 @@ def tap_products(x: jax.Array, kernel: jax.Array) -> jax.Array:
     return jnp.einsum("kbtc,kco->kbto", jnp.broadcast_to(x, (k, *x.shape)), kernel)
 
 
-def correlate1d(x: jax.Array, kernel: jax.Array, stride: int = 1, impl: str = "im2col", pad: int = 0) -> jax.Array:
+def correlate1d(
+    x: jax.Array, kernel: jax.Array, stride: int = 1, impl: str = "im2col", pad: int = 0, flip: bool = False
+) -> jax.Array:
     """1-D cross-correlation of x zero-padded by ``pad`` on both ends of T, as one matrix product.
 
     x: (B, T, C_in), kernel: (k, C_in, C_out) -> (B, (T + 2*pad - k) // stride + 1, C_out);
@@ -121,6 +123,9 @@ def correlate1d(x: jax.Array, kernel: jax.Array, stride: int = 1, impl: str = "i
     kernel; "shift_add": x times each tap (`tap_products`), then each tap's output padded, shifted by j and summed.
     The same sums in another order: "shift_add" moves the padding and shifting from the GEMM's input (a kernel of
     their own on a GPU) to its output, where XLA fuses them into one elementwise pass.
+    flip: correlate with the kernel flipped in time (w[k-1-j] in place of w[j]) by pairing tap j with the view
+    shifted by k-1-j, so no flipped copy of the kernel is made (inside a sampler loop it would be made at every
+    step: benchmarks/NOTES.md, session 37).
     """
     if impl not in CONV_IMPLS:
         raise ValueError(f"conv impl {impl!r}: expected one of {', '.join(CONV_IMPLS)}")
@@ -128,12 +133,13 @@ def correlate1d(x: jax.Array, kernel: jax.Array, stride: int = 1, impl: str = "i
     t_out = (x.shape[1] + 2 * pad - k) // stride + 1
     span = stride * (t_out - 1) + 1  # padded positions from the first to the last one a tap reads
     edges = ((0, 0), (pad, pad), (0, 0))
+    shifts = range(k - 1, -1, -1) if flip else range(k)  # the view that tap j multiplies
     if impl == "im2col" or k == 1:
         xp = jnp.pad(x, edges)
-        cols = jnp.concatenate([xp[:, j : j + span : stride] for j in range(k)], axis=-1)
+        cols = jnp.concatenate([xp[:, o : o + span : stride] for o in shifts], axis=-1)
         return cols @ kernel.reshape(-1, c_out)
     taps = tap_products(x, kernel)
-    return sum(jnp.pad(taps[j], edges)[:, j : j + span : stride] for j in range(k))
+    return sum(jnp.pad(taps[j], edges)[:, o : o + span : stride] for j, o in enumerate(shifts))
 
 
 class Conv1d(nn.Module):
@@ -193,14 +199,11 @@ class ConvTranspose1d(nn.Module):
                 for j in range(k)
             )  # (B, (T - 1) * stride + k, features)
             return _scale_and_bias(self, full[:, self.padding : full.shape[1] - self.padding], bias)
-        # im2col: the input dilated by stride and padded by k-1-padding in one lax.pad, which XLA fuses into the
-        # concatenation. Tap j reads the view shifted by k-1-j, so the kernel is used as stored: a flipped copy
-        # (jnp.flip) would be its own kernel, run again at every denoising step (benchmarks/NOTES.md, session 37).
-        k, edge = self.kernel_size, self.kernel_size - 1 - self.padding
+        # The input dilated by stride and padded by k-1-padding in one lax.pad (XLA fuses it into im2col's
+        # concatenation), then correlated with the kernel flipped in time, without a flipped copy.
+        edge = self.kernel_size - 1 - self.padding
         dilated = jax.lax.pad(x, jnp.zeros((), x.dtype), ((0, 0, 0), (edge, edge, self.stride - 1), (0, 0, 0)))
-        t_out = dilated.shape[1] - k + 1
-        cols = jnp.concatenate([dilated[:, k - 1 - j : k - 1 - j + t_out] for j in range(k)], axis=-1)
-        return _scale_and_bias(self, cols @ kernel.reshape(-1, self.features), bias)
+        return _scale_and_bias(self, correlate1d(dilated, kernel, impl=self.conv_impl, flip=True), bias)
 
 
 NORM_IMPLS = ("flax", "dot_sums")
