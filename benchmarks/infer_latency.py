@@ -1,8 +1,8 @@
 r"""Batch-1 inference latency of the exported two-view image CNN policy, as a robot host runs it.
 
   python benchmarks/infer_latency.py [--calls=300] [--samplers=ddim16,ddim10,ddpm100] [--dtypes=float32,bfloat16] \
-      [--unrolls=1,16] [--quantize=none,int8] [--norm_impls=flax,dot_sums] [--encoder_norm_impls=flax,dot_sums] \
-      [--throughput_batch=256] [--out=latency.json] [--commit=SHA]
+      [--unrolls=1,16] [--quantize=none,int8] [--norm_impls=flax,dot_sums] [--throughput_batch=256] \
+      [--out=latency.json] [--commit=SHA]
 
 The policy is the robomimic image CNN of configs/square.py:image (two ResNet-18 views with GroupNorm and
 SpatialSoftmax, eef pose + gripper, the 512/1024/2048 U-Net, 10-dim actions) with freshly initialised weights:
@@ -49,7 +49,6 @@ _QUANTIZE = flags.DEFINE_list("quantize", ["none"], "Weight formats: none (kerne
 _SIZES = flags.DEFINE_list("sizes", ["96x96", "240x320"], "Camera image sizes HxW.")
 _CONV_IMPLS = flags.DEFINE_list("conv_impls", ["im2col"], "U-Net convolution impls (im2col, shift_add).")
 _NORM_IMPLS = flags.DEFINE_list("norm_impls", ["dot_sums"], "U-Net GroupNorm + Mish impls (flax, dot_sums).")
-_ENCODER_NORM_IMPLS = flags.DEFINE_list("encoder_norm_impls", ["flax"], "ResNet GroupNorm impls (flax, dot_sums).")
 _BACKENDS = flags.DEFINE_list(
     "backends", ["xla"], "Runtime backends: xla, unet_kernels (DDIM settings; batch 1; CUDA and CuPy)."
 )
@@ -62,9 +61,9 @@ _MERGE_INTO = flags.DEFINE_string(
 )
 
 
-def make_policy(size: tuple[int, int], dtype: str, conv_impl: str, norm_impl: str, encoder_norm_impl: str):
+def make_policy(size: tuple[int, int], dtype: str, conv_impl: str, norm_impl: str):
     """(policy, params, obs_spec, To) for two views of ``size`` with fresh weights."""
-    policy, obs_spec, n_obs_steps = two_view_policy(size, dtype, conv_impl, norm_impl, encoder_norm_impl)
+    policy, obs_spec, n_obs_steps = two_view_policy(size, dtype, conv_impl, norm_impl)
     example = {k: np.zeros((1, n_obs_steps, *s), d) for k, (s, d) in obs_spec.items()}
     params = jax.jit(policy.init)(jax.random.PRNGKey(0), example)
     return policy, params, obs_spec, n_obs_steps
@@ -174,10 +173,8 @@ def main(argv):
     rng = np.random.default_rng(1)
     for size_str in _SIZES.value:
         size = tuple(int(v) for v in size_str.split("x"))
-        for dtype, conv_impl, norm_impl, encoder_norm_impl in itertools.product(
-            _DTYPES.value, _CONV_IMPLS.value, _NORM_IMPLS.value, _ENCODER_NORM_IMPLS.value
-        ):
-            policy, params, obs_spec, n_obs = make_policy(size, dtype, conv_impl, norm_impl, encoder_norm_impl)
+        for dtype, conv_impl, norm_impl in itertools.product(_DTYPES.value, _CONV_IMPLS.value, _NORM_IMPLS.value):
+            policy, params, obs_spec, n_obs = make_policy(size, dtype, conv_impl, norm_impl)
             n_params = sum(x.size for x in jax.tree.leaves(params))
             for setting, unroll, quantize in itertools.product(
                 _SAMPLERS.value, map(int, _UNROLLS.value), _QUANTIZE.value
@@ -203,7 +200,6 @@ def main(argv):
                             "compute_dtype": dtype,
                             "conv_impl": conv_impl,
                             "norm_impl": norm_impl,
-                            "encoder_norm_impl": encoder_norm_impl,
                             "sampler": sampler,
                             "steps": steps,
                             "unroll": unroll,
@@ -228,7 +224,7 @@ def main(argv):
                         b = row.get("throughput_batch")
                         print(
                             f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d} {quantize:4s} {conv_impl:9s} "
-                            f"{norm_impl:8s} {encoder_norm_impl:8s} {backend:12s}: p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
+                            f"{norm_impl:8s} {backend:12s}: p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
                             + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else "")
                             + (f", max |kernels - xla| {row['max_abs_diff_vs_xla']:.3g} (actions spread "
                                f"{row['xla_action_spread']:.3g})" if "max_abs_diff_vs_xla" in row else "")

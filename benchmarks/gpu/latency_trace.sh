@@ -5,7 +5,7 @@
 # (default flags). The trace gives device ms and kernels per call, and its top kernels beside their HLO shapes,
 # bytes and achieved bandwidth (the row's top_kernels).
 # Carry: .whl_min (.ab too if present; GPU.md says how to make a tree there). At most 8 files come back.
-# CONVS=im2col,shift_add times the U-Net convolution impls side by side, ENORMS=flax,dot_sums the ResNets' norms; AB=0 skips the .ab trees.
+# CONVS=im2col,shift_add times the U-Net convolution impls side by side; AB=0 skips the .ab trees.
 # Usage: [QUANTIZE=int8|none] [CONVS=...] [AB=0] bash benchmarks/gpu/latency_trace.sh SHA [NAME ...]   (NAMEs: flag sets; default: default)
 SHA=$1; shift
 [[ $SHA =~ ^[0-9a-f]{7,40}$ ]] || { echo "usage: latency_trace.sh SHA [NAME ...] (got SHA '$SHA')"; exit 2; }
@@ -21,7 +21,6 @@ declare -A SETS=(  # name -> XLA_FLAGS. The fusion flags that merge reductions w
 NAMES=${*:-default}
 A="--samplers=ddim16 --dtypes=bfloat16 --calls=200 --throughput_batch=0 --sizes=96x96 --unrolls=1 --trace --commit=$SHA"
 A="$A --quantize=${QUANTIZE:-int8} --norm_impls=${NORMS:-dot_sums} --conv_impls=${CONVS:-im2col}"
-A="$A --encoder_norm_impls=${ENORMS:-flax}"
 row() {  # name script flags: one timed run; its kernels, top 5 kernels and p50 printed, its JSON in $OUT
   echo "=== $1 at $SECONDS s, XLA_FLAGS=$3"
   XLA_FLAGS=$3 timeout 150 python $2 $A --out=$OUT/lat_$1.json > /tmp/lat_$1.log 2>&1
