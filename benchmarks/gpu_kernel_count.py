@@ -101,15 +101,15 @@ def train_step_hlo(variant: str, dtype: str, mesh) -> str:
     return step.lower(on_mesh(state, mesh), on_mesh(data.device_data, mesh)).compile().as_text()
 
 
-def two_view_unet_config():
-    """configs/square.py:image's U-Net config with the --set overrides (e.g. policy.unet.norm_impl=flax)."""
-    return override(square.get_config("image"), _SET.value).policy.unet
+def two_view_policy_config():
+    """configs/square.py:image's policy config with the --set overrides (e.g. policy.unet.norm_impl=flax)."""
+    return override(square.get_config("image"), _SET.value).policy
 
 
 def denoise_step_hlo(mesh, int8: bool = False) -> str:
     """One batch-1 denoising step of the two-view U-Net, weights in bf16 as exported (int8: its conv kernels int8
     with their scales, as `dp_jax.export --quantize=int8` stores them)."""
-    u = two_view_unet_config()
+    u = two_view_policy_config().unet
     net = ConditionalUnet1D(
         tuple(u.down_dims), u.kernel_size, u.n_groups, u.diffusion_step_embed_dim, jnp.bfloat16,
         conv_impl=u.conv_impl, norm_impl=u.norm_impl,
@@ -135,8 +135,10 @@ def denoise_step_hlo(mesh, int8: bool = False) -> str:
 def policy_call_hlo(mesh) -> str:
     """The whole batch-1 call of the two-view 96x96 bf16 DDIM-16 policy that infer_latency.py times: encoders,
     FiLMs and sampler loop, as `dp_jax.export` exports it; its loop body is counted once."""
-    u = two_view_unet_config()
-    policy, obs_spec, n_obs = two_view_policy((96, 96), "bfloat16", u.conv_impl, u.norm_impl)
+    p = two_view_policy_config()
+    policy, obs_spec, n_obs = two_view_policy(
+        (96, 96), "bfloat16", p.unet.conv_impl, p.unet.norm_impl, p.encoder_norm_impl
+    )
     obs = {k: jax.ShapeDtypeStruct((1, n_obs, *s), d) for k, (s, d) in obs_spec.items()}
     params = jax.eval_shape(policy.init, jax.random.PRNGKey(0), obs)
     params = jax.tree.map(lambda p: jax.ShapeDtypeStruct(p.shape, jnp.bfloat16), params)  # as exported

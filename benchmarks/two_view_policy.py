@@ -16,15 +16,22 @@ LOWDIM = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
 ACTION_DIM = 10
 
 
-def two_view_policy(size: tuple[int, int], dtype: str, conv_impl: str = "im2col", norm_impl: str | None = None):
-    """(policy, obs_spec {key: (shape, dtype name)} in policy.obs_keys order, To) for two views of ``size`` (H, W)
-    and the U-Net's ``conv_impl`` and ``norm_impl`` (None: the config's); normalizer statistics are arbitrary
-    (latency does not depend on them)."""
+def two_view_policy(
+    size: tuple[int, int],
+    dtype: str,
+    conv_impl: str = "im2col",
+    norm_impl: str | None = None,
+    encoder_norm_impl: str | None = None,
+):
+    """(policy, obs_spec {key: (shape, dtype name)} in policy.obs_keys order, To) for two views of ``size`` (H, W),
+    the U-Net's ``conv_impl`` and ``norm_impl`` and the ResNets' ``encoder_norm_impl`` (None: the config's);
+    normalizer statistics are arbitrary (latency does not depend on them)."""
     config = square.get_config("image")
     config.policy.crop_shape = CROPS[size]
     config.policy.compute_dtype = dtype
     config.policy.unet.conv_impl = conv_impl
     config.policy.unet.norm_impl = norm_impl or config.policy.unet.norm_impl
+    config.policy.encoder_norm_impl = encoder_norm_impl or config.policy.encoder_norm_impl
     rng = np.random.default_rng(0)
     stats = {k: normalizer.fit_limits(rng.normal(size=(64, d))) for k, d in LOWDIM.items()}
     stats["action"] = normalizer.fit_limits(rng.normal(size=(64, ACTION_DIM)))
