@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 from absl import app, flags
 from jax.experimental import topologies
+from jax.experimental.layout import Format, Layout
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 from trace_summary import MODEL, kernel_model
@@ -134,7 +135,8 @@ def denoise_step_hlo(mesh, int8: bool = False) -> str:
 
 def policy_call_hlo(mesh) -> str:
     """The whole batch-1 call of the two-view 96x96 bf16 DDIM-16 policy that infer_latency.py times: encoders,
-    FiLMs and sampler loop, as `dp_jax.export` exports it; its loop body is counted once."""
+    FiLMs and sampler loop, as `dp_jax.export` exports it, with the weights in the layouts XLA picks (as
+    `dp_jax.runtime` places them); its loop body is counted once."""
     p = two_view_policy_config()
     policy, obs_spec, n_obs = two_view_policy(
         (96, 96), "bfloat16", p.unet.conv_impl, p.unet.norm_impl, p.encoder_norm_impl
@@ -144,7 +146,10 @@ def policy_call_hlo(mesh) -> str:
     params = jax.tree.map(lambda p: jax.ShapeDtypeStruct(p.shape, jnp.bfloat16), params)  # as exported
     call = lambda p, o, key: policy.predict_action(p, o, key, "ddim", 16)["action"]
     key = jax.ShapeDtypeStruct((2,), jnp.uint32)
-    return jax.jit(call).lower(*on_mesh((params, obs, key), mesh)).compile().as_text()
+    sharding = NamedSharding(mesh, P())
+    weights = jax.tree.map(lambda _: Format(Layout.AUTO, sharding), params)
+    call = jax.jit(call, in_shardings=(weights, sharding, sharding))
+    return call.lower(*on_mesh((params, obs, key), mesh)).compile().as_text()
 
 
 def row(what: str, dtype: str, hlo: str) -> dict:

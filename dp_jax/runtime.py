@@ -20,6 +20,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from jax.experimental.layout import Format, Layout
 
 MANIFEST = "manifest.json"
 
@@ -57,7 +58,8 @@ class ExportedPolicy:
                 raise ArtifactError(f"{file}: SHA-256 differs from {MANIFEST}; the artifact was altered")
         self._fn = jax.export.deserialize(bytearray((self.path / self.manifest["function"]).read_bytes()))
         # Compiled once per batch size (Exported.call outside jit re-lowers on every call: ~5 ms of host time).
-        self._call = jax.jit(self._fn.call)
+        self._executables: dict = {}  # (function, observation shapes) -> compiled function, weights it takes
+        self._placements: list = []  # (weight formats, the weights placed in them)
         with np.load(self.path / self.manifest["weights"]) as w:  # in the dtypes the function takes (bf16 kernels)
             avals = self._fn.in_avals[: len(w.files)]  # the weights come first
             self._weights = [jax.device_put(w[f"w{i}"].astype(aval.dtype)) for i, aval in enumerate(avals)]
@@ -73,7 +75,7 @@ class ExportedPolicy:
         spec = self.manifest.get("unet_kernels")
         if not spec:
             raise ArtifactError(f"{self.path}: exported without --unet_kernels; backend='unet_kernels' needs it")
-        self._prelude = jax.jit(jax.export.deserialize(bytearray((self.path / spec["prelude"]).read_bytes())).call)
+        self._prelude = jax.export.deserialize(bytearray((self.path / spec["prelude"]).read_bytes())).call
         denoiser: dict = {}
         with np.load(self.path / self.manifest["weights"]) as w:
             for i, path in enumerate(self.manifest["weight_paths"]):
@@ -124,13 +126,34 @@ class ExportedPolicy:
             raise ArtifactError(f"key_data: shape {key_data.shape} dtype {key_data.dtype}, expected (2,) uint32")
         return [self._weights, *(obs[k] for k in self.obs_spec), key_data]
 
+    def _compiled(self, fn, args: list) -> tuple:
+        """(fn compiled for args' shapes, the weights placed in the layouts it takes them in). XLA picks the
+        weights' layouts: on a GPU it takes the ResNets' convolution kernels in cuDNN's OHWI order, so the call
+        does not transpose them every time (42 kernels a call of the two-view policy; benchmarks/NOTES.md,
+        session 38); on a CPU every layout stays the default. Each layout set is placed on the device once."""
+        key = (fn, *(np.shape(a) for a in args[1:]))
+        if key not in self._executables:
+            auto = [Format(Layout.AUTO)] * len(self._weights)
+            compiled = jax.jit(fn, in_shardings=(auto, *[None] * (len(args) - 1))).lower(*args).compile()
+            formats = compiled.input_formats[0][0]
+            placed = next((w for f, w in self._placements if f == formats), None)
+            if placed is None:
+                placed = [jax.device_put(w, f) for w, f in zip(self._weights, formats)]
+                self._placements.append((formats, placed))
+            self._executables[key] = compiled, placed
+        return self._executables[key]
+
+    def _run(self, fn, args: list):
+        compiled, weights = self._compiled(fn, args)
+        return compiled(weights, *args[1:])
+
     def __call__(self, obs: dict, key_data) -> np.ndarray:
         """obs {name: (B, To, ...)} in the manifest's dtypes; key_data (2,) uint32 raw PRNG key data.
 
         Returns the executed action chunk (B, Ta, Da) float32 in the dataset's units.
         """
         if self.backend == "xla":
-            return np.asarray(self._call(*self._arguments(obs, key_data)))
+            return np.asarray(self._run(self._fn.call, self._arguments(obs, key_data)))
         x0 = self.sampler(*self.prelude(obs, key_data))
         start = self.n_obs_steps - 1
         actions = (x0[start : start + self.manifest["n_action_steps"]] - self._action_offset) / self._action_scale
@@ -145,10 +168,10 @@ class ExportedPolicy:
         batch = next(iter(obs.values())).shape[0]
         if batch != 1:
             raise ArtifactError(f"batch {batch}: backend 'unet_kernels' runs batch 1 only")
-        films, x_t = self._prelude(*args)
+        films, x_t = self._run(self._prelude, args)
         return films.block_until_ready(), x_t.block_until_ready()
 
     def compiled_text(self, obs: dict, key_data) -> str:
         """Optimized HLO text of the call at obs' batch size, as this process compiles it. For profiling: a device
         trace names XLA's kernels after its instructions (benchmarks/trace_summary.top_kernels)."""
-        return self._call.lower(*self._arguments(obs, key_data)).compile().as_text()
+        return self._compiled(self._fn.call, self._arguments(obs, key_data))[0].as_text()

@@ -69,6 +69,21 @@ assert not any(m.split('.')[0] in ('flax', 'optax', 'orbax') or m in ('dp_jax.po
     np.testing.assert_array_equal(exported_actions, np.asarray(want))
 
 
+def test_runtime_compiles_once_per_batch_size_and_places_the_weights_once(workdir, tmp_path):
+    """The weights go to the device in the layouts the compiled call takes (on a GPU, cuDNN's kernel order), once per
+    layout set; a second batch size compiles again but reuses them, and the actions do not depend on the batch."""
+    policy = ExportedPolicy(export_policy(workdir, tmp_path / "policy", platforms=("cpu",)))
+    obs = {"obs": np.random.default_rng(2).uniform(0, 512, (3, 2, 20)).astype(np.float32)}
+    key_data = np.array([0, 7], np.uint32)
+    three = policy(obs, key_data)
+    one = policy({"obs": obs["obs"][:1]}, key_data)
+    policy(obs, key_data)
+    assert len(policy._executables) == 2 and len(policy._placements) == 1
+    (compiled, weights), _ = policy._executables.values()
+    assert [w.format for w in weights] == list(compiled.input_formats[0][0])
+    np.testing.assert_allclose(one[0], three[0], rtol=1e-5, atol=1e-5)
+
+
 def test_runtime_refuses_bad_observations_and_altered_files(workdir, tmp_path):
     out = export_policy(workdir, tmp_path / "policy", platforms=("cpu",), batch_size=2)
     p = ExportedPolicy(out)
