@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from configs import pusht
-from dp_jax.models.unet1d import group_norm_act
+from dp_jax.models.unet1d import GroupNormAct, group_norm_act, mish
 from dp_jax.models.vision import (
     ResNet18Encoder,
     center_crop,
@@ -155,8 +155,9 @@ def test_group_norms_use_channels_over_16_groups(model, params):
 
     def record(next_fun, args, kwargs, context):
         out = next_fun(*args, **kwargs)
-        if isinstance(context.module, nn.GroupNorm):
-            calls.append((context.module.num_groups, context.module.epsilon, out))
+        if isinstance(context.module, GroupNormAct):
+            m = context.module
+            calls.append((m.num_groups, m.epsilon, m.activation, out))
         return out
 
     images = jax.random.uniform(jax.random.PRNGKey(3), (2, 84, 84, 3), minval=-1.0, maxval=1.0)
@@ -164,10 +165,13 @@ def test_group_norms_use_channels_over_16_groups(model, params):
         model.apply(params, images)
 
     assert len(calls) == 1 + 2 * 8 + 3  # stem, two per block, three downsample shortcuts
-    assert {out.shape[-1] for _, _, out in calls} == {64, 128, 256, 512}
-    for groups, eps, out in calls:
+    assert {out.shape[-1] for *_, out in calls} == {64, 128, 256, 512}
+    assert [a for _, _, a, _ in calls].count("relu") == 1 + 8  # the stem's and each block's first
+    for groups, eps, activation, out in calls:
         c = out.shape[-1]
         assert groups == c // 16 and eps == 1e-5
+        if activation == "relu":
+            continue
         # At init (scale 1, bias 0) every run of 16 channels is normalised on its own; with larger groups a
         # 16-channel slice would not have zero mean and unit variance.
         grouped = np.asarray(out).reshape(out.shape[0], -1, c // 16, 16)
@@ -194,6 +198,33 @@ def test_group_norm_act_gradient_is_autodiffs_of_flax_group_norm_on_images(activ
     np.testing.assert_allclose(got_x, want_x, rtol=1e-4, atol=1e-5)
     if activation == "relu":
         assert 0.2 < float(jnp.mean(got == 0)) < 0.8  # the mask matters
+
+
+@pytest.mark.parametrize("shape, activation", [((3, 5, 7, 32), "relu"), ((4, 16, 32), "mish")])
+def test_group_norm_act_inference_forward_and_autodiff_gradient_are_flax_group_norms(shape, activation):
+    """Undifferentiated, group_norm_act takes both sums of its statistics as one stacked reduction; its output
+    equals nn.GroupNorm's (then the activation) to float32 rounding. With gradient="autodiff" its value and
+    gradient under differentiation are autodiff's of nn.GroupNorm, bit for bit."""
+    x = 2.0 * jax.random.normal(jax.random.PRNGKey(0), shape) + 0.5
+    g = jax.random.normal(jax.random.PRNGKey(1), x.shape)
+    norm = nn.GroupNorm(num_groups=2, epsilon=1e-5)
+    params = jax.tree.map(lambda v: v + 0.3 * jax.random.normal(jax.random.PRNGKey(2), v.shape), norm.init(KEY, x))
+    act = {"relu": nn.relu, "mish": mish}[activation]
+    want, pullback = jax.vjp(lambda p, h: act(norm.apply(p, h)), params, x)
+    scale, bias = params["params"]["scale"], params["params"]["bias"]
+    for gradient in ("autodiff", "dot_sums"):
+        inference = jax.jit(group_norm_act, static_argnums=(3, 4, 5, 6))(
+            x, scale, bias, 2, 1e-5, activation, gradient
+        )
+        np.testing.assert_allclose(inference, want, rtol=1e-5, atol=1e-5)
+    got, ours = jax.vjp(lambda s, b, h: group_norm_act(h, s, b, 2, 1e-5, activation, "autodiff"), scale, bias, x)
+    (want_p, want_x), (got_s, got_b, got_x) = pullback(g), ours(g)
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(got_s, want_p["params"]["scale"])
+    np.testing.assert_array_equal(got_b, want_p["params"]["bias"])
+    np.testing.assert_array_equal(got_x, want_x)
+    with pytest.raises(ValueError, match="gradient 'bogus'"):
+        GroupNormAct(2, gradient="bogus").init(KEY, x)
 
 
 def test_encoder_norm_impls_share_parameters_and_gradients():

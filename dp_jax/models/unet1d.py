@@ -212,32 +212,54 @@ NORM_IMPLS = ("flax", "dot_sums")
 NORM_ACTIVATIONS = ("mish", "relu", "none")
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5))
-def group_norm_act(
-    x: jax.Array, scale: jax.Array, bias: jax.Array, groups: int, eps: float, activation: str
-) -> jax.Array:
-    """activation(GroupNorm(groups)(x) * scale + bias) for x (B, ..., C), scale and bias (C,); activation "mish",
-    "relu" or "none". Statistics over all but the batch axis within each group of C / groups channels, in float32;
-    output in x's dtype. Its gradient is written by hand so that the two per-channel sums over the rows (the scale
-    and bias gradients) are matrix products with a matrix of ones, not XLA's column reductions, which take time in
-    proportion to the rows (benchmarks/NOTES.md, sessions 33, 35 and 36: the U-Net block's backward 60 -> 24 us at
-    256 x 16 x 256 on an H200, the Push-T keypoint training step 1.29x)."""
-    xhat, _ = _group_stats(x, groups, eps)
-    y = (xhat * scale + bias).astype(x.dtype)
+GRADIENTS = ("dot_sums", "autodiff")
+
+
+def _activate(y: jax.Array, activation: str) -> jax.Array:
     return {"mish": mish, "relu": jax.nn.relu, "none": lambda v: v}[activation](y)
 
 
-def _group_stats(x: jax.Array, groups: int, eps: float) -> tuple[jax.Array, jax.Array]:
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5, 6))
+def group_norm_act(
+    x: jax.Array,
+    scale: jax.Array,
+    bias: jax.Array,
+    groups: int,
+    eps: float,
+    activation: str,
+    gradient: str = "dot_sums",
+) -> jax.Array:
+    """activation(GroupNorm(groups)(x) * scale + bias) for x (B, ..., C), scale and bias (C,); activation "mish",
+    "relu" or "none". Statistics over all but the batch axis within each group of C / groups channels, in float32;
+    output in x's dtype.
+
+    Undifferentiated (inference, an exported policy), both sums of the statistics are one reduction of the stacked
+    (x, x^2): on (B, H, W, C) images XLA otherwise finishes each sum in a kernel of its own (30 kernels fewer in a
+    two-view policy call; benchmarks/NOTES.md, session 38). Differentiated, it runs as training was timed, with
+    ``gradient``: "autodiff" is flax.linen.GroupNorm then the activation, under autodiff; "dot_sums" has a
+    gradient written by hand so that the two per-channel sums over the rows (the scale and bias gradients) are
+    matrix products with a matrix of ones, not XLA's column reductions, which take time in proportion to the rows
+    (benchmarks/NOTES.md, sessions 33, 35 and 36: the U-Net block's backward 60 -> 24 us at 256 x 16 x 256 on an
+    H200, the Push-T keypoint training step 1.29x). The stacked sums would cost training kernels (the keypoint step
+    23 with dot_sums, session 37; the image step 17 with autodiff, session 38), hence the inference forward."""
+    xhat, _ = _group_stats(x, groups, eps, stacked=True)
+    return _activate((xhat * scale + bias).astype(x.dtype), activation)
+
+
+def _group_stats(x: jax.Array, groups: int, eps: float, stacked: bool = False) -> tuple[jax.Array, jax.Array]:
     """(x normalized per (example, group), float32 of x's shape; 1 / std, (B, 1, groups, 1)).
 
     One pass, as flax.linen.GroupNorm's default: the variance is E[x^2] - E[x]^2 (clipped at 0), so both sums read
     x side by side and XLA makes them one reduction kernel. The two-pass E[(x - E[x])^2] costs a second kernel per
-    norm, ~370 launches in a batch-1 DDIM-16 call of the two-view U-Net (benchmarks/NOTES.md, session 37)."""
+    norm, ~370 launches in a batch-1 DDIM-16 call of the two-view U-Net (benchmarks/NOTES.md, session 37).
+    stacked: both sums as one reduction of the stacked (x, x^2) (see group_norm_act)."""
     b, c = x.shape[0], x.shape[-1]
     xg = x.astype(jnp.float32).reshape(b, -1, groups, c // groups)
-    mean = xg.mean((1, 3), keepdims=True)
-    variance = jnp.maximum(jnp.square(xg).mean((1, 3), keepdims=True) - jnp.square(mean), 0.0)
-    rstd = jax.lax.rsqrt(variance + eps)
+    if stacked:
+        mean, mean_sq = jnp.stack([xg, jnp.square(xg)]).mean((2, 4), keepdims=True)
+    else:
+        mean, mean_sq = xg.mean((1, 3), keepdims=True), jnp.square(xg).mean((1, 3), keepdims=True)
+    rstd = jax.lax.rsqrt(jnp.maximum(mean_sq - jnp.square(mean), 0.0) + eps)
     return ((xg - mean) * rstd).reshape(x.shape), rstd
 
 
@@ -251,11 +273,21 @@ def channel_sums_as_gemms(*arrays: jax.Array) -> list[jax.Array]:
     return [jnp.dot(ones, a.reshape(first.shape), preferred_element_type=jnp.float32)[0] for a in arrays]
 
 
-def _group_norm_act_fwd(x, scale, bias, groups, eps, activation):
-    return group_norm_act(x, scale, bias, groups, eps, activation), (x, scale, bias)
+def _group_norm_act_fwd(x, scale, bias, groups, eps, activation, gradient):
+    if gradient == "autodiff":  # autodiff's residuals travel inside its vjp function
+
+        def flax_norm_act(x, scale, bias):
+            norm = nn.GroupNorm(num_groups=groups, epsilon=eps, dtype=x.dtype, parent=None)
+            return _activate(norm.apply({"params": {"scale": scale, "bias": bias}}, x), activation)
+
+        return jax.vjp(flax_norm_act, x, scale, bias)
+    xhat, _ = _group_stats(x, groups, eps)
+    return _activate((xhat * scale + bias).astype(x.dtype), activation), (x, scale, bias)
 
 
-def _group_norm_act_bwd(groups, eps, activation, residuals, g):
+def _group_norm_act_bwd(groups, eps, activation, gradient, residuals, g):
+    if gradient == "autodiff":
+        return residuals(g)
     x, scale, bias = residuals
     b, c = x.shape[0], x.shape[-1]
     xhat, rstd = _group_stats(x, groups, eps)
@@ -278,28 +310,32 @@ group_norm_act.defvjp(_group_norm_act_fwd, _group_norm_act_bwd)
 
 class GroupNormAct(nn.Module):
     """activation(GroupNorm(x)) by ``group_norm_act``, with flax.linen.GroupNorm's parameters (scale ones, bias
-    zeros, float32), so a checkpoint loads into either implementation. (B, ..., C) -> (B, ..., C) in ``dtype``."""
+    zeros, float32), so a checkpoint loads with either gradient. (B, ..., C) -> (B, ..., C) in ``dtype``."""
 
     num_groups: int = 8
     epsilon: float = 1e-5
     activation: str = "mish"
     dtype: Dtype = jnp.float32
+    gradient: str = "dot_sums"  # see group_norm_act
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         if self.activation not in NORM_ACTIVATIONS:
             raise ValueError(f"activation {self.activation!r}: expected one of {', '.join(NORM_ACTIVATIONS)}")
+        if self.gradient not in GRADIENTS:
+            raise ValueError(f"gradient {self.gradient!r}: expected one of {', '.join(GRADIENTS)}")
         c = x.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
-        return group_norm_act(x.astype(self.dtype), scale, bias, self.num_groups, self.epsilon, self.activation)
+        x = x.astype(self.dtype)
+        return group_norm_act(x, scale, bias, self.num_groups, self.epsilon, self.activation, self.gradient)
 
 
 class Conv1dBlock(nn.Module):
     """Conv1d(k, padding k//2) -> GroupNorm(n_groups) -> Mish. (B, T, C_in) -> (B, T, features).
 
-    norm_impl: "flax" (flax.linen.GroupNorm, then mish; autodiff's gradient) or "dot_sums" (GroupNormAct: the
-    same parameters, a hand-written gradient whose per-channel sums are matrix products)."""
+    norm_impl (GroupNormAct's gradient): "flax" (autodiff of flax.linen.GroupNorm, then mish) or "dot_sums" (a
+    hand-written gradient whose per-channel sums are matrix products); the same parameters either way."""
 
     features: int
     kernel_size: int
@@ -311,11 +347,9 @@ class Conv1dBlock(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         x = Conv1d(self.features, self.kernel_size, dtype=self.dtype, conv_impl=self.conv_impl)(x)
+        gradient = "dot_sums" if self.norm_impl == "dot_sums" else "autodiff"
         # epsilon matches torch.nn.GroupNorm (Flax's default is 1e-6).
-        if self.norm_impl == "dot_sums":
-            return GroupNormAct(self.n_groups, 1e-5, "mish", self.dtype, name="GroupNorm_0")(x)
-        x = nn.GroupNorm(num_groups=self.n_groups, epsilon=1e-5, dtype=self.dtype)(x)
-        return mish(x)
+        return GroupNormAct(self.n_groups, 1e-5, "mish", self.dtype, gradient, name="GroupNorm_0")(x)
 
 
 class ConditionalResidualBlock1D(nn.Module):

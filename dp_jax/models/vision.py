@@ -31,14 +31,12 @@ _GROUP_SIZE = 16  # channels per GroupNorm group: 64 channels -> 4 groups, 512 -
 
 
 def _norm(x: jax.Array, dtype: Dtype, name: str, norm_impl: str, relu: bool) -> jax.Array:
-    """The GroupNorm that stands in for a BatchNorm over x's (..., C) channels, then ReLU if ``relu``. norm_impl:
-    "flax" (flax.linen.GroupNorm; autodiff's gradient) or "dot_sums" (unet1d.GroupNormAct: the same parameters, a
-    hand-written gradient whose per-channel sums are matrix products)."""
-    groups = x.shape[-1] // _GROUP_SIZE
-    if norm_impl == "dot_sums":
-        return GroupNormAct(groups, 1e-5, "relu" if relu else "none", dtype, name=name)(x)
-    y = nn.GroupNorm(num_groups=groups, epsilon=1e-5, dtype=dtype, name=name)(x)
-    return nn.relu(y) if relu else y
+    """The GroupNorm that stands in for a BatchNorm over x's (..., C) channels, then ReLU if ``relu``
+    (unet1d.GroupNormAct). norm_impl, its gradient: "flax" (autodiff of flax.linen.GroupNorm) or "dot_sums" (a
+    hand-written gradient whose per-channel sums are matrix products); the same parameters either way."""
+    gradient = "dot_sums" if norm_impl == "dot_sums" else "autodiff"
+    groups, activation = x.shape[-1] // _GROUP_SIZE, "relu" if relu else "none"
+    return GroupNormAct(groups, 1e-5, activation, dtype, gradient, name=name)(x)
 
 
 def _conv(features: int, kernel: int, stride: int, padding: int, dtype: Dtype, name: str) -> nn.Conv:
