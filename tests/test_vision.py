@@ -203,7 +203,7 @@ def test_group_norm_act_gradient_is_autodiffs_of_flax_group_norm_on_images(activ
 @pytest.mark.parametrize("shape, activation", [((3, 5, 7, 32), "relu"), ((4, 16, 32), "mish")])
 def test_group_norm_act_inference_forward_and_autodiff_gradient_are_flax_group_norms(shape, activation):
     """Undifferentiated, group_norm_act takes both sums of its statistics as one stacked reduction; its output
-    equals nn.GroupNorm's (then the activation) to float32 rounding. With gradient="autodiff" its value and
+    equals nn.GroupNorm's (then the activation) to float32 rounding. With gradient="flax" its value and
     gradient under differentiation are autodiff's of nn.GroupNorm, bit for bit."""
     x = 2.0 * jax.random.normal(jax.random.PRNGKey(0), shape) + 0.5
     g = jax.random.normal(jax.random.PRNGKey(1), x.shape)
@@ -212,12 +212,12 @@ def test_group_norm_act_inference_forward_and_autodiff_gradient_are_flax_group_n
     act = {"relu": nn.relu, "mish": mish}[activation]
     want, pullback = jax.vjp(lambda p, h: act(norm.apply(p, h)), params, x)
     scale, bias = params["params"]["scale"], params["params"]["bias"]
-    for gradient in ("autodiff", "dot_sums"):
+    for gradient in ("flax", "dot_sums"):
         inference = jax.jit(group_norm_act, static_argnums=(3, 4, 5, 6))(
             x, scale, bias, 2, 1e-5, activation, gradient
         )
         np.testing.assert_allclose(inference, want, rtol=1e-5, atol=1e-5)
-    got, ours = jax.vjp(lambda s, b, h: group_norm_act(h, s, b, 2, 1e-5, activation, "autodiff"), scale, bias, x)
+    got, ours = jax.vjp(lambda s, b, h: group_norm_act(h, s, b, 2, 1e-5, activation, "flax"), scale, bias, x)
     (want_p, want_x), (got_s, got_b, got_x) = pullback(g), ours(g)
     np.testing.assert_array_equal(got, want)
     np.testing.assert_array_equal(got_s, want_p["params"]["scale"])

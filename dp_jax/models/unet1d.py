@@ -212,9 +212,6 @@ NORM_IMPLS = ("flax", "dot_sums")
 NORM_ACTIVATIONS = ("mish", "relu", "none")
 
 
-GRADIENTS = ("dot_sums", "autodiff")
-
-
 def _activate(y: jax.Array, activation: str) -> jax.Array:
     return {"mish": mish, "relu": jax.nn.relu, "none": lambda v: v}[activation](y)
 
@@ -236,13 +233,18 @@ def group_norm_act(
     Undifferentiated (inference, an exported policy), both sums of the statistics are one reduction of the stacked
     (x, x^2): on (B, H, W, C) images XLA otherwise finishes each sum in a kernel of its own (30 kernels fewer in a
     two-view policy call; benchmarks/NOTES.md, session 38). Differentiated, it runs as training was timed, with
-    ``gradient``: "autodiff" is flax.linen.GroupNorm then the activation, under autodiff; "dot_sums" has a
-    gradient written by hand so that the two per-channel sums over the rows (the scale and bias gradients) are
-    matrix products with a matrix of ones, not XLA's column reductions, which take time in proportion to the rows
+    ``gradient`` (one of NORM_IMPLS): "flax" is flax.linen.GroupNorm then the activation, under autodiff;
+    "dot_sums" has a gradient written by hand so that the two per-channel sums over the rows (the scale and bias
+    gradients) are matrix products with a matrix of ones, not XLA's column reductions, which take time in
+    proportion to the rows
     (benchmarks/NOTES.md, sessions 33, 35 and 36: the U-Net block's backward 60 -> 24 us at 256 x 16 x 256 on an
     H200, the Push-T keypoint training step 1.29x). The stacked sums would cost training kernels (the keypoint step
     23 with dot_sums, session 37; the image step 17 with autodiff, session 38), hence the inference forward."""
-    xhat, _ = _group_stats(x, groups, eps, stacked=True)
+    return _normalize_act(x, scale, bias, groups, eps, activation, stacked=True)
+
+
+def _normalize_act(x, scale, bias, groups: int, eps: float, activation: str, stacked: bool = False) -> jax.Array:
+    xhat, _ = _group_stats(x, groups, eps, stacked)
     return _activate((xhat * scale + bias).astype(x.dtype), activation)
 
 
@@ -274,19 +276,18 @@ def channel_sums_as_gemms(*arrays: jax.Array) -> list[jax.Array]:
 
 
 def _group_norm_act_fwd(x, scale, bias, groups, eps, activation, gradient):
-    if gradient == "autodiff":  # autodiff's residuals travel inside its vjp function
+    if gradient == "flax":  # autodiff's residuals travel inside its vjp function
 
         def flax_norm_act(x, scale, bias):
             norm = nn.GroupNorm(num_groups=groups, epsilon=eps, dtype=x.dtype, parent=None)
             return _activate(norm.apply({"params": {"scale": scale, "bias": bias}}, x), activation)
 
         return jax.vjp(flax_norm_act, x, scale, bias)
-    xhat, _ = _group_stats(x, groups, eps)
-    return _activate((xhat * scale + bias).astype(x.dtype), activation), (x, scale, bias)
+    return _normalize_act(x, scale, bias, groups, eps, activation), (x, scale, bias)
 
 
 def _group_norm_act_bwd(groups, eps, activation, gradient, residuals, g):
-    if gradient == "autodiff":
+    if gradient == "flax":
         return residuals(g)
     x, scale, bias = residuals
     b, c = x.shape[0], x.shape[-1]
@@ -316,14 +317,14 @@ class GroupNormAct(nn.Module):
     epsilon: float = 1e-5
     activation: str = "mish"
     dtype: Dtype = jnp.float32
-    gradient: str = "dot_sums"  # see group_norm_act
+    gradient: str = "dot_sums"  # one of NORM_IMPLS, see group_norm_act
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         if self.activation not in NORM_ACTIVATIONS:
             raise ValueError(f"activation {self.activation!r}: expected one of {', '.join(NORM_ACTIVATIONS)}")
-        if self.gradient not in GRADIENTS:
-            raise ValueError(f"gradient {self.gradient!r}: expected one of {', '.join(GRADIENTS)}")
+        if self.gradient not in NORM_IMPLS:
+            raise ValueError(f"gradient {self.gradient!r}: expected one of {', '.join(NORM_IMPLS)}")
         c = x.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
@@ -347,9 +348,8 @@ class Conv1dBlock(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         x = Conv1d(self.features, self.kernel_size, dtype=self.dtype, conv_impl=self.conv_impl)(x)
-        gradient = "dot_sums" if self.norm_impl == "dot_sums" else "autodiff"
         # epsilon matches torch.nn.GroupNorm (Flax's default is 1e-6).
-        return GroupNormAct(self.n_groups, 1e-5, "mish", self.dtype, gradient, name="GroupNorm_0")(x)
+        return GroupNormAct(self.n_groups, 1e-5, "mish", self.dtype, self.norm_impl, name="GroupNorm_0")(x)
 
 
 class ConditionalResidualBlock1D(nn.Module):

@@ -34,9 +34,8 @@ def _norm(x: jax.Array, dtype: Dtype, name: str, norm_impl: str, relu: bool) -> 
     """The GroupNorm that stands in for a BatchNorm over x's (..., C) channels, then ReLU if ``relu``
     (unet1d.GroupNormAct). norm_impl, its gradient: "flax" (autodiff of flax.linen.GroupNorm) or "dot_sums" (a
     hand-written gradient whose per-channel sums are matrix products); the same parameters either way."""
-    gradient = "dot_sums" if norm_impl == "dot_sums" else "autodiff"
     groups, activation = x.shape[-1] // _GROUP_SIZE, "relu" if relu else "none"
-    return GroupNormAct(groups, 1e-5, activation, dtype, gradient, name=name)(x)
+    return GroupNormAct(groups, 1e-5, activation, dtype, norm_impl, name=name)(x)
 
 
 def _conv(features: int, kernel: int, stride: int, padding: int, dtype: Dtype, name: str) -> nn.Conv:
