@@ -5,8 +5,9 @@
 # (default flags). The trace gives device ms and kernels per call, and its top kernels beside their HLO shapes,
 # bytes and achieved bandwidth (the row's top_kernels).
 # Carry: .whl_min (.ab too if present; GPU.md says how to make a tree there). At most 8 files come back.
-# CONVS=im2col,shift_add times the U-Net convolution impls side by side; AB=0 skips the .ab trees.
-# Usage: [QUANTIZE=int8|none] [CONVS=...] [AB=0] bash benchmarks/gpu/latency_trace.sh SHA [NAME ...]   (NAMEs: flag sets; default: default)
+# CONVS=im2col,shift_add times the U-Net convolution impls side by side; AB=0 skips the .ab trees; SAMPLERS=ddim16,ddim1
+# also times a one-step call, so (ddim16 - ddim1) / 15 is a denoising step and the rest the prelude (encoders, FiLMs).
+# Usage: [QUANTIZE=int8|none] [CONVS=...] [AB=0] [SAMPLERS=...] bash benchmarks/gpu/latency_trace.sh SHA [NAME ...]   (NAMEs: flag sets; default: default)
 SHA=$1; shift
 [[ $SHA =~ ^[0-9a-f]{7,40}$ ]] || { echo "usage: latency_trace.sh SHA [NAME ...] (got SHA '$SHA')"; exit 2; }
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_min/*.whl \
@@ -19,7 +20,7 @@ declare -A SETS=(  # name -> XLA_FLAGS. The fusion flags that merge reductions w
   [cmdbuf_unrolled]="$CMDBUF --xla_gpu_command_buffer_unroll_loops=true"
 )
 NAMES=${*:-default}
-A="--samplers=ddim16 --dtypes=bfloat16 --calls=200 --throughput_batch=0 --sizes=96x96 --unrolls=1 --trace --commit=$SHA"
+A="--samplers=${SAMPLERS:-ddim16} --dtypes=bfloat16 --calls=200 --throughput_batch=0 --sizes=96x96 --unrolls=1 --trace --commit=$SHA"
 A="$A --quantize=${QUANTIZE:-int8} --norm_impls=${NORMS:-dot_sums} --conv_impls=${CONVS:-im2col}"
 row() {  # name script flags: one timed run; its kernels, top 5 kernels and p50 printed, its JSON in $OUT
   echo "=== $1 at $SECONDS s, XLA_FLAGS=$3"
