@@ -18,6 +18,13 @@ declare -A SETS=(  # name -> XLA_FLAGS. The fusion flags that merge reductions w
   # deviceless compilation instead (benchmarks/gpu_kernel_count.py, NOTES.md session 8): none cuts the kernel count.
   [default]=""
   [cmdbuf_unrolled]="$CMDBUF --xla_gpu_command_buffer_unroll_loops=true"
+  # Programmatic dependent launch: a kernel may start while the one before it finishes (our CUDA kernels took back
+  # ~45 of ~55 us of launch dependencies a step with it, NOTES.md session 35). Never tried on XLA's kernels.
+  [pdl]="--xla_gpu_enable_pdl=true"
+  # Command buffers that remap their buffers (VMM) instead of updating every command when a call's arguments
+  # move (updating may be why session 37's command buffers gained nothing).
+  [cmdbuf_va]="$CMDBUF --xla_gpu_command_buffer_update_mode=NEVER_UPDATE"
+  [pdl_cmdbuf_va]="--xla_gpu_enable_pdl=true $CMDBUF --xla_gpu_command_buffer_update_mode=NEVER_UPDATE"
 )
 NAMES=${*:-default}
 A="--samplers=${SAMPLERS:-ddim16} --dtypes=bfloat16 --calls=200 --throughput_batch=0 --sizes=96x96 --unrolls=1 --trace --commit=$SHA"
