@@ -1,8 +1,8 @@
 r"""Batch-1 inference latency of the exported two-view image CNN policy, as a robot host runs it.
 
   python benchmarks/infer_latency.py [--calls=300] [--samplers=ddim16,ddim10,ddpm100] [--dtypes=float32,bfloat16] \
-      [--unrolls=1,16] [--quantize=none,int8] [--norm_impls=flax,dot_sums] [--throughput_batch=256] \
-      [--out=latency.json] [--commit=SHA]
+      [--unrolls=1,16] [--quantize=none,int8] [--norm_impls=flax,dot_sums] [--pack_vectors=false,true] \
+      [--throughput_batch=256] [--out=latency.json] [--commit=SHA]
 
 The policy is the robomimic image CNN of configs/square.py:image (two ResNet-18 views with GroupNorm and
 SpatialSoftmax, eef pose + gripper, the 512/1024/2048 U-Net, 10-dim actions) with freshly initialised weights:
@@ -13,7 +13,8 @@ and float32 state in, the (1, Ta, 10) action chunk back on the host. ``--quantiz
 convolution kernels as int8 (``dp_jax.models.unet1d.int8_conv_kernels``). ``--throughput_batch`` also times one call
 at that batch (actions/s, the evaluation setting). ``--backends=xla,unet_kernels`` also exports the DDIM settings
 with ``unet_kernels`` and times `dp_jax.runtime`'s kernel backend on the same artifact, its actions beside the XLA
-function's (max_abs_diff_vs_xla). ``--trace`` profiles 3 batch-1 calls per setting and lists the GPU kernels that
+function's (max_abs_diff_vs_xla). ``--pack_vectors=false,true`` also times each backend with the runtime's
+``pack_vectors`` (the weights' vectors in one flat buffer per dtype: fewer arguments a call). ``--trace`` profiles 3 batch-1 calls per setting and lists the GPU kernels that
 take the most device time (the row's "trace": device ms per call by stream and by kernel;
 "top_kernels": each beside the shapes and bytes of its HLO instruction and the bandwidth that makes).
 """
@@ -51,6 +52,9 @@ _CONV_IMPLS = flags.DEFINE_list("conv_impls", ["im2col"], "U-Net convolution imp
 _NORM_IMPLS = flags.DEFINE_list("norm_impls", ["dot_sums"], "U-Net GroupNorm + Mish impls (flax, dot_sums).")
 _BACKENDS = flags.DEFINE_list(
     "backends", ["xla"], "Runtime backends: xla, unet_kernels (DDIM settings; batch 1; CUDA and CuPy)."
+)
+_PACK_VECTORS = flags.DEFINE_list(
+    "pack_vectors", ["false"], "false, true: the XLA backend with the weights' vectors in flat buffers (runtime)."
 )
 _THROUGHPUT_BATCH = flags.DEFINE_integer("throughput_batch", 256, "Batch of the throughput call; 0 skips it.")
 _TRACE = flags.DEFINE_bool("trace", False, "Profile 3 batch-1 calls per setting; list the top kernels.")
@@ -188,12 +192,14 @@ def main(argv):
                     )  # fmt: skip
                     check = [(random_obs(obs_spec, 1, n_obs, rng), np.array([4, i], np.uint32)) for i in range(4)]
                     xla_actions = None
-                    for backend in [b for b in _BACKENDS.value if b == "xla" or kernels]:
-                        exported = ExportedPolicy(out, backend=backend)
+                    backends = [b for b in _BACKENDS.value if b == "xla" or kernels]
+                    for backend, pack in itertools.product(backends, [p == "true" for p in _PACK_VECTORS.value]):
+                        exported = ExportedPolicy(out, backend=backend, pack_vectors=pack)
                         actions = [exported(o, k) for o, k in check] if kernels else None  # to compare backends
                         ms = time_calls(exported, random_obs(obs_spec, 1, n_obs, rng), _CALLS.value)
                         row = {
                             "backend": backend,
+                            "pack_vectors": pack,
                             "image_size": list(size),
                             "crop": list(CROPS[size]),
                             "views": 2,
@@ -212,7 +218,7 @@ def main(argv):
                         }
                         if backend == "unet_kernels":
                             row.update(kernel_phases(exported, random_obs(obs_spec, 1, n_obs, rng), _CALLS.value))
-                        if backend == "xla":
+                        if backend == "xla" and not pack:
                             xla_actions = actions
                         elif xla_actions is not None:  # the same artifact's actions: kernels against its function
                             diff = max(np.abs(a - b).max() for a, b in zip(actions, xla_actions))
@@ -224,7 +230,7 @@ def main(argv):
                         b = row.get("throughput_batch")
                         print(
                             f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d} {quantize:4s} {conv_impl:9s} "
-                            f"{norm_impl:8s} {backend:12s}: p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
+                            f"{norm_impl:8s} {backend:12s}{' packed' if pack else ''}: p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
                             + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else "")
                             + (f", max |kernels - xla| {row['max_abs_diff_vs_xla']:.3g} (actions spread "
                                f"{row['xla_action_spread']:.3g})" if "max_abs_diff_vs_xla" in row else "")

@@ -10,6 +10,11 @@ StableHLO of the whole inference: normalization, encoders, the sampler loop, unn
 its denoising loop on the hand-written CUDA kernels of `dp_jax.unet_kernels` (CuPy, the ``cuda-kernels`` extra):
 prelude.jaxexport computes the observation features, every step's FiLM and x_T (`ExportedPolicy.prelude`), one
 CUDA graph runs the DDIM loop (`ExportedPolicy.sampler`, a `unet_kernels.CudaSampler`); each can be timed alone.
+
+``ExportedPolicy(path, pack_vectors=True)`` passes the weights' vectors (biases, norm scales: 183 of the two-view
+policy's 276 weight arrays) as one flat buffer per dtype that the call slices, so a call takes ~95 arrays instead of
+~280 (an experiment: whether the GPU call's fixed host time grows with its argument count, benchmarks/NOTES.md,
+session 39).
 """
 
 from __future__ import annotations
@@ -40,9 +45,11 @@ def sha256(path: Path) -> str:
 class ExportedPolicy:
     """An exported policy; checks the manifest's hashes on load and every observation's shape and dtype on call."""
 
-    def __init__(self, path: str | Path, backend: str = "xla", target_blocks: int = 264):
+    def __init__(
+        self, path: str | Path, backend: str = "xla", target_blocks: int = 264, pack_vectors: bool = False
+    ):
         """backend: "xla" (the exported function) or "unet_kernels" (see the module docstring; target_blocks: the
-        kernels' grid size per launch)."""
+        kernels' grid size per launch). pack_vectors: see the module docstring."""
         if backend not in ("xla", "unet_kernels"):
             raise ArtifactError(f"backend {backend!r}: expected 'xla' or 'unet_kernels'")
         self.path, self.backend = Path(path), backend
@@ -60,6 +67,7 @@ class ExportedPolicy:
         # Compiled once per batch size (Exported.call outside jit re-lowers on every call: ~5 ms of host time).
         self._executables: dict = {}  # (function, observation shapes) -> compiled function, weights it takes
         self._placements: list = []  # (weight formats, the weights placed in them)
+        self.pack_vectors = pack_vectors
         with np.load(self.path / self.manifest["weights"]) as w:  # in the dtypes the function takes (bf16 kernels)
             avals = self._fn.in_avals[: len(w.files)]  # the weights come first
             self._weights = [jax.device_put(w[f"w{i}"].astype(aval.dtype)) for i, aval in enumerate(avals)]
@@ -127,25 +135,33 @@ class ExportedPolicy:
         return [self._weights, *(obs[k] for k in self.obs_spec), key_data]
 
     def _compiled(self, fn, args: list) -> tuple:
-        """(fn compiled for args' shapes, the weights placed in the layouts it takes them in). XLA picks the
-        weights' layouts: on a GPU it takes the ResNets' convolution kernels in cuDNN's OHWI order, so the call
+        """(fn compiled for args' shapes, its weight arguments placed in the layouts it takes them in). XLA picks
+        the weights' layouts: on a GPU it takes the ResNets' convolution kernels in cuDNN's OHWI order, so the call
         does not transpose them every time (42 kernels a call of the two-view policy; benchmarks/NOTES.md,
-        session 38); on a CPU every layout stays the default. Each layout set is placed on the device once."""
+        session 38); on a CPU every layout stays the default. Each layout set is placed on the device once. With
+        pack_vectors the weight arguments are (the other weights, {dtype: flat vector buffer})."""
         key = (fn, *(np.shape(a) for a in args[1:]))
         if key not in self._executables:
-            auto = [Format(Layout.AUTO)] * len(self._weights)
-            compiled = jax.jit(fn, in_shardings=(auto, *[None] * (len(args) - 1))).lower(*args).compile()
+            weights = self._weights
+            if self.pack_vectors:
+                fn, weights, flats = packed_vectors(fn, weights)
+            auto = [Format(Layout.AUTO)] * len(weights)
+            in_formats = (auto, {d: None for d in flats}) if self.pack_vectors else auto
+            weight_args = (weights, flats) if self.pack_vectors else weights
+            jitted = jax.jit(fn, in_shardings=(in_formats, *[None] * (len(args) - 1)))
+            compiled = jitted.lower(weight_args, *args[1:]).compile()
             formats = compiled.input_formats[0][0]
+            formats = formats[0] if self.pack_vectors else formats
             placed = next((w for f, w in self._placements if f == formats), None)
             if placed is None:
-                placed = [jax.device_put(w, f) for w, f in zip(self._weights, formats)]
+                placed = [jax.device_put(w, f) for w, f in zip(weights, formats)]
                 self._placements.append((formats, placed))
-            self._executables[key] = compiled, placed
+            self._executables[key] = compiled, ((placed, flats) if self.pack_vectors else placed)
         return self._executables[key]
 
     def _run(self, fn, args: list):
-        compiled, weights = self._compiled(fn, args)
-        return compiled(weights, *args[1:])
+        compiled, weight_args = self._compiled(fn, args)
+        return compiled(weight_args, *args[1:])
 
     def __call__(self, obs: dict, key_data) -> np.ndarray:
         """obs {name: (B, To, ...)} in the manifest's dtypes; key_data (2,) uint32 raw PRNG key data.
@@ -175,3 +191,37 @@ class ExportedPolicy:
         """Optimized HLO text of the call at obs' batch size, as this process compiles it. For profiling: a device
         trace names XLA's kernels after its instructions (benchmarks/trace_summary.top_kernels)."""
         return self._compiled(self._fn.call, self._arguments(obs, key_data))[0].as_text()
+
+
+def packed_vectors(fn, weights: list) -> tuple:
+    """fn(weights, *rest) as packed(others, flats, *rest) where the weights of at most one dimension come
+    concatenated per dtype in flats {dtype name: (n,) array} and are sliced back out inside the call.
+
+    Returns (packed, the other weights in order, flats on the device)."""
+    vector = [w.ndim <= 1 for w in weights]
+    others = [w for w, v in zip(weights, vector) if not v]
+    groups: dict[str, list[int]] = {}
+    for i, w in enumerate(weights):
+        if vector[i]:
+            groups.setdefault(str(w.dtype), []).append(i)
+    flats, where = {}, {}  # where: weight index -> (dtype name, start, shape)
+    for dtype, indices in groups.items():
+        parts = [np.asarray(weights[i]).reshape(-1) for i in indices]
+        starts = np.cumsum([0] + [p.size for p in parts])
+        flats[dtype] = jax.device_put(np.concatenate(parts))
+        where.update({i: (dtype, int(starts[j]), weights[i].shape) for j, i in enumerate(indices)})
+
+    def packed(weight_args, *rest):
+        other_weights, flat = weight_args
+        others_iter = iter(other_weights)
+        ws = []
+        for i in range(len(weights)):
+            if i in where:
+                dtype, start, shape = where[i]
+                size = int(np.prod(shape, dtype=int))
+                ws.append(jax.lax.slice(flat[dtype], (start,), (start + size,)).reshape(shape))
+            else:
+                ws.append(next(others_iter))
+        return fn(ws, *rest)
+
+    return packed, others, flats

@@ -6,8 +6,9 @@
 # bytes and achieved bandwidth (the row's top_kernels).
 # Carry: .whl_min (.ab too if present; GPU.md says how to make a tree there). At most 8 files come back.
 # CONVS=im2col,shift_add times the U-Net convolution impls side by side; AB=0 skips the .ab trees; SAMPLERS=ddim16,ddim1
-# also times a one-step call, so (ddim16 - ddim1) / 15 is a denoising step and the rest the prelude (encoders, FiLMs).
-# Usage: [QUANTIZE=int8|none] [CONVS=...] [AB=0] [SAMPLERS=...] bash benchmarks/gpu/latency_trace.sh SHA [NAME ...]   (NAMEs: flag sets; default: default)
+# also times a one-step call, so (ddim16 - ddim1) / 15 is a denoising step and the rest the prelude (encoders, FiLMs);
+# PACK=false,true also times the runtime's pack_vectors (the weights' vectors in flat buffers: fewer arguments).
+# Usage: [QUANTIZE=int8|none] [CONVS=...] [AB=0] [SAMPLERS=...] [PACK=...] bash benchmarks/gpu/latency_trace.sh SHA [NAME ...]   (NAMEs: flag sets; default: default)
 SHA=$1; shift
 [[ $SHA =~ ^[0-9a-f]{7,40}$ ]] || { echo "usage: latency_trace.sh SHA [NAME ...] (got SHA '$SHA')"; exit 2; }
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_min/*.whl \
@@ -24,11 +25,14 @@ declare -A SETS=(  # name -> XLA_FLAGS. The fusion flags that merge reductions w
   # Command buffers that remap their buffers (VMM) instead of updating every command when a call's arguments
   # move (updating may be why session 37's command buffers gained nothing).
   [cmdbuf_va]="$CMDBUF --xla_gpu_command_buffer_update_mode=NEVER_UPDATE"
+  [nocmdbuf]="--xla_gpu_enable_command_buffer="
+  [pdl_nocmdbuf]="--xla_gpu_enable_pdl=true --xla_gpu_enable_command_buffer="
   [pdl_cmdbuf_va]="--xla_gpu_enable_pdl=true $CMDBUF --xla_gpu_command_buffer_update_mode=NEVER_UPDATE"
 )
 NAMES=${*:-default}
 A="--samplers=${SAMPLERS:-ddim16} --dtypes=bfloat16 --calls=200 --throughput_batch=0 --sizes=96x96 --unrolls=1 --trace --commit=$SHA"
 A="$A --quantize=${QUANTIZE:-int8} --norm_impls=${NORMS:-dot_sums} --conv_impls=${CONVS:-im2col}"
+A="$A${PACK:+ --pack_vectors=$PACK}"  # only when set: older .ab trees lack the flag
 row() {  # name script flags: one timed run; its kernels, top 5 kernels and p50 printed, its JSON in $OUT
   echo "=== $1 at $SECONDS s, XLA_FLAGS=$3"
   XLA_FLAGS=$3 timeout 150 python $2 $A --out=$OUT/lat_$1.json > /tmp/lat_$1.log 2>&1
