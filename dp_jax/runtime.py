@@ -142,21 +142,21 @@ class ExportedPolicy:
         pack_vectors the weight arguments are (the other weights, {dtype: flat vector buffer})."""
         key = (fn, *(np.shape(a) for a in args[1:]))
         if key not in self._executables:
-            weights = self._weights
+            weights, flats = self._weights, None
             if self.pack_vectors:
                 fn, weights, flats = packed_vectors(fn, weights)
             auto = [Format(Layout.AUTO)] * len(weights)
-            in_formats = (auto, {d: None for d in flats}) if self.pack_vectors else auto
-            weight_args = (weights, flats) if self.pack_vectors else weights
+            in_formats, weight_args = (
+                (auto, weights) if flats is None else ((auto, {d: None for d in flats}), (weights, flats))
+            )
             jitted = jax.jit(fn, in_shardings=(in_formats, *[None] * (len(args) - 1)))
             compiled = jitted.lower(weight_args, *args[1:]).compile()
-            formats = compiled.input_formats[0][0]
-            formats = formats[0] if self.pack_vectors else formats
+            formats = compiled.input_formats[0][0] if flats is None else compiled.input_formats[0][0][0]
             placed = next((w for f, w in self._placements if f == formats), None)
             if placed is None:
                 placed = [jax.device_put(w, f) for w, f in zip(weights, formats)]
                 self._placements.append((formats, placed))
-            self._executables[key] = compiled, ((placed, flats) if self.pack_vectors else placed)
+            self._executables[key] = compiled, (placed if flats is None else (placed, flats))
         return self._executables[key]
 
     def _run(self, fn, args: list):
@@ -194,10 +194,11 @@ class ExportedPolicy:
 
 
 def packed_vectors(fn, weights: list) -> tuple:
-    """fn(weights, *rest) as packed(others, flats, *rest) where the weights of at most one dimension come
-    concatenated per dtype in flats {dtype name: (n,) array} and are sliced back out inside the call.
+    """fn(weights, *rest) as packed((others, flats), *rest): the weights of at most one dimension come concatenated
+    per dtype in flats {dtype name: (n,) array} and are sliced back out inside the call; others are the rest, in
+    order.
 
-    Returns (packed, the other weights in order, flats on the device)."""
+    Returns (packed, others, flats on the device)."""
     vector = [w.ndim <= 1 for w in weights]
     others = [w for w, v in zip(weights, vector) if not v]
     groups: dict[str, list[int]] = {}
