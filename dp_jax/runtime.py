@@ -11,9 +11,10 @@ its denoising loop on the hand-written CUDA kernels of `dp_jax.unet_kernels` (Cu
 prelude.jaxexport computes the observation features, every step's FiLM and x_T (`ExportedPolicy.prelude`), one
 CUDA graph runs the DDIM loop (`ExportedPolicy.sampler`, a `unet_kernels.CudaSampler`); each can be timed alone.
 
-``ExportedPolicy(path, pack_vectors=True)`` passes the weights' vectors (biases, norm scales: 183 of the two-view
-policy's 276 weight arrays) as one flat buffer per dtype that the call slices, so a call takes ~95 arrays instead of
-~280 (an experiment: whether the GPU call's fixed host time grows with its argument count, benchmarks/NOTES.md,
+``ExportedPolicy(path, pack="vectors")`` passes the weights' vectors (biases, norm scales: 183 of the two-view
+policy's 276 weight arrays) as one flat buffer per dtype that the call slices, so a call takes ~100 arrays instead of
+282; ``pack="all"`` passes every weight that way (7 arrays), at the cost of copying the sliced weights out at every
+call. An experiment: whether the GPU call's fixed host time grows with its argument count (benchmarks/NOTES.md,
 session 39).
 """
 
@@ -28,6 +29,7 @@ import numpy as np
 from jax.experimental.layout import Format, Layout
 
 MANIFEST = "manifest.json"
+PACKS = ("none", "vectors", "all")  # ExportedPolicy(pack=): which weights travel in flat buffers
 
 
 class ArtifactError(ValueError):
@@ -45,13 +47,13 @@ def sha256(path: Path) -> str:
 class ExportedPolicy:
     """An exported policy; checks the manifest's hashes on load and every observation's shape and dtype on call."""
 
-    def __init__(
-        self, path: str | Path, backend: str = "xla", target_blocks: int = 264, pack_vectors: bool = False
-    ):
+    def __init__(self, path: str | Path, backend: str = "xla", target_blocks: int = 264, pack: str = "none"):
         """backend: "xla" (the exported function) or "unet_kernels" (see the module docstring; target_blocks: the
-        kernels' grid size per launch). pack_vectors: see the module docstring."""
+        kernels' grid size per launch). pack: "none", "vectors" or "all" (see the module docstring)."""
         if backend not in ("xla", "unet_kernels"):
             raise ArtifactError(f"backend {backend!r}: expected 'xla' or 'unet_kernels'")
+        if pack not in PACKS:
+            raise ArtifactError(f"pack {pack!r}: expected one of {', '.join(PACKS)}")
         self.path, self.backend = Path(path), backend
         manifest_path = self.path / MANIFEST
         if not manifest_path.exists():
@@ -67,7 +69,7 @@ class ExportedPolicy:
         # Compiled once per batch size (Exported.call outside jit re-lowers on every call: ~5 ms of host time).
         self._executables: dict = {}  # (function, observation shapes) -> compiled function, weights it takes
         self._placements: list = []  # (weight formats, the weights placed in them)
-        self.pack_vectors = pack_vectors
+        self.pack = pack
         with np.load(self.path / self.manifest["weights"]) as w:  # in the dtypes the function takes (bf16 kernels)
             avals = self._fn.in_avals[: len(w.files)]  # the weights come first
             self._weights = [jax.device_put(w[f"w{i}"].astype(aval.dtype)) for i, aval in enumerate(avals)]
@@ -139,12 +141,12 @@ class ExportedPolicy:
         the weights' layouts: on a GPU it takes the ResNets' convolution kernels in cuDNN's OHWI order, so the call
         does not transpose them every time (42 kernels a call of the two-view policy; benchmarks/NOTES.md,
         session 38); on a CPU every layout stays the default. Each layout set is placed on the device once. With
-        pack_vectors the weight arguments are (the other weights, {dtype: flat vector buffer})."""
+        a pack the weight arguments are (the other weights, {dtype: flat buffer}) (see packed_weights)."""
         key = (fn, *(np.shape(a) for a in args[1:]))
         if key not in self._executables:
             weights, flats = self._weights, None
-            if self.pack_vectors:
-                fn, weights, flats = packed_vectors(fn, weights)
+            if self.pack != "none":
+                fn, weights, flats = packed_weights(fn, weights, self.pack)
             auto = [Format(Layout.AUTO)] * len(weights)
             in_formats, weight_args = (
                 (auto, weights) if flats is None else ((auto, {d: None for d in flats}), (weights, flats))
@@ -193,17 +195,17 @@ class ExportedPolicy:
         return self._compiled(self._fn.call, self._arguments(obs, key_data))[0].as_text()
 
 
-def packed_vectors(fn, weights: list) -> tuple:
-    """fn(weights, *rest) as packed((others, flats), *rest): the weights of at most one dimension come concatenated
-    per dtype in flats {dtype name: (n,) array} and are sliced back out inside the call; others are the rest, in
-    order.
+def packed_weights(fn, weights: list, pack: str) -> tuple:
+    """fn(weights, *rest) as packed((others, flats), *rest): the packed weights (pack "vectors": those of at most
+    one dimension; "all": every one) come concatenated per dtype in flats {dtype name: (n,) array} and are sliced
+    back out inside the call; others are the rest, in order.
 
     Returns (packed, others, flats on the device)."""
-    vector = [w.ndim <= 1 for w in weights]
-    others = [w for w, v in zip(weights, vector) if not v]
+    chosen = [pack == "all" or w.ndim <= 1 for w in weights]
+    others = [w for w, c in zip(weights, chosen) if not c]
     groups: dict[str, list[int]] = {}
     for i, w in enumerate(weights):
-        if vector[i]:
+        if chosen[i]:
             groups.setdefault(str(w.dtype), []).append(i)
     flats, where = {}, {}  # where: weight index -> (dtype name, start, shape)
     for dtype, indices in groups.items():

@@ -84,19 +84,26 @@ def test_runtime_compiles_once_per_batch_size_and_places_the_weights_once(workdi
     np.testing.assert_allclose(one[0], three[0], rtol=1e-5, atol=1e-5)
 
 
-def test_runtime_packed_vectors_give_the_same_actions_from_fewer_arguments(workdir, tmp_path):
-    """pack_vectors passes every weight of at most one dimension inside one flat buffer per dtype; the call slices
-    them back out, so the actions are bitwise those of the plain call, from fewer arrays."""
+def test_runtime_packed_weights_give_the_same_actions_from_fewer_arguments(workdir, tmp_path):
+    """pack="vectors" passes every weight of at most one dimension inside one flat buffer per dtype, "all" every
+    weight; the call slices them back out, so the actions are bitwise those of the plain call, from fewer arrays."""
     out = export_policy(workdir, tmp_path / "policy", platforms=("cpu",))
-    plain, packed = ExportedPolicy(out), ExportedPolicy(out, pack_vectors=True)
+    plain = ExportedPolicy(out)
     obs = {"obs": np.random.default_rng(3).uniform(0, 512, (2, 2, 20)).astype(np.float32)}
     key_data = np.array([1, 9], np.uint32)
-    np.testing.assert_array_equal(packed(obs, key_data), plain(obs, key_data))
-    ((_, (others, flats)),) = packed._executables.values()
+    actions = plain(obs, key_data)
     n_vectors = sum(w.ndim <= 1 for w in plain._weights)
-    assert n_vectors > 0 and len(others) == len(plain._weights) - n_vectors
-    assert sum(f.size for f in flats.values()) == sum(w.size for w in plain._weights if w.ndim <= 1)
-    assert len(others) + len(flats) < len(plain._weights)
+    for pack, n_others in (("vectors", len(plain._weights) - n_vectors), ("all", 0)):
+        packed = ExportedPolicy(out, pack=pack)
+        np.testing.assert_array_equal(packed(obs, key_data), actions)
+        ((_, (others, flats)),) = packed._executables.values()
+        assert 0 < n_vectors < len(plain._weights) and len(others) == n_others
+        assert sum(f.size for f in flats.values()) == sum(w.size for w in plain._weights) - sum(
+            w.size for w in others
+        )
+        assert {str(w.dtype) for w in plain._weights} >= set(flats)
+    with pytest.raises(ArtifactError, match="pack 'some': expected one of none, vectors, all"):
+        ExportedPolicy(out, pack="some")
 
 
 def test_runtime_refuses_bad_observations_and_altered_files(workdir, tmp_path):

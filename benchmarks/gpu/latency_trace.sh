@@ -7,8 +7,9 @@
 # Carry: .whl_min (.ab too if present; GPU.md says how to make a tree there). At most 8 files come back.
 # CONVS=im2col,shift_add times the U-Net convolution impls side by side; AB=0 skips the .ab trees; SAMPLERS=ddim16,ddim1
 # also times a one-step call, so (ddim16 - ddim1) / 15 is a denoising step and the rest the prelude (encoders, FiLMs);
-# PACK=false,true also times the runtime's pack_vectors (the weights' vectors in flat buffers: fewer arguments).
-# Usage: [QUANTIZE=int8|none] [CONVS=...] [AB=0] [SAMPLERS=...] [PACK=...] bash benchmarks/gpu/latency_trace.sh SHA [NAME ...]   (NAMEs: flag sets; default: default)
+# PACK=none,vectors,all times the runtime's weight packings (ExportedPolicy(pack=): fewer arguments a call).
+# ROW_S: seconds a row may take (150; one row runs every sampler, conv impl and pack setting in one process).
+# Usage: [QUANTIZE=int8|none] [CONVS=...] [AB=0] [SAMPLERS=...] [PACK=...] [ROW_S=...] bash benchmarks/gpu/latency_trace.sh SHA [NAME ...]   (NAMEs: flag sets; default: default)
 SHA=$1; shift
 [[ $SHA =~ ^[0-9a-f]{7,40}$ ]] || { echo "usage: latency_trace.sh SHA [NAME ...] (got SHA '$SHA')"; exit 2; }
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_min/*.whl \
@@ -32,10 +33,10 @@ declare -A SETS=(  # name -> XLA_FLAGS. The fusion flags that merge reductions w
 NAMES=${*:-default}
 A="--samplers=${SAMPLERS:-ddim16} --dtypes=bfloat16 --calls=200 --throughput_batch=0 --sizes=96x96 --unrolls=1 --trace --commit=$SHA"
 A="$A --quantize=${QUANTIZE:-int8} --norm_impls=${NORMS:-dot_sums} --conv_impls=${CONVS:-im2col}"
-A="$A${PACK:+ --pack_vectors=$PACK}"  # only when set: older .ab trees lack the flag
+A="$A${PACK:+ --packs=$PACK}"  # only when set: older .ab trees lack the flag
 row() {  # name script flags: one timed run; its kernels, top 5 kernels and p50 printed, its JSON in $OUT
   echo "=== $1 at $SECONDS s, XLA_FLAGS=$3"
-  XLA_FLAGS=$3 timeout 150 python $2 $A --out=$OUT/lat_$1.json > /tmp/lat_$1.log 2>&1
+  XLA_FLAGS=$3 timeout ${ROW_S:-150} python $2 $A --out=$OUT/lat_$1.json > /tmp/lat_$1.log 2>&1
   grep "kernels:\|by kind\|Error\|nknown" /tmp/lat_$1.log | tail -3; grep "us x" /tmp/lat_$1.log | head -8
   grep "unroll .*p50" /tmp/lat_$1.log
 }
