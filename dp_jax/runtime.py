@@ -201,18 +201,19 @@ def packed_weights(fn, weights: list, pack: str) -> tuple:
     back out inside the call; others are the rest, in order.
 
     Returns (packed, others, flats on the device)."""
-    chosen = [pack == "all" or w.ndim <= 1 for w in weights]
-    others = [w for w, c in zip(weights, chosen) if not c]
-    groups: dict[str, list[int]] = {}
+    others, groups = [], {}  # groups: dtype name -> indices of its packed weights
     for i, w in enumerate(weights):
-        if chosen[i]:
+        if pack == "all" or w.ndim <= 1:
             groups.setdefault(str(w.dtype), []).append(i)
-    flats, where = {}, {}  # where: weight index -> (dtype name, start, shape)
+        else:
+            others.append(w)
+    flats, where = {}, {}  # where: weight index -> (dtype name, start, stop, shape)
     for dtype, indices in groups.items():
-        parts = [np.asarray(weights[i]).reshape(-1) for i in indices]
-        starts = np.cumsum([0] + [p.size for p in parts])
-        flats[dtype] = jax.device_put(np.concatenate(parts))
-        where.update({i: (dtype, int(starts[j]), weights[i].shape) for j, i in enumerate(indices)})
+        starts = np.cumsum([0] + [weights[i].size for i in indices])
+        flats[dtype] = jax.device_put(np.concatenate([np.asarray(weights[i]).reshape(-1) for i in indices]))
+        where.update(
+            {i: (dtype, int(starts[j]), int(starts[j + 1]), weights[i].shape) for j, i in enumerate(indices)}
+        )
 
     def packed(weight_args, *rest):
         other_weights, flat = weight_args
@@ -220,9 +221,8 @@ def packed_weights(fn, weights: list, pack: str) -> tuple:
         ws = []
         for i in range(len(weights)):
             if i in where:
-                dtype, start, shape = where[i]
-                size = int(np.prod(shape, dtype=int))
-                ws.append(jax.lax.slice(flat[dtype], (start,), (start + size,)).reshape(shape))
+                dtype, start, stop, shape = where[i]
+                ws.append(jax.lax.slice(flat[dtype], (start,), (stop,)).reshape(shape))
             else:
                 ws.append(next(others_iter))
         return fn(ws, *rest)

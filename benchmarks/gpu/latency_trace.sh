@@ -28,7 +28,6 @@ declare -A SETS=(  # name -> XLA_FLAGS. The fusion flags that merge reductions w
   [cmdbuf_va]="$CMDBUF --xla_gpu_command_buffer_update_mode=NEVER_UPDATE"
   [nocmdbuf]="--xla_gpu_enable_command_buffer="
   [pdl_nocmdbuf]="--xla_gpu_enable_pdl=true --xla_gpu_enable_command_buffer="
-  [pdl_cmdbuf_va]="--xla_gpu_enable_pdl=true $CMDBUF --xla_gpu_command_buffer_update_mode=NEVER_UPDATE"
 )
 NAMES=${*:-default}
 A="--samplers=${SAMPLERS:-ddim16} --dtypes=bfloat16 --calls=200 --throughput_batch=0 --sizes=96x96 --unrolls=1 --trace --commit=$SHA"
