@@ -36,7 +36,7 @@ import jax
 import numpy as np
 from absl import flags
 from trace_summary import kinds_line, top_kernels, trace_summary
-from two_view_policy import CROPS, two_view_policy
+from two_view_policy import CROPS, make_policy, random_obs
 
 from dp_jax import cli, train
 from dp_jax.export import write_artifact
@@ -61,25 +61,6 @@ _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that 
 _MERGE_INTO = flags.DEFINE_string(
     "merge_into", None, "IN:OUT: copy the deploy_latency.json at IN to OUT with the DDIM-16 figures added."
 )
-
-
-def make_policy(size: tuple[int, int], dtype: str, conv_impl: str, norm_impl: str):
-    """(policy, params, obs_spec, To) for two views of ``size`` with fresh weights."""
-    policy, obs_spec, n_obs_steps = two_view_policy(size, dtype, conv_impl, norm_impl)
-    example = {k: np.zeros((1, n_obs_steps, *s), d) for k, (s, d) in obs_spec.items()}
-    params = jax.jit(policy.init)(jax.random.PRNGKey(0), example)
-    return policy, params, obs_spec, n_obs_steps
-
-
-def random_obs(obs_spec: dict, batch: int, n_obs_steps: int, rng) -> dict:
-    return {
-        k: (
-            rng.integers(0, 256, (batch, n_obs_steps, *s))
-            if d == "uint8"
-            else rng.normal(size=(batch, n_obs_steps, *s))
-        ).astype(d)
-        for k, (s, d) in obs_spec.items()
-    }
 
 
 def time_calls(fn, obs: dict, calls: int) -> np.ndarray:

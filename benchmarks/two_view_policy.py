@@ -1,10 +1,11 @@
 """The two-view image CNN policy that the inference figures (#5, #6) are about, with no weights yet: the robomimic
 image CNN of configs/square.py:image (two ResNet-18 views, eef pose + gripper, the 512/1024/2048 U-Net, 10-dim
-actions). Shared by infer_latency.py (which times it) and gpu_kernel_count.py (which counts its kernels); it defines
-no flags, so both can import it."""
+actions), and fresh weights and observations for it. Shared by infer_latency.py and call_timeline.py (which time
+it) and gpu_kernel_count.py (which counts its kernels); it defines no flags, so each can import it."""
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
 from configs import square
@@ -39,3 +40,23 @@ def two_view_policy(
     obs_spec = {k: ((*size, 3), "uint8") for k in config.policy.image_keys}
     obs_spec.update({k: ((d,), "float32") for k, d in LOWDIM.items()})
     return policy, {k: obs_spec[k] for k in policy.obs_keys}, config.n_obs_steps
+
+
+def make_policy(size: tuple[int, int], dtype: str, conv_impl: str, norm_impl: str):
+    """(policy, params, obs_spec, To) for two views of ``size`` with fresh weights."""
+    policy, obs_spec, n_obs_steps = two_view_policy(size, dtype, conv_impl, norm_impl)
+    example = {k: np.zeros((1, n_obs_steps, *s), d) for k, (s, d) in obs_spec.items()}
+    params = jax.jit(policy.init)(jax.random.PRNGKey(0), example)
+    return policy, params, obs_spec, n_obs_steps
+
+
+def random_obs(obs_spec: dict, batch: int, n_obs_steps: int, rng) -> dict:
+    """{key: (batch, To, *shape)} observations of obs_spec's dtypes: uniform uint8 images, normal float state."""
+    return {
+        k: (
+            rng.integers(0, 256, (batch, n_obs_steps, *s))
+            if d == "uint8"
+            else rng.normal(size=(batch, n_obs_steps, *s))
+        ).astype(d)
+        for k, (s, d) in obs_spec.items()
+    }

@@ -1,0 +1,179 @@
+r"""Where the wall time of one exported batch-1 call goes: host phases, host trace events, and the GPU's gaps.
+
+  python benchmarks/call_timeline.py [--samplers=ddim1,ddim16] [--calls=200] [--out=timeline.json] [--commit=SHA]
+
+Why: on an H200 the two-view DDIM-1 call took 3.51 ms of wall time for 0.93 ms of GPU work, and on an H100 8.07 ms
+for 1.35 ms (benchmarks/NOTES.md, sessions 39-40), while a jitted call costs only ~1.4 us per argument
+(dispatch_overhead.py). This splits one call of the bf16 two-view 96x96 policy (infer_latency.py's, fresh weights,
+pack "none") four ways, p50 ms over --calls calls each:
+
+- "phases": the runtime's argument check; the call's return (asynchronous dispatch) with the observations already
+  on the device; the wait until its result is computed; and whole calls host to host with numpy observations (as
+  a robot host calls it) and with device-resident ones (the rest of which is the actions' copy to the host).
+- "host_events": a profile of 3 calls, every host-thread event summed by name (ms and count per call): PjRt's
+  execute, command-buffer updates, CUDA API calls.
+- "gpu": per profiled call, the kernel window (first kernel start to last kernel end), the busy time inside it,
+  the lead (first host event of the call to the first kernel) and the longest gaps between kernels, each with the
+  kernels on either side.
+"""
+
+from __future__ import annotations
+
+import collections
+import functools
+import itertools
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax
+import numpy as np
+from absl import flags
+from two_view_policy import make_policy, random_obs
+
+from dp_jax import cli, train
+from dp_jax.export import write_artifact
+from dp_jax.runtime import ExportedPolicy
+
+_SAMPLERS = flags.DEFINE_list("samplers", ["ddim1", "ddim16"], "DDIM settings ddim<steps> to split.")
+_CALLS = flags.DEFINE_integer("calls", 200, "Timed calls per phase (after 5 warm-up calls).")
+_OUT = flags.DEFINE_string("out", None, "JSON output path.")
+_COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
+
+
+def p50_ms(fn, calls: int) -> float:
+    """Median wall-clock ms of fn() over `calls` calls, after 5 warm-up calls."""
+    for _ in range(5):
+        fn()
+    ms = np.empty(calls)
+    for i in range(calls):
+        t0 = time.perf_counter()
+        fn()
+        ms[i] = (time.perf_counter() - t0) * 1e3
+    return float(np.median(ms))
+
+
+def phases(exported: ExportedPolicy, obs: dict, key: np.ndarray, calls: int) -> dict:
+    """p50 ms of each part of a call (see the module docstring)."""
+    args = exported._arguments(obs, key)
+    compiled, weights = exported._compiled(exported._fn.call, args)
+    device_args = [jax.device_put(a) for a in args[1:]]
+    pending = []
+
+    def dispatch():
+        pending.append(compiled(weights, *device_args))
+
+    def wait():  # the result of a call just dispatched (the dispatch itself is timed apart)
+        out = compiled(weights, *device_args)
+        t0 = time.perf_counter()
+        out.block_until_ready()
+        return time.perf_counter() - t0
+
+    def wait_ms(calls):
+        for _ in range(5):
+            wait()
+        return float(np.median([wait() for _ in range(calls)]) * 1e3)
+
+    result = {"arguments_check": p50_ms(lambda: exported._arguments(obs, key), calls)}
+    result["dispatch"] = p50_ms(dispatch, calls)
+    jax.block_until_ready(pending)
+    pending.clear()
+    result["wait_after_dispatch"] = wait_ms(calls)
+    result["call_numpy_obs"] = p50_ms(lambda: exported(obs, key), calls)
+    result["call_device_obs"] = p50_ms(lambda: np.asarray(compiled(weights, *device_args)), calls)
+    return result
+
+
+def profile(run, calls: int = 3) -> list:
+    """The xplane planes of `calls` calls of run(), each call bracketed by a host TraceAnnotation 'call'."""
+    with tempfile.TemporaryDirectory(prefix="dp_jax_timeline_") as trace_dir:
+        with jax.profiler.trace(trace_dir):
+            for _ in range(calls):
+                with jax.profiler.TraceAnnotation("call"):
+                    run()
+        (path,) = Path(trace_dir).rglob("*.xplane.pb")
+        return jax.profiler.ProfileData.from_file(str(path)).planes
+
+
+def host_events(planes, calls: int, top: int = 30) -> list[dict]:
+    """Host-thread events summed by name: [{"name", "ms", "count"}] per call, the longest first."""
+    ms, count = collections.Counter(), collections.Counter()
+    for plane in planes:
+        if plane.name.startswith("/device:"):
+            continue
+        for line in plane.lines:
+            for e in line.events:
+                if e.name != "call":
+                    ms[e.name] += e.duration_ns / 1e6 / calls
+                    count[e.name] += 1
+    return [{"name": n, "ms": v, "count": count[n] / calls} for n, v in ms.most_common(top)]
+
+
+def gpu_timeline(planes, gaps: int = 8) -> list[dict]:
+    """Per call: its host window, kernel window, busy time, lead and longest gaps (ms; see the docstring)."""
+    calls = sorted(
+        (e.start_ns, e.start_ns + e.duration_ns)
+        for p in planes if not p.name.startswith("/device:") for ln in p.lines for e in ln.events if e.name == "call"
+    )  # fmt: skip
+    kernels = sorted(
+        (e.start_ns, e.start_ns + e.duration_ns, e.name)
+        for p in planes if p.name.startswith("/device:GPU") for ln in p.lines if "Compute" in ln.name
+        for e in ln.events
+    )  # fmt: skip
+    result = []
+    for c0, c1 in calls:
+        ks = [k for k in kernels if c0 <= k[0] <= c1]
+        if not ks:
+            continue
+        between = sorted(
+            ((b[0] - a[1], a[2], b[2], a[1] - ks[0][0]) for a, b in itertools.pairwise(ks)), reverse=True
+        )[:gaps]
+        result.append({
+            "call_ms": (c1 - c0) / 1e6,
+            "lead_ms": (ks[0][0] - c0) / 1e6,
+            "kernel_window_ms": (ks[-1][1] - ks[0][0]) / 1e6,
+            "tail_ms": (c1 - ks[-1][1]) / 1e6,
+            "busy_ms": sum(k[1] - k[0] for k in ks) / 1e6,
+            "kernels": len(ks),
+            "gaps": [{"ms": g / 1e6, "after": a, "before": b, "at_ms": t / 1e6} for g, a, b, t in between],
+        })  # fmt: skip
+    return result
+
+
+def main(argv):
+    del argv
+    platform = {"gpu": "cuda"}.get(jax.default_backend(), jax.default_backend())
+    policy, params, obs_spec, n_obs = make_policy((96, 96), "bfloat16", "im2col", "dot_sums")
+    rng = np.random.default_rng(1)
+    obs, key = random_obs(obs_spec, 1, n_obs, rng), np.array([1, 2], np.uint32)
+    rows = []
+    for setting in _SAMPLERS.value:
+        if not setting.startswith("ddim"):
+            raise ValueError(f"--samplers: {setting!r} is not ddim<steps>")
+        with tempfile.TemporaryDirectory() as tmp:
+            out = write_artifact(
+                policy, params, "square", obs_spec, Path(tmp) / "policy", "ddim", int(setting[4:]), (platform,)
+            )
+            exported = ExportedPolicy(out)
+            row = {"sampler": setting, "phases_p50_ms": phases(exported, obs, key, _CALLS.value)}
+            planes = profile(functools.partial(exported, obs, key))
+            row["host_events"], row["gpu"] = host_events(planes, 3), gpu_timeline(planes)
+        rows.append(row)
+        print(f"== {setting}: " + ", ".join(f"{k} {v:.3f}" for k, v in row["phases_p50_ms"].items()))
+        for g in row["gpu"]:
+            print(
+                f"  call {g['call_ms']:.3f} ms: lead {g['lead_ms']:.3f}, kernels {g['kernel_window_ms']:.3f} "
+                f"({g['kernels']} busy {g['busy_ms']:.3f}), tail {g['tail_ms']:.3f}; gaps "
+                + ", ".join(f"{x['ms']:.3f}@{x['at_ms']:.2f} {x['after'][:28]}>{x['before'][:28]}" for x in g["gaps"][:4])
+            )  # fmt: skip
+        for e in row["host_events"][:22]:
+            print(f"  {e['ms']:8.3f} ms x{e['count']:<6.0f} {e['name'][:100]}")
+        if _OUT.value:
+            train.write_json_atomic(Path(_OUT.value), {**train.provenance(_COMMIT.value), "rows": rows})
+
+
+if __name__ == "__main__":
+    cli.run(main)
