@@ -40,6 +40,7 @@ from dp_jax.runtime import ExportedPolicy
 
 _SAMPLERS = flags.DEFINE_list("samplers", ["ddim1", "ddim16"], "DDIM settings ddim<steps> to split.")
 _CALLS = flags.DEFINE_integer("calls", 200, "Timed calls per phase (after 5 warm-up calls).")
+_TOP = flags.DEFINE_integer("top", 40, "Host events kept per setting, the longest first.")
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
 _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
 
@@ -87,42 +88,38 @@ def phases(exported: ExportedPolicy, obs: dict, key: np.ndarray, calls: int) -> 
     return result
 
 
-def profile(run, calls: int = 3) -> list:
-    """The xplane planes of `calls` calls of run(), each call bracketed by a host TraceAnnotation 'call'."""
+def profile(run, calls: int = 3) -> list[tuple]:
+    """The events of `calls` calls of run(), each call bracketed by a host TraceAnnotation 'call', as
+    (device: bool, line name, event name, start ns, end ns) tuples."""
     with tempfile.TemporaryDirectory(prefix="dp_jax_timeline_") as trace_dir:
         with jax.profiler.trace(trace_dir):
             for _ in range(calls):
                 with jax.profiler.TraceAnnotation("call"):
                     run()
         (path,) = Path(trace_dir).rglob("*.xplane.pb")
-        return jax.profiler.ProfileData.from_file(str(path)).planes
+        planes = jax.profiler.ProfileData.from_file(str(path)).planes  # iterable once
+        return [
+            (plane.name.startswith("/device:"), line.name, e.name, e.start_ns, e.end_ns)
+            for plane in planes for line in plane.lines for e in line.events
+        ]  # fmt: skip
 
 
-def host_events(planes, calls: int, top: int = 30) -> list[dict]:
+def host_events(events: list[tuple], calls: int, top: int) -> list[dict]:
     """Host-thread events summed by name: [{"name", "ms", "count"}] per call, the longest first."""
     ms, count = collections.Counter(), collections.Counter()
-    for plane in planes:
-        if plane.name.startswith("/device:"):
-            continue
-        for line in plane.lines:
-            for e in line.events:
-                if e.name != "call":
-                    ms[e.name] += e.duration_ns / 1e6 / calls
-                    count[e.name] += 1
+    for device, _, name, start, end in events:
+        if not device and name != "call":
+            ms[name] += (end - start) / 1e6 / calls
+            count[name] += 1
     return [{"name": n, "ms": v, "count": count[n] / calls} for n, v in ms.most_common(top)]
 
 
-def gpu_timeline(planes, gaps: int = 8) -> list[dict]:
+def gpu_timeline(events: list[tuple], gaps: int = 8) -> list[dict]:
     """Per call: its host window, kernel window, busy time, lead and longest gaps (ms; see the docstring)."""
-    calls = sorted(
-        (e.start_ns, e.start_ns + e.duration_ns)
-        for p in planes if not p.name.startswith("/device:") for ln in p.lines for e in ln.events if e.name == "call"
-    )  # fmt: skip
+    calls = sorted((start, end) for device, _, name, start, end in events if not device and name == "call")
     kernels = sorted(
-        (e.start_ns, e.start_ns + e.duration_ns, e.name)
-        for p in planes if p.name.startswith("/device:GPU") for ln in p.lines if "Compute" in ln.name
-        for e in ln.events
-    )  # fmt: skip
+        (start, end, name) for device, line, name, start, end in events if device and "Compute" in line
+    )
     result = []
     for c0, c1 in calls:
         ks = [k for k in kernels if c0 <= k[0] <= c1]
@@ -159,8 +156,8 @@ def main(argv):
             )
             exported = ExportedPolicy(out)
             row = {"sampler": setting, "phases_p50_ms": phases(exported, obs, key, _CALLS.value)}
-            planes = profile(functools.partial(exported, obs, key))
-            row["host_events"], row["gpu"] = host_events(planes, 3), gpu_timeline(planes)
+            events = profile(functools.partial(exported, obs, key))
+            row["host_events"], row["gpu"] = host_events(events, 3, _TOP.value), gpu_timeline(events)
         rows.append(row)
         print(f"== {setting}: " + ", ".join(f"{k} {v:.3f}" for k, v in row["phases_p50_ms"].items()))
         for g in row["gpu"]:
@@ -169,7 +166,7 @@ def main(argv):
                 f"({g['kernels']} busy {g['busy_ms']:.3f}), tail {g['tail_ms']:.3f}; gaps "
                 + ", ".join(f"{x['ms']:.3f}@{x['at_ms']:.2f} {x['after'][:28]}>{x['before'][:28]}" for x in g["gaps"][:4])
             )  # fmt: skip
-        for e in row["host_events"][:22]:
+        for e in row["host_events"]:
             print(f"  {e['ms']:8.3f} ms x{e['count']:<6.0f} {e['name'][:100]}")
         if _OUT.value:
             train.write_json_atomic(Path(_OUT.value), {**train.provenance(_COMMIT.value), "rows": rows})
