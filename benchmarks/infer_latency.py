@@ -1,7 +1,7 @@
 r"""Batch-1 inference latency of the exported two-view image CNN policy, as a robot host runs it.
 
   python benchmarks/infer_latency.py [--calls=300] [--samplers=ddim16,ddim10,ddpm100] [--dtypes=float32,bfloat16] \
-      [--unrolls=1,16] [--quantize=none,int8] [--norm_impls=flax,dot_sums] [--packs=none,vectors,all] \
+      [--unrolls=1,16] [--quantize=none,int8] [--norm_impls=flax,dot_sums] [--encoder_conv_impls=xla,im2col] [--packs=none,vectors,all] \
       [--throughput_batch=256] [--out=latency.json] [--commit=SHA]
 
 The policy is the robomimic image CNN of configs/square.py:image (two ResNet-18 views with GroupNorm and
@@ -49,6 +49,9 @@ _UNROLLS = flags.DEFINE_list("unrolls", ["1"], "Denoising steps per sampler-loop
 _QUANTIZE = flags.DEFINE_list("quantize", ["none"], "Weight formats: none (kernels in the compute dtype), int8.")
 _SIZES = flags.DEFINE_list("sizes", ["96x96", "240x320"], "Camera image sizes HxW.")
 _CONV_IMPLS = flags.DEFINE_list("conv_impls", ["im2col"], "U-Net convolution impls (im2col, shift_add).")
+_ENCODER_CONV_IMPLS = flags.DEFINE_list(
+    "encoder_conv_impls", ["xla"], "ResNet convolution impls (xla: cuDNN convolutions; im2col: matrix products)."
+)
 _NORM_IMPLS = flags.DEFINE_list("norm_impls", ["dot_sums"], "U-Net GroupNorm + Mish impls (flax, dot_sums).")
 _BACKENDS = flags.DEFINE_list(
     "backends", ["xla"], "Runtime backends: xla, unet_kernels (DDIM settings; batch 1; CUDA and CuPy)."
@@ -156,8 +159,9 @@ def main(argv):
     rng = np.random.default_rng(1)
     for size_str in _SIZES.value:
         size = tuple(int(v) for v in size_str.split("x"))
-        for dtype, conv_impl, norm_impl in itertools.product(_DTYPES.value, _CONV_IMPLS.value, _NORM_IMPLS.value):
-            policy, params, obs_spec, n_obs = make_policy(size, dtype, conv_impl, norm_impl)
+        impls = itertools.product(_DTYPES.value, _CONV_IMPLS.value, _NORM_IMPLS.value, _ENCODER_CONV_IMPLS.value)
+        for dtype, conv_impl, norm_impl, encoder_conv_impl in impls:
+            policy, params, obs_spec, n_obs = make_policy(size, dtype, conv_impl, norm_impl, encoder_conv_impl)
             n_params = sum(x.size for x in jax.tree.leaves(params))
             for setting, unroll, quantize in itertools.product(
                 _SAMPLERS.value, map(int, _UNROLLS.value), _QUANTIZE.value
@@ -185,6 +189,7 @@ def main(argv):
                             "compute_dtype": dtype,
                             "conv_impl": conv_impl,
                             "norm_impl": norm_impl,
+                            "encoder_conv_impl": encoder_conv_impl,
                             "sampler": sampler,
                             "steps": steps,
                             "unroll": unroll,
@@ -209,7 +214,7 @@ def main(argv):
                         b = row.get("throughput_batch")
                         print(
                             f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d} {quantize:4s} {conv_impl:9s} "
-                            f"{norm_impl:8s} {backend:12s} pack {pack:7s}: p50 {row['p50_ms']:.2f} ms, "
+                            f"{norm_impl:8s} resnet {encoder_conv_impl:6s} {backend:12s} pack {pack:7s}: p50 {row['p50_ms']:.2f} ms, "
                             f"p99 {row['p99_ms']:.2f} ms"
                             + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else "")
                             + (f", max |kernels - xla| {row['max_abs_diff_vs_xla']:.3g} (actions spread "

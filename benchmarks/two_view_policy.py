@@ -23,9 +23,11 @@ def two_view_policy(
     conv_impl: str = "im2col",
     norm_impl: str | None = None,
     encoder_norm_impl: str | None = None,
+    encoder_conv_impl: str | None = None,
 ):
     """(policy, obs_spec {key: (shape, dtype name)} in policy.obs_keys order, To) for two views of ``size`` (H, W),
-    the U-Net's ``conv_impl`` and ``norm_impl`` and the ResNets' ``encoder_norm_impl`` (None: the config's);
+    the U-Net's ``conv_impl`` and ``norm_impl`` and the ResNets' ``encoder_norm_impl`` and ``encoder_conv_impl``
+    (None: the config's);
     normalizer statistics are arbitrary (latency does not depend on them)."""
     config = square.get_config("image")
     config.policy.crop_shape = CROPS[size]
@@ -33,6 +35,7 @@ def two_view_policy(
     config.policy.unet.conv_impl = conv_impl
     config.policy.unet.norm_impl = norm_impl or config.policy.unet.norm_impl
     config.policy.encoder_norm_impl = encoder_norm_impl or config.policy.encoder_norm_impl
+    config.policy.encoder_conv_impl = encoder_conv_impl or config.policy.encoder_conv_impl
     rng = np.random.default_rng(0)
     stats = {k: normalizer.fit_limits(rng.normal(size=(64, d))) for k, d in LOWDIM.items()}
     stats["action"] = normalizer.fit_limits(rng.normal(size=(64, ACTION_DIM)))
@@ -42,9 +45,9 @@ def two_view_policy(
     return policy, {k: obs_spec[k] for k in policy.obs_keys}, config.n_obs_steps
 
 
-def make_policy(size: tuple[int, int], dtype: str, conv_impl: str, norm_impl: str):
+def make_policy(size: tuple[int, int], dtype: str, conv_impl: str, norm_impl: str, encoder_conv_impl: str = "xla"):
     """(policy, params, obs_spec, To) for two views of ``size`` with fresh weights."""
-    policy, obs_spec, n_obs_steps = two_view_policy(size, dtype, conv_impl, norm_impl)
+    policy, obs_spec, n_obs_steps = two_view_policy(size, dtype, conv_impl, norm_impl, None, encoder_conv_impl)
     example = {k: np.zeros((1, n_obs_steps, *s), d) for k, (s, d) in obs_spec.items()}
     params = jax.jit(policy.init)(jax.random.PRNGKey(0), example)
     return policy, params, obs_spec, n_obs_steps

@@ -57,6 +57,9 @@ def policy(
     # U-Net's; the same parameters). The Push-T image step on an H200: 7.40 against 7.23 ms for flax (0.98x;
     # benchmarks/NOTES.md, session 37).
     p.encoder_norm_impl = "flax"
+    # How the ResNets' convolutions run: "xla" (convolution ops: cuDNN on a GPU) or "im2col" (one matrix product
+    # each, dp_jax.models.vision.Im2colConv; the same parameters).
+    p.encoder_conv_impl = "xla"
     p.compute_dtype = "float32"  # or "bfloat16": bf16 compute, fp32 master weights and EMA
     return p
 

@@ -28,6 +28,7 @@ import numpy as np
 from dp_jax import diffusion, normalizer
 from dp_jax.models.transformer import TransformerDenoiser
 from dp_jax.models.unet1d import CONV_IMPLS, NORM_IMPLS, ConditionalUnet1D, int8_conv_kernels
+from dp_jax.models.vision import CONV_IMPLS as ENCODER_CONV_IMPLS
 from dp_jax.models.vision import ResNet18Encoder, center_crop, random_crop
 
 Params = Any
@@ -46,10 +47,14 @@ class PolicyNet(nn.Module):
     lowdim_keys: tuple[str, ...] = ()
     dtype: Any = jnp.float32
     encoder_norm_impl: str = "flax"  # the ResNets' GroupNorm gradient (vision.ResNet18Encoder.norm_impl)
+    encoder_conv_impl: str = "xla"  # how the ResNets' convolutions run (vision.CONV_IMPLS)
 
     def setup(self):
         self.encoders = {
-            k: ResNet18Encoder(dtype=self.dtype, norm_impl=self.encoder_norm_impl) for k in self.image_keys
+            k: ResNet18Encoder(
+                dtype=self.dtype, norm_impl=self.encoder_norm_impl, conv_impl=self.encoder_conv_impl
+            )
+            for k in self.image_keys
         }
 
     @property
@@ -142,17 +147,20 @@ class DiffusionPolicy:
             raise ValueError(
                 f"config.policy.backbone: unknown backbone {p.backbone!r} (use 'unet' or 'transformer')"
             )
-        encoder_norm_impl = p.get("encoder_norm_impl", "flax")
-        if encoder_norm_impl not in NORM_IMPLS:
-            raise ValueError(
-                f"config.policy.encoder_norm_impl={encoder_norm_impl!r}: expected one of {', '.join(NORM_IMPLS)}"
-            )
+        encoder_impls = {
+            "encoder_norm_impl": ("flax", NORM_IMPLS),
+            "encoder_conv_impl": ("xla", ENCODER_CONV_IMPLS),
+        }
+        for name, (default, known) in encoder_impls.items():
+            if p.get(name, default) not in known:
+                raise ValueError(f"config.policy.{name}={p.get(name)!r}: expected one of {', '.join(known)}")
         net = PolicyNet(
             denoiser=denoiser,
             image_keys=tuple(p.image_keys),
             lowdim_keys=tuple(p.lowdim_keys),
             dtype=dtype,
-            encoder_norm_impl=encoder_norm_impl,
+            encoder_norm_impl=p.get("encoder_norm_impl", "flax"),
+            encoder_conv_impl=p.get("encoder_conv_impl", "xla"),
         )
         d = config.diffusion
         return cls(

@@ -14,6 +14,7 @@ torchvision's for odd sizes such as 84 and 76 (``'SAME'`` would differ from PyTo
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import flax.linen as nn
@@ -29,6 +30,10 @@ _conv_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
 
 _GROUP_SIZE = 16  # channels per GroupNorm group: 64 channels -> 4 groups, 512 -> 32.
 
+# How a convolution runs: "xla" as flax.linen.Conv (a convolution op: cuDNN on a GPU) or "im2col" (Im2colConv: the
+# kernel's shifted views concatenated and one matrix product). The same parameters either way.
+CONV_IMPLS = ("xla", "im2col")
+
 
 def _norm(x: jax.Array, dtype: Dtype, name: str, norm_impl: str, relu: bool) -> jax.Array:
     """The GroupNorm that stands in for a BatchNorm over x's (..., C) channels, then ReLU if ``relu``
@@ -38,8 +43,57 @@ def _norm(x: jax.Array, dtype: Dtype, name: str, norm_impl: str, relu: bool) -> 
     return GroupNormAct(groups, 1e-5, activation, dtype, norm_impl, name=name)(x)
 
 
-def _conv(features: int, kernel: int, stride: int, padding: int, dtype: Dtype, name: str) -> nn.Conv:
-    """Bias-free square conv with PyTorch-style symmetric padding."""
+class Im2colConv(nn.Module):
+    """A square convolution as one matrix product: flax.linen.Conv's computation and parameters ("kernel"
+    (k, k, C_in, features) float32, and "bias" (features,) when ``use_bias``), with symmetric ``padding``.
+
+    The k*k shifted, strided views of the padded input are concatenated along channels, (B, H', W', k*k*C_in),
+    and multiplied by the kernel reshaped to (k*k*C_in, features). No convolution op is left, only slices, a
+    concatenation and a dot, which XLA's GPU command buffers take; a cuDNN convolution splits them, so the
+    batch-1 ResNets launch kernel by kernel (benchmarks/NOTES.md, session 40).
+
+    Args:
+      x: (B, H, W, C_in).
+
+    Returns:
+      (B, H', W', features), H' = (H + 2 * padding - kernel) // stride + 1, likewise W'.
+    """
+
+    features: int
+    kernel: int
+    stride: int = 1
+    padding: int = 0
+    use_bias: bool = False
+    kernel_init: Callable = nn.initializers.lecun_normal()  # flax.linen.Conv's defaults
+    bias_init: Callable = nn.initializers.zeros_init()
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        k, s, p = self.kernel, self.stride, self.padding
+        kernel = self.param("kernel", self.kernel_init, (k, k, x.shape[-1], self.features))
+        x = jnp.pad(x.astype(self.dtype), ((0, 0), (p, p), (p, p), (0, 0)))
+        out_h, out_w = (x.shape[1] - k) // s + 1, (x.shape[2] - k) // s + 1
+        views = [
+            x[:, i : i + s * (out_h - 1) + 1 : s, j : j + s * (out_w - 1) + 1 : s, :]
+            for i in range(k)
+            for j in range(k)
+        ]  # (i, j, channel) order, as the kernel's reshape below
+        patches = (views[0] if k == 1 else jnp.concatenate(views, axis=-1)).reshape(-1, k * k * x.shape[-1])
+        patches = jax.lax.optimization_barrier(patches)
+        y = patches @ kernel.astype(self.dtype).reshape(-1, self.features)
+        y = y.reshape(x.shape[0], out_h, out_w, self.features)
+        if self.use_bias:
+            y = y + self.param("bias", self.bias_init, (self.features,)).astype(self.dtype)
+        return y
+
+
+def _conv(
+    features: int, kernel: int, stride: int, padding: int, dtype: Dtype, name: str, impl: str = "xla"
+) -> nn.Module:
+    """Bias-free square conv with PyTorch-style symmetric padding, run as ``impl`` (CONV_IMPLS)."""
+    if impl == "im2col":
+        return Im2colConv(features, kernel, stride, padding, kernel_init=_conv_init, dtype=dtype, name=name)
     return nn.Conv(
         features,
         (kernel, kernel),
@@ -69,16 +123,17 @@ class BasicBlock(nn.Module):
     stride: int = 1
     dtype: Dtype = jnp.float32
     norm_impl: str = "flax"  # see _norm
+    conv_impl: str = "xla"  # see CONV_IMPLS
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         residual = x
-        y = _conv(self.features, 3, self.stride, 1, self.dtype, "conv1")(x)
+        y = _conv(self.features, 3, self.stride, 1, self.dtype, "conv1", self.conv_impl)(x)
         y = _norm(y, self.dtype, "norm1", self.norm_impl, relu=True)
-        y = _conv(self.features, 3, 1, 1, self.dtype, "conv2")(y)
+        y = _conv(self.features, 3, 1, 1, self.dtype, "conv2", self.conv_impl)(y)
         y = _norm(y, self.dtype, "norm2", self.norm_impl, relu=False)
         if self.stride != 1 or x.shape[-1] != self.features:
-            residual = _conv(self.features, 1, self.stride, 0, self.dtype, "downsample_conv")(x)
+            residual = _conv(self.features, 1, self.stride, 0, self.dtype, "downsample_conv", self.conv_impl)(x)
             residual = _norm(residual, self.dtype, "downsample_norm", self.norm_impl, relu=False)
         return nn.relu(y + residual)
 
@@ -118,10 +173,15 @@ class SpatialSoftmax(nn.Module):
 
     num_keypoints: int = 32
     dtype: Dtype = jnp.float32
+    conv_impl: str = "xla"  # see CONV_IMPLS
 
     @nn.compact
     def __call__(self, features: jax.Array) -> jax.Array:
-        logits = nn.Conv(self.num_keypoints, (1, 1), dtype=self.dtype, name="keypoint_conv")(features)
+        if self.conv_impl == "im2col":
+            conv = Im2colConv(self.num_keypoints, 1, use_bias=True, dtype=self.dtype, name="keypoint_conv")
+        else:
+            conv = nn.Conv(self.num_keypoints, (1, 1), dtype=self.dtype, name="keypoint_conv")
+        logits = conv(features)
         return spatial_soft_argmax(logits)
 
 
@@ -143,23 +203,27 @@ class ResNet18Encoder(nn.Module):
     feature_dim: int = 64
     dtype: Dtype = jnp.float32
     norm_impl: str = "flax"  # GroupNorm's gradient: "flax" or "dot_sums" (see _norm)
+    conv_impl: str = "xla"  # how its convolutions run: "xla" or "im2col" (see CONV_IMPLS)
 
     @nn.compact
     def __call__(self, images: jax.Array) -> jax.Array:
         if self.norm_impl not in NORM_IMPLS:
             raise ValueError(f"norm impl {self.norm_impl!r}: expected one of {', '.join(NORM_IMPLS)}")
+        if self.conv_impl not in CONV_IMPLS:
+            raise ValueError(f"conv impl {self.conv_impl!r}: expected one of {', '.join(CONV_IMPLS)}")
         x = images.astype(self.dtype)
-        x = _conv(64, 7, 2, 3, self.dtype, "stem_conv")(x)
+        x = _conv(64, 7, 2, 3, self.dtype, "stem_conv", self.conv_impl)(x)
         x = _norm(x, self.dtype, "stem_norm", self.norm_impl, relu=True)
         self.sow("intermediates", "stem", x)
         # flax pads max_pool with -inf, the same as PyTorch's MaxPool2d(3, 2, padding=1).
         x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
         self.sow("intermediates", "maxpool", x)
         for stage, (features, stride) in enumerate(((64, 1), (128, 2), (256, 2), (512, 2)), start=1):
-            x = BasicBlock(features, stride, self.dtype, self.norm_impl, name=f"layer{stage}_block1")(x)
-            x = BasicBlock(features, 1, self.dtype, self.norm_impl, name=f"layer{stage}_block2")(x)
+            impls = self.norm_impl, self.conv_impl
+            x = BasicBlock(features, stride, self.dtype, *impls, name=f"layer{stage}_block1")(x)
+            x = BasicBlock(features, 1, self.dtype, *impls, name=f"layer{stage}_block2")(x)
             self.sow("intermediates", f"layer{stage}", x)
-        keypoints = SpatialSoftmax(self.num_keypoints, self.dtype, name="spatial_softmax")(x)
+        keypoints = SpatialSoftmax(self.num_keypoints, self.dtype, self.conv_impl, name="spatial_softmax")(x)
         flat = keypoints.reshape(keypoints.shape[0], -1)  # (B, 2K), ordered x0, y0, x1, y1, ...
         return nn.Dense(self.feature_dim, dtype=self.dtype, name="out")(flat)
 
