@@ -11,6 +11,7 @@ import pytest
 from configs import pusht
 from dp_jax.models.unet1d import GroupNormAct, group_norm_act, mish
 from dp_jax.models.vision import (
+    Im2colConv,
     ResNet18Encoder,
     center_crop,
     center_offsets,
@@ -251,6 +252,51 @@ def test_encoder_norm_impls_share_parameters_and_gradients():
     with pytest.raises(
         ValueError, match="config.policy.encoder_norm_impl='batch': expected one of flax, dot_sums"
     ):
+        DiffusionPolicy.from_config(config, {}, 2)
+
+
+@pytest.mark.parametrize(
+    "kernel, stride, padding, use_bias, size",
+    [(7, 2, 3, False, 84), (3, 1, 1, False, 11), (3, 2, 1, False, 11), (1, 2, 0, False, 11), (1, 1, 0, True, 6)],
+)
+def test_im2col_conv_is_flax_conv_on_the_same_parameters(kernel, stride, padding, use_bias, size):
+    """Im2colConv against flax.linen.Conv with PyTorch-style padding: the same parameter tree and init, the same
+    outputs, and the same gradients for the input and the parameters (float32, odd sizes and stride 2 too)."""
+    x = jax.random.normal(jax.random.PRNGKey(5), (2, size, size, 5))
+    pads = ((padding, padding), (padding, padding))
+    reference = nn.Conv(4, (kernel, kernel), (stride, stride), pads, use_bias=use_bias)
+    ours = Im2colConv(4, kernel, stride, padding, use_bias)
+    params, theirs = reference.init(KEY, x), ours.init(KEY, x)
+    assert jax.tree.structure(theirs) == jax.tree.structure(params)
+    for a, b in zip(jax.tree.leaves(theirs), jax.tree.leaves(params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    if use_bias:
+        params = {"params": {**params["params"], "bias": jnp.arange(4.0)}}
+    want, got = reference.apply(params, x), ours.apply(params, x)
+    side = _out_size(size, kernel, stride, padding)
+    assert got.shape == want.shape == (2, side, side, 4)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    grad = lambda m: jax.grad(lambda p, x: jnp.sum(jnp.sin(m.apply(p, x))), argnums=(0, 1))(params, x)
+    for a, b in zip(jax.tree.leaves(grad(ours)), jax.tree.leaves(grad(reference)), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * np.abs(b).max())
+
+
+def test_encoder_conv_impls_share_parameters_and_features():
+    """ResNet18Encoder(conv_impl="im2col"): flax's parameters from the same key, the same features on them, and
+    an unknown impl refused by name (the module's and the config's)."""
+    images = jax.random.uniform(jax.random.PRNGKey(6), (2, 84, 84, 3), minval=-1, maxval=1)
+    params = ResNet18Encoder().init(KEY, images)
+    theirs = ResNet18Encoder(conv_impl="im2col").init(KEY, images)
+    assert jax.tree.structure(theirs) == jax.tree.structure(params)
+    for a, b in zip(jax.tree.leaves(theirs), jax.tree.leaves(params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    want = ResNet18Encoder().apply(params, images)
+    np.testing.assert_allclose(ResNet18Encoder(conv_impl="im2col").apply(params, images), want, atol=1e-5)
+    with pytest.raises(ValueError, match="conv impl 'fft'"):
+        ResNet18Encoder(conv_impl="fft").init(KEY, images)
+    config = pusht.get_config("smoke")
+    config.policy.encoder_conv_impl = "fft"
+    with pytest.raises(ValueError, match="config.policy.encoder_conv_impl='fft': expected one of xla, im2col"):
         DiffusionPolicy.from_config(config, {}, 2)
 
 
