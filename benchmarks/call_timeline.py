@@ -5,7 +5,7 @@ r"""Where the wall time of one exported batch-1 call goes: host phases, host tra
 Why: on an H200 the two-view DDIM-1 call took 3.51 ms of wall time for 0.93 ms of GPU work, and on an H100 8.07 ms
 for 1.35 ms (benchmarks/NOTES.md, sessions 39-40), while a jitted call costs only ~1.4 us per argument
 (dispatch_overhead.py). This splits one call of the bf16 two-view 96x96 policy (infer_latency.py's, fresh weights,
-pack "none") four ways, p50 ms over --calls calls each:
+pack "none", --encoder_conv_impl's ResNets) four ways, p50 ms over --calls calls each:
 
 - "phases": the runtime's argument check; the call's return (asynchronous dispatch) with the observations already
   on the device; the wait until its result is computed; and whole calls host to host with numpy observations (as
@@ -40,6 +40,9 @@ from dp_jax.runtime import ExportedPolicy
 
 _SAMPLERS = flags.DEFINE_list("samplers", ["ddim1", "ddim16"], "DDIM settings ddim<steps> to split.")
 _CALLS = flags.DEFINE_integer("calls", 200, "Timed calls per phase (after 5 warm-up calls).")
+_ENCODER_CONV_IMPL = flags.DEFINE_enum(
+    "encoder_conv_impl", "im2col", ["im2col", "xla"], "ResNet convolutions (dp_jax.export's encoder_conv_impl)."
+)
 _TOP = flags.DEFINE_integer("top", 40, "Host events kept per setting, the longest first.")
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
 _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
@@ -143,7 +146,9 @@ def gpu_timeline(events: list[tuple], gaps: int = 8) -> list[dict]:
 def main(argv):
     del argv
     platform = {"gpu": "cuda"}.get(jax.default_backend(), jax.default_backend())
-    policy, params, obs_spec, n_obs = make_policy((96, 96), "bfloat16", "im2col", "dot_sums")
+    policy, params, obs_spec, n_obs = make_policy(
+        (96, 96), "bfloat16", "im2col", "dot_sums", _ENCODER_CONV_IMPL.value
+    )
     rng = np.random.default_rng(1)
     obs, key = random_obs(obs_spec, 1, n_obs, rng), np.array([1, 2], np.uint32)
     rows = []
@@ -152,7 +157,15 @@ def main(argv):
             raise ValueError(f"--samplers: {setting!r} is not ddim<steps>")
         with tempfile.TemporaryDirectory() as tmp:
             out = write_artifact(
-                policy, params, "square", obs_spec, Path(tmp) / "policy", "ddim", int(setting[4:]), (platform,)
+                policy,
+                params,
+                "square",
+                obs_spec,
+                Path(tmp) / "policy",
+                "ddim",
+                int(setting[4:]),
+                (platform,),
+                encoder_conv_impl=_ENCODER_CONV_IMPL.value,
             )
             exported = ExportedPolicy(out)
             row = {"sampler": setting, "phases_p50_ms": phases(exported, obs, key, _CALLS.value)}

@@ -50,7 +50,9 @@ _QUANTIZE = flags.DEFINE_list("quantize", ["none"], "Weight formats: none (kerne
 _SIZES = flags.DEFINE_list("sizes", ["96x96", "240x320"], "Camera image sizes HxW.")
 _CONV_IMPLS = flags.DEFINE_list("conv_impls", ["im2col"], "U-Net convolution impls (im2col, shift_add).")
 _ENCODER_CONV_IMPLS = flags.DEFINE_list(
-    "encoder_conv_impls", ["xla"], "ResNet convolution impls (xla: cuDNN convolutions; im2col: matrix products)."
+    "encoder_conv_impls",
+    ["im2col"],
+    "ResNet convolution impls (im2col: matrix products, the export's default; xla).",
 )
 _NORM_IMPLS = flags.DEFINE_list("norm_impls", ["dot_sums"], "U-Net GroupNorm + Mish impls (flax, dot_sums).")
 _BACKENDS = flags.DEFINE_list(
@@ -172,6 +174,7 @@ def main(argv):
                     out = write_artifact(
                         policy, params, "square", obs_spec, Path(tmp) / "policy", sampler, steps, (platform,),
                         unroll=unroll, quantize=None if quantize == "none" else quantize, unet_kernels=kernels,
+                        encoder_conv_impl=encoder_conv_impl,
                     )  # fmt: skip
                     check = [(random_obs(obs_spec, 1, n_obs, rng), np.array([4, i], np.uint32)) for i in range(4)]
                     xla_actions = None

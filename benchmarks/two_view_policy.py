@@ -45,7 +45,9 @@ def two_view_policy(
     return policy, {k: obs_spec[k] for k in policy.obs_keys}, config.n_obs_steps
 
 
-def make_policy(size: tuple[int, int], dtype: str, conv_impl: str, norm_impl: str, encoder_conv_impl: str = "xla"):
+def make_policy(
+    size: tuple[int, int], dtype: str, conv_impl: str, norm_impl: str, encoder_conv_impl: str = "im2col"
+):
     """(policy, params, obs_spec, To) for two views of ``size`` with fresh weights."""
     policy, obs_spec, n_obs_steps = two_view_policy(size, dtype, conv_impl, norm_impl, None, encoder_conv_impl)
     example = {k: np.zeros((1, n_obs_steps, *s), d) for k, (s, d) in obs_spec.items()}

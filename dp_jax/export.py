@@ -18,6 +18,7 @@ read the U-Net's weights from weights.npz.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -31,6 +32,7 @@ from absl import app, flags
 
 from dp_jax import checkpoint, cli
 from dp_jax.evaluate import load_policy
+from dp_jax.models.vision import CONV_IMPLS as ENCODER_CONV_IMPLS
 from dp_jax.runtime import MANIFEST, sha256
 
 # What the actions mean and how often the policy runs, per task.
@@ -52,15 +54,17 @@ def export_policy(
     batch_size=0,
     quantize=None,
     unet_kernels=False,
+    encoder_conv_impl="im2col",
 ):
-    """Exports a training run's checkpoint (default: the latest) into out_dir. Returns out_dir."""
+    """Exports a training run's checkpoint (default: the latest) into out_dir (encoder_conv_impl: see
+    write_artifact). Returns out_dir."""
     policy, params, config, step = load_policy(workdir, step)
     _, _, meta = checkpoint.Checkpointer(workdir, read_only=True).load_json(step)
     obs_spec = {k: (tuple(meta["obs_shapes"][k]), meta["obs_dtypes"][k]) for k in policy.obs_keys}
     source = {"workdir": str(Path(workdir).absolute()), "step": step}
     return write_artifact(
         policy, params, config.task, obs_spec, out_dir, sampler, steps, platforms, batch_size, source,
-        quantize=quantize, unet_kernels=unet_kernels,
+        quantize=quantize, unet_kernels=unet_kernels, encoder_conv_impl=encoder_conv_impl,
     )  # fmt: skip
 
 
@@ -133,12 +137,23 @@ def write_artifact(
     unroll=1,
     quantize=None,
     unet_kernels=False,
+    encoder_conv_impl="im2col",
 ):
     """Writes the artifact of (policy, params) into out_dir (atomically: a temporary directory renamed when
     complete). obs_spec: {name: (per-frame shape, dtype name)} in policy.obs_keys order; source: where the
     weights came from (recorded in the manifest); unroll: denoising steps per sampler-loop iteration;
     quantize: None, or "int8" (`DiffusionPolicy.quantize_params`; U-Net policies only); unet_kernels: also write
-    the kernel prelude (see the module docstring). Returns out_dir."""
+    the kernel prelude (see the module docstring); encoder_conv_impl: how the exported ResNets run their
+    convolutions (`dp_jax.models.vision.CONV_IMPLS`, the same parameters; None: as the policy trained). The default
+    "im2col" leaves XLA no convolution op, so on a GPU the encoders run as one command buffer instead of ~150
+    launches: an H100's batch-1 DDIM-1 call of the two-view policy took 3.57 ms against 6.01 (benchmarks/NOTES.md,
+    session 40). Returns out_dir."""
+    if encoder_conv_impl is not None:
+        if encoder_conv_impl not in ENCODER_CONV_IMPLS:
+            raise ValueError(
+                f"encoder_conv_impl {encoder_conv_impl!r}: expected one of {', '.join(ENCODER_CONV_IMPLS)}"
+            )
+        policy = dataclasses.replace(policy, net=policy.net.clone(encoder_conv_impl=encoder_conv_impl))
     sampler = sampler or policy.sampler
     steps = steps or policy.num_inference_steps
     kernels = unet_kernel_manifest(policy, sampler, steps) if unet_kernels else None
@@ -218,6 +233,7 @@ def write_artifact(
             "task": task,
             "checkpoint": source,
             "unet_kernels": kernels,
+            "encoder_conv_impl": policy.net.encoder_conv_impl if policy.net.image_keys else None,
         }
         manifest["sha256"] = {name: sha256(tmp / name) for name in (*files, "weights.npz")}
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
@@ -237,7 +253,7 @@ def main(argv):
         raise app.UsageError("--workdir and --out are required")
     out = export_policy(
         f.workdir, f.out, f.checkpoint, f.sampler, f.steps, f.platforms, f.batch_size, f.quantize or None,
-        f.unet_kernels,
+        f.unet_kernels, None if f.encoder_conv_impl == "trained" else f.encoder_conv_impl,
     )  # fmt: skip
     print(f"exported policy: {out} (load it with dp_jax.runtime.ExportedPolicy)")
 
@@ -252,4 +268,9 @@ if __name__ == "__main__":
     flags.DEFINE_integer("batch_size", 0, "Fixed batch size; 0 exports a batch-polymorphic function.")
     flags.DEFINE_enum("quantize", "", ["", "int8"], "int8: U-Net convolution kernels as int8 (weight-only).")
     flags.DEFINE_bool("unet_kernels", False, "Also export the prelude of the CUDA-kernel DDIM loop (batch 1).")
+    flags.DEFINE_enum(
+        "encoder_conv_impl", "im2col", ["im2col", "xla", "trained"],
+        "How the ResNets run their convolutions: im2col (matrix products; fastest measured), xla (convolution ops) "
+        "or trained (as the training config says).",
+    )  # fmt: skip
     cli.run(main)

@@ -106,6 +106,49 @@ def test_runtime_packed_weights_give_the_same_actions_from_fewer_arguments(workd
         ExportedPolicy(out, pack="some")
 
 
+def test_image_policy_exports_im2col_resnets_that_act_like_the_trained_convolutions(tmp_path):
+    """write_artifact's default runs the ResNets' convolutions as matrix products (encoder_conv_impl "im2col"; the
+    same parameters): its actions equal the in-process im2col policy's bitwise and the convolution-op policy's
+    (how it trained) to float32 rounding; "xla" and None keep convolution ops; the function and the manifest say
+    which."""
+    from dp_jax import normalizer
+    from dp_jax.policy import DiffusionPolicy
+
+    config = pusht.get_config("smoke_image")
+    config.policy.crop_shape = (28, 28)
+    stats = {k: normalizer.fit_limits(np.array([[0.0, 0.0], [512.0, 512.0]])) for k in ("agent_pos", "action")}
+    policy = DiffusionPolicy.from_config(config, stats, action_dim=2)
+    rng = np.random.default_rng(3)
+    obs = {
+        "image": rng.integers(0, 256, (2, 2, 32, 32, 3)).astype(np.uint8),
+        "agent_pos": rng.uniform(0, 512, (2, 2, 2)).astype(np.float32),
+    }
+    params = policy.init(jax.random.PRNGKey(0), obs)
+    spec = {"image": ((32, 32, 3), "uint8"), "agent_pos": ((2,), "float32")}
+    key_data = np.array([0, 9], np.uint32)
+    act = lambda p: jax.jit(p.predict_action)(params, obs, jax.random.wrap_key_data(key_data))["action"]
+    config.policy.encoder_conv_impl = "im2col"
+    im2col_policy = DiffusionPolicy.from_config(config, stats, action_dim=2)
+    actions = {}
+    for impl in ("im2col", "xla", None):
+        out = write_artifact(policy, params, "pusht", spec, tmp_path / str(impl), platforms=("cpu",),
+                             encoder_conv_impl=impl)  # fmt: skip
+        assert json.loads((out / "manifest.json").read_text())["encoder_conv_impl"] == (impl or "xla")
+        exported = ExportedPolicy(out)
+        assert ("stablehlo.convolution" in exported._fn.mlir_module()) == (impl != "im2col")
+        actions[impl] = exported(obs, key_data)
+    np.testing.assert_array_equal(actions["im2col"], np.asarray(act(im2col_policy)))
+    np.testing.assert_array_equal(actions["xla"], np.asarray(act(policy)))
+    np.testing.assert_array_equal(actions[None], actions["xla"])
+    np.testing.assert_allclose(actions["im2col"], actions["xla"], atol=1e-3)
+    assert np.abs(actions["xla"]).max() > 1  # actions in pixels, not a degenerate all-zero policy
+    with pytest.raises(ValueError, match="encoder_conv_impl 'fft': expected one of xla, im2col"):
+        write_artifact(
+            policy, params, "pusht", spec, tmp_path / "fft", platforms=("cpu",), encoder_conv_impl="fft"
+        )
+    assert not (tmp_path / "fft").exists()
+
+
 def test_runtime_refuses_bad_observations_and_altered_files(workdir, tmp_path):
     out = export_policy(workdir, tmp_path / "policy", platforms=("cpu",), batch_size=2)
     p = ExportedPolicy(out)
