@@ -1,8 +1,9 @@
 r"""Batch-1 inference latency of the exported two-view image CNN policy, as a robot host runs it.
 
   python benchmarks/infer_latency.py [--calls=300] [--samplers=ddim16,ddim10,ddpm100] [--dtypes=float32,bfloat16] \
-      [--unrolls=1,16] [--quantize=none,int8] [--norm_impls=flax,dot_sums] [--encoder_conv_impls=xla,im2col] [--packs=none,vectors,all] \
-      [--throughput_batch=256] [--out=latency.json] [--commit=SHA]
+      [--unrolls=1,16] [--quantize=none,int8] [--norm_impls=flax,dot_sums] [--encoder_conv_impls=xla,im2col] \
+      [--packs=none,vectors,all] [--obs_transfers=arrays,buffer] [--throughput_batch=256] [--out=latency.json] \
+      [--commit=SHA]
 
 The policy is the robomimic image CNN of configs/square.py:image (two ResNet-18 views with GroupNorm and
 SpatialSoftmax, eef pose + gripper, the 512/1024/2048 U-Net, 10-dim actions) with freshly initialised weights:
@@ -14,7 +15,8 @@ convolution kernels as int8 (``dp_jax.models.unet1d.int8_conv_kernels``). ``--th
 at that batch (actions/s, the evaluation setting). ``--backends=xla,unet_kernels`` also exports the DDIM settings
 with ``unet_kernels`` and times `dp_jax.runtime`'s kernel backend on the same artifact, its actions beside the XLA
 function's (max_abs_diff_vs_xla). ``--packs=none,vectors,all`` times each backend with each of the runtime's
-weight packings (``ExportedPolicy(pack=)``: fewer arguments a call). ``--trace`` profiles 3 batch-1 calls per
+weight packings (``ExportedPolicy(pack=)``: fewer arguments a call), ``--obs_transfers=arrays,buffer`` with
+the observations sent one array at a time or as one buffer (``ExportedPolicy(obs_buffer=True)``). ``--trace`` profiles 3 batch-1 calls per
 setting and lists the GPU kernels that take the most device time (the row's "trace": device ms per call by stream
 and by kernel; "top_kernels": each beside the shapes and bytes of its HLO instruction and the bandwidth that makes).
 """
@@ -59,6 +61,11 @@ _BACKENDS = flags.DEFINE_list(
     "backends", ["xla"], "Runtime backends: xla, unet_kernels (DDIM settings; batch 1; CUDA and CuPy)."
 )
 _PACKS = flags.DEFINE_list("packs", ["none"], "Runtime weight packings (dp_jax.runtime.PACKS).")
+_OBS_TRANSFERS = flags.DEFINE_list(
+    "obs_transfers",
+    ["arrays"],
+    "How a call's observations reach the device: arrays (one copy each), buffer (one).",
+)
 _THROUGHPUT_BATCH = flags.DEFINE_integer("throughput_batch", 256, "Batch of the throughput call; 0 skips it.")
 _TRACE = flags.DEFINE_bool("trace", False, "Profile 3 batch-1 calls per setting; list the top kernels.")
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
@@ -179,13 +186,14 @@ def main(argv):
                     check = [(random_obs(obs_spec, 1, n_obs, rng), np.array([4, i], np.uint32)) for i in range(4)]
                     xla_actions = None
                     backends = [b for b in _BACKENDS.value if b == "xla" or kernels]
-                    for backend, pack in itertools.product(backends, _PACKS.value):
-                        exported = ExportedPolicy(out, backend=backend, pack=pack)
+                    for backend, pack, transfer in itertools.product(backends, _PACKS.value, _OBS_TRANSFERS.value):
+                        exported = ExportedPolicy(out, backend=backend, pack=pack, obs_buffer=transfer == "buffer")
                         actions = [exported(o, k) for o, k in check] if kernels else None  # to compare backends
                         ms = time_calls(exported, random_obs(obs_spec, 1, n_obs, rng), _CALLS.value)
                         row = {
                             "backend": backend,
                             "pack": pack,
+                            "obs_transfer": transfer,
                             "image_size": list(size),
                             "crop": list(CROPS[size]),
                             "views": 2,
@@ -205,7 +213,7 @@ def main(argv):
                         }
                         if backend == "unet_kernels":
                             row.update(kernel_phases(exported, random_obs(obs_spec, 1, n_obs, rng), _CALLS.value))
-                        if backend == "xla" and pack == "none":
+                        if backend == "xla" and pack == "none" and transfer == "arrays":
                             xla_actions = actions
                         elif xla_actions is not None:  # the same artifact's actions: kernels against its function
                             diff = max(np.abs(a - b).max() for a, b in zip(actions, xla_actions))
@@ -217,7 +225,7 @@ def main(argv):
                         b = row.get("throughput_batch")
                         print(
                             f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d} {quantize:4s} {conv_impl:9s} "
-                            f"{norm_impl:8s} resnet {encoder_conv_impl:6s} {backend:12s} pack {pack:7s}: p50 {row['p50_ms']:.2f} ms, "
+                            f"{norm_impl:8s} resnet {encoder_conv_impl:6s} {backend:12s} pack {pack:7s} obs {transfer:6s}: p50 {row['p50_ms']:.2f} ms, "
                             f"p99 {row['p99_ms']:.2f} ms"
                             + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else "")
                             + (f", max |kernels - xla| {row['max_abs_diff_vs_xla']:.3g} (actions spread "

@@ -16,6 +16,11 @@ policy's 276 weight arrays) as one flat buffer per dtype that the call slices, s
 282; ``pack="all"`` passes every weight that way (7 arrays), at the cost of copying the sliced weights out at every
 call. An experiment: whether the GPU call's fixed host time grows with its argument count (benchmarks/NOTES.md,
 session 39).
+
+``ExportedPolicy(path, obs_buffer=True)`` sends a call's observations and key to the device as one uint8 buffer
+(one host-to-device copy instead of one per array; the call bit-casts them back). On an H100 the six copies of the
+two-view policy cost 0.3-0.8 ms a call (device-resident observations against numpy ones, benchmarks/NOTES.md,
+session 40). The same actions either way.
 """
 
 from __future__ import annotations
@@ -47,9 +52,17 @@ def sha256(path: Path) -> str:
 class ExportedPolicy:
     """An exported policy; checks the manifest's hashes on load and every observation's shape and dtype on call."""
 
-    def __init__(self, path: str | Path, backend: str = "xla", target_blocks: int = 264, pack: str = "none"):
+    def __init__(
+        self,
+        path: str | Path,
+        backend: str = "xla",
+        target_blocks: int = 264,
+        pack: str = "none",
+        obs_buffer: bool = False,
+    ):
         """backend: "xla" (the exported function) or "unet_kernels" (see the module docstring; target_blocks: the
-        kernels' grid size per launch). pack: "none", "vectors" or "all" (see the module docstring)."""
+        kernels' grid size per launch). pack: "none", "vectors" or "all"; obs_buffer: the observations and key in
+        one transfer (see the module docstring)."""
         if backend not in ("xla", "unet_kernels"):
             raise ArtifactError(f"backend {backend!r}: expected 'xla' or 'unet_kernels'")
         if pack not in PACKS:
@@ -69,7 +82,7 @@ class ExportedPolicy:
         # Compiled once per batch size (Exported.call outside jit re-lowers on every call: ~5 ms of host time).
         self._executables: dict = {}  # (function, observation shapes) -> compiled function, weights it takes
         self._placements: list = []  # (weight formats, the weights placed in them)
-        self.pack = pack
+        self.pack, self.obs_buffer = pack, obs_buffer
         with np.load(self.path / self.manifest["weights"]) as w:  # in the dtypes the function takes (bf16 kernels)
             avals = self._fn.in_avals[: len(w.files)]  # the weights come first
             self._weights = [jax.device_put(w[f"w{i}"].astype(aval.dtype)) for i, aval in enumerate(avals)]
@@ -134,7 +147,10 @@ class ExportedPolicy:
         key_data = np.asarray(key_data)
         if key_data.shape != (2,) or key_data.dtype != np.uint32:
             raise ArtifactError(f"key_data: shape {key_data.shape} dtype {key_data.dtype}, expected (2,) uint32")
-        return [self._weights, *(obs[k] for k in self.obs_spec), key_data]
+        inputs = [*(obs[k] for k in self.obs_spec), key_data]
+        if self.obs_buffer:  # one uint8 buffer, in the function's argument order (observations_from_buffer)
+            inputs = [np.concatenate([np.ascontiguousarray(x).reshape(-1).view(np.uint8) for x in inputs])]
+        return [self._weights, *inputs]
 
     def _compiled(self, fn, args: list) -> tuple:
         """(fn compiled for args' shapes, its weight arguments placed in the layouts it takes them in). XLA picks
@@ -144,6 +160,8 @@ class ExportedPolicy:
         a pack the weight arguments are (the other weights, {dtype: flat buffer}) (see packed_weights)."""
         key = (fn, *(np.shape(a) for a in args[1:]))
         if key not in self._executables:
+            if self.obs_buffer:
+                fn = observations_from_buffer(fn, self._input_avals(args[1].size))
             weights, flats = self._weights, None
             if self.pack != "none":
                 fn, weights, flats = packed_weights(fn, weights, self.pack)
@@ -160,6 +178,13 @@ class ExportedPolicy:
                 self._placements.append((formats, placed))
             self._executables[key] = compiled, (placed if flats is None else (placed, flats))
         return self._executables[key]
+
+    def _input_avals(self, buffer_bytes: int) -> list:
+        """(shape, dtype) of each observation (B, To, ...) and of the key data (2,), B as buffer_bytes implies."""
+        frames = [((self.n_obs_steps, *s["shape"]), np.dtype(s["dtype"])) for s in self.obs_spec.values()]
+        per_sample = sum(int(np.prod(shape)) * dtype.itemsize for shape, dtype in frames)
+        batch = (buffer_bytes - 8) // per_sample
+        return [((batch, *shape), dtype) for shape, dtype in frames] + [((2,), np.dtype(np.uint32))]
 
     def _run(self, fn, args: list):
         compiled, weight_args = self._compiled(fn, args)
@@ -228,3 +253,22 @@ def packed_weights(fn, weights: list, pack: str) -> tuple:
         return fn(ws, *rest)
 
     return packed, others, flats
+
+
+def observations_from_buffer(fn, avals: list):
+    """fn(weights, *inputs) as unpacked(weights, buffer): buffer (n,) uint8 holds the inputs' bytes one after another
+    (avals: their (shape, dtype) in order, little-endian as numpy and XLA both lay them out); each is sliced out
+    and bit-cast back inside the call."""
+
+    def unpacked(weights, buffer):
+        inputs, start = [], 0
+        for shape, dtype in avals:
+            stop = start + int(np.prod(shape)) * dtype.itemsize
+            piece = jax.lax.slice(buffer, (start,), (stop,))
+            if dtype.itemsize > 1:
+                piece = jax.lax.bitcast_convert_type(piece.reshape(-1, dtype.itemsize), dtype)
+            inputs.append(piece.reshape(shape))
+            start = stop
+        return fn(weights, *inputs)
+
+    return unpacked

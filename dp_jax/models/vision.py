@@ -80,6 +80,8 @@ class Im2colConv(nn.Module):
             for j in range(k)
         ]  # (i, j, channel) order, as the kernel's reshape below
         patches = (views[0] if k == 1 else jnp.concatenate(views, axis=-1)).reshape(-1, k * k * x.shape[-1])
+        # Kept out of the dot's fusion: XLA's Triton GEMM tiling aborts on these strided slices fused into a dot
+        # (a failed check, benchmarks/NOTES.md, session 40); apart, they are one concatenation kernel.
         patches = jax.lax.optimization_barrier(patches)
         y = patches @ kernel.astype(self.dtype).reshape(-1, self.features)
         y = y.reshape(x.shape[0], out_h, out_w, self.features)
