@@ -5,13 +5,13 @@ r"""Where the wall time of one exported batch-1 call goes: host phases, host tra
 Why: on an H200 the two-view DDIM-1 call took 3.51 ms of wall time for 0.93 ms of GPU work, and on an H100 8.07 ms
 for 1.35 ms (benchmarks/NOTES.md, sessions 39-40), while a jitted call costs only ~1.4 us per argument
 (dispatch_overhead.py). This splits one call of the bf16 two-view 96x96 policy (infer_latency.py's, fresh weights,
-pack "none", --encoder_conv_impl's ResNets) four ways, p50 ms over --calls calls each:
+pack "none", --encoder_conv_impl's ResNets, --obs_buffer's transfer) four ways, p50 ms over --calls calls each:
 
 - "phases": the runtime's argument check; the call's return (asynchronous dispatch) with the observations already
   on the device; the wait until its result is computed; and whole calls host to host with numpy observations (as
   a robot host calls it) and with device-resident ones (the rest of which is the actions' copy to the host).
-- "host_events": a profile of 3 calls, every host-thread event summed by name (ms and count per call): PjRt's
-  execute, command-buffer updates, CUDA API calls.
+- "host_events": a profile of 3 calls, every host-thread event inside the last two summed by name (ms and count
+  per call): PjRt's execute, command-buffer updates, CUDA API calls.
 - "gpu": per profiled call, the kernel window (first kernel start to last kernel end), the busy time inside it,
   the lead (first host event of the call to the first kernel) and the longest gaps between kernels, each with the
   kernels on either side.
@@ -42,6 +42,9 @@ _SAMPLERS = flags.DEFINE_list("samplers", ["ddim1", "ddim16"], "DDIM settings dd
 _CALLS = flags.DEFINE_integer("calls", 200, "Timed calls per phase (after 5 warm-up calls).")
 _ENCODER_CONV_IMPL = flags.DEFINE_enum(
     "encoder_conv_impl", "im2col", ["im2col", "xla"], "ResNet convolutions (dp_jax.export's encoder_conv_impl)."
+)
+_OBS_BUFFER = flags.DEFINE_bool(
+    "obs_buffer", False, "The observations and key in one host-to-device copy (ExportedPolicy(obs_buffer=True))."
 )
 _TOP = flags.DEFINE_integer("top", 40, "Host events kept per setting, the longest first.")
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
@@ -107,14 +110,16 @@ def profile(run, calls: int = 3) -> list[tuple]:
         ]  # fmt: skip
 
 
-def host_events(events: list[tuple], calls: int, top: int) -> list[dict]:
-    """Host-thread events summed by name: [{"name", "ms", "count"}] per call, the longest first."""
+def host_events(events: list[tuple], top: int) -> list[dict]:
+    """Host-thread events inside the profiled calls but the first (which carries the profiler's own start-up),
+    summed by name: [{"name", "ms", "count"}] per call, the longest first."""
+    calls = sorted((start, end) for device, _, name, start, end in events if not device and name == "call")[1:]
     ms, count = collections.Counter(), collections.Counter()
     for device, _, name, start, end in events:
-        if not device and name != "call":
-            ms[name] += (end - start) / 1e6 / calls
+        if not device and name != "call" and any(c0 <= start <= c1 for c0, c1 in calls):
+            ms[name] += (end - start) / 1e6 / len(calls)
             count[name] += 1
-    return [{"name": n, "ms": v, "count": count[n] / calls} for n, v in ms.most_common(top)]
+    return [{"name": n, "ms": v, "count": count[n] / len(calls)} for n, v in ms.most_common(top)]
 
 
 def gpu_timeline(events: list[tuple], gaps: int = 8) -> list[dict]:
@@ -167,10 +172,10 @@ def main(argv):
                 (platform,),
                 encoder_conv_impl=_ENCODER_CONV_IMPL.value,
             )
-            exported = ExportedPolicy(out)
+            exported = ExportedPolicy(out, obs_buffer=_OBS_BUFFER.value)
             row = {"sampler": setting, "phases_p50_ms": phases(exported, obs, key, _CALLS.value)}
             events = profile(functools.partial(exported, obs, key))
-            row["host_events"], row["gpu"] = host_events(events, 3, _TOP.value), gpu_timeline(events)
+            row["host_events"], row["gpu"] = host_events(events, _TOP.value), gpu_timeline(events)
         rows.append(row)
         print(f"== {setting}: " + ", ".join(f"{k} {v:.3f}" for k, v in row["phases_p50_ms"].items()))
         for g in row["gpu"]:
