@@ -136,6 +136,8 @@ def summarize(rows: list[dict], platform: str) -> tuple[dict, dict]:
             best[f"{prefix}_{name}_ddim16_conv_impl"] = r["conv_impl"]
             best[f"{prefix}_{name}_ddim16_norm_impl"] = r["norm_impl"]
             best[f"{prefix}_{name}_ddim16_backend"] = r.get("backend", "xla")
+            best[f"{prefix}_{name}_ddim16_encoder_conv_impl"] = r["encoder_conv_impl"]
+            best[f"{prefix}_{name}_ddim16_obs_transfer"] = r["obs_transfer"]
     result = {
         **train.provenance(_COMMIT.value),
         "platform": platform,
