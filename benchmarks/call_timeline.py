@@ -179,11 +179,11 @@ def main(argv):
         rows.append(row)
         print(f"== {setting}: " + ", ".join(f"{k} {v:.3f}" for k, v in row["phases_p50_ms"].items()))
         for g in row["gpu"]:
+            gaps = (f"{x['ms']:.3f}@{x['at_ms']:.2f} {x['after'][:28]}>{x['before'][:28]}" for x in g["gaps"][:4])
             print(
                 f"  call {g['call_ms']:.3f} ms: lead {g['lead_ms']:.3f}, kernels {g['kernel_window_ms']:.3f} "
-                f"({g['kernels']} busy {g['busy_ms']:.3f}), tail {g['tail_ms']:.3f}; gaps "
-                + ", ".join(f"{x['ms']:.3f}@{x['at_ms']:.2f} {x['after'][:28]}>{x['before'][:28]}" for x in g["gaps"][:4])
-            )  # fmt: skip
+                f"({g['kernels']} busy {g['busy_ms']:.3f}), tail {g['tail_ms']:.3f}; gaps " + ", ".join(gaps)
+            )
         for e in row["host_events"]:
             print(f"  {e['ms']:8.3f} ms x{e['count']:<6.0f} {e['name'][:100]}")
         if _OUT.value:

@@ -1,7 +1,7 @@
 r"""Batch-1 inference latency of the exported two-view image CNN policy, as a robot host runs it.
 
   python benchmarks/infer_latency.py [--calls=300] [--samplers=ddim16,ddim10,ddpm100] [--dtypes=float32,bfloat16] \
-      [--unrolls=1,16] [--quantize=none,int8] [--norm_impls=flax,dot_sums] [--encoder_conv_impls=xla,im2col] \
+      [--unrolls=1,16] [--quantize=none,int8] [--norm_impls=flax,dot_sums] [--encoder_conv_impls=im2col,xla] \
       [--packs=none,vectors,all] [--obs_transfers=arrays,buffer] [--throughput_batch=256] [--out=latency.json] \
       [--commit=SHA]
 
@@ -15,10 +15,12 @@ convolution kernels as int8 (``dp_jax.models.unet1d.int8_conv_kernels``). ``--th
 at that batch (actions/s, the evaluation setting). ``--backends=xla,unet_kernels`` also exports the DDIM settings
 with ``unet_kernels`` and times `dp_jax.runtime`'s kernel backend on the same artifact, its actions beside the XLA
 function's (max_abs_diff_vs_xla). ``--packs=none,vectors,all`` times each backend with each of the runtime's
-weight packings (``ExportedPolicy(pack=)``: fewer arguments a call), ``--obs_transfers=arrays,buffer`` with
-the observations sent one array at a time or as one buffer (``ExportedPolicy(obs_buffer=True)``). ``--trace`` profiles 3 batch-1 calls per
-setting and lists the GPU kernels that take the most device time (the row's "trace": device ms per call by stream
-and by kernel; "top_kernels": each beside the shapes and bytes of its HLO instruction and the bandwidth that makes).
+weight packings (``ExportedPolicy(pack=)``: fewer arguments a call), ``--obs_transfers=arrays,buffer`` with the
+observations sent one array at a time or as one buffer (``ExportedPolicy(obs_buffer=True)``), and
+``--encoder_conv_impls=im2col,xla`` with the ResNets exported as matrix products or convolution ops
+(``write_artifact(encoder_conv_impl=)``). ``--trace`` profiles 3 batch-1 calls per setting and lists the GPU
+kernels that take the most device time (the row's "trace": device ms per call by stream and by kernel;
+"top_kernels": each beside the shapes and bytes of its HLO instruction and the bandwidth that makes).
 """
 
 from __future__ import annotations
@@ -227,8 +229,8 @@ def main(argv):
                         b = row.get("throughput_batch")
                         print(
                             f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d} {quantize:4s} {conv_impl:9s} "
-                            f"{norm_impl:8s} resnet {encoder_conv_impl:6s} {backend:12s} pack {pack:7s} obs {transfer:6s}: p50 {row['p50_ms']:.2f} ms, "
-                            f"p99 {row['p99_ms']:.2f} ms"
+                            f"{norm_impl:8s} resnet {encoder_conv_impl:6s} {backend:12s} pack {pack:7s} "
+                            f"obs {transfer:6s}: p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
                             + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else "")
                             + (f", max |kernels - xla| {row['max_abs_diff_vs_xla']:.3g} (actions spread "
                                f"{row['xla_action_spread']:.3g})" if "max_abs_diff_vs_xla" in row else "")

@@ -27,8 +27,7 @@ def two_view_policy(
 ):
     """(policy, obs_spec {key: (shape, dtype name)} in policy.obs_keys order, To) for two views of ``size`` (H, W),
     the U-Net's ``conv_impl`` and ``norm_impl`` and the ResNets' ``encoder_norm_impl`` and ``encoder_conv_impl``
-    (None: the config's);
-    normalizer statistics are arbitrary (latency does not depend on them)."""
+    (None: the config's); normalizer statistics are arbitrary (latency does not depend on them)."""
     config = square.get_config("image")
     config.policy.crop_shape = CROPS[size]
     config.policy.compute_dtype = dtype

@@ -9,7 +9,8 @@
 #     into deploy_latency.json (#5's figures; $OUT/deploy_latency.json replaces benchmarks/results/'s).
 # Usage: [UNROLL=1 QUANTIZE=int8 CONV=im2col OBS=arrays] bash benchmarks/gpu/im2col_call.sh 1|2|3 SHA
 PART=$1; SHA=$2
-[[ $PART =~ ^[123]$ && $SHA =~ ^[0-9a-f]{7,40}$ ]] || { echo "usage: im2col_call.sh 1|2|3 SHA (got '$PART' '$SHA')"; exit 2; }
+[[ $PART =~ ^[123]$ && $SHA =~ ^[0-9a-f]{7,40}$ ]] \
+  || { echo "usage: im2col_call.sh 1|2|3 SHA (got '$PART' '$SHA')"; exit 2; }
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_min/*.whl \
   && export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 || exit
 nvidia-smi --query-gpu=name --format=csv,noheader
@@ -22,8 +23,8 @@ if [ "$PART" = 1 ]; then
   XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL timeout 200 \
     python benchmarks/infer_latency.py $LAT --out=$OUT/lat_cmdbuf_loops.json 2>&1 | grep "p50 \|Error" | cut -c1-220
 elif [ "$PART" = 2 ]; then
-  timeout 560 python benchmarks/infer_latency.py $LAT --unrolls=1,16 --quantize=none,int8 --conv_impls=im2col,shift_add \
-    --obs_transfers=arrays,buffer --out=$OUT/lat_grid.json 2>&1 | grep "p50 \|Error" | cut -c1-220
+  timeout 560 python benchmarks/infer_latency.py $LAT --unrolls=1,16 --quantize=none,int8 \
+    --conv_impls=im2col,shift_add --obs_transfers=arrays,buffer --out=$OUT/lat_grid.json 2>&1 | grep "p50 \|Error" | cut -c1-220
 else
   timeout 560 python benchmarks/infer_latency.py ${LAT/--calls=200/--calls=300} --sizes=96x96,240x320 \
     --unrolls=${UNROLL:-1} --quantize=${QUANTIZE:-int8} --conv_impls=${CONV:-im2col} --obs_transfers=${OBS:-arrays} \
