@@ -68,27 +68,21 @@ def phases(exported: ExportedPolicy, obs: dict, key: np.ndarray, calls: int) -> 
     args = exported._arguments(obs, key)
     compiled, weights = exported._compiled(exported._fn.call, args)
     device_args = [jax.device_put(a) for a in args[1:]]
-    pending = []
 
-    def dispatch():
-        pending.append(compiled(weights, *device_args))
-
-    def wait():  # the result of a call just dispatched (the dispatch itself is timed apart)
-        out = compiled(weights, *device_args)
+    def dispatch_then_wait() -> tuple[float, float]:
+        """(s until the call returns, s more until its result is computed); each call waits for its own result, so
+        no call queues behind the last one's GPU work."""
         t0 = time.perf_counter()
+        out = compiled(weights, *device_args)
+        t1 = time.perf_counter()
         out.block_until_ready()
-        return time.perf_counter() - t0
+        return t1 - t0, time.perf_counter() - t1
 
-    def wait_ms(calls):
-        for _ in range(5):
-            wait()
-        return float(np.median([wait() for _ in range(calls)]) * 1e3)
-
+    for _ in range(5):
+        dispatch_then_wait()
+    dispatch, wait = np.median([dispatch_then_wait() for _ in range(calls)], axis=0) * 1e3
     result = {"arguments_check": p50_ms(lambda: exported._arguments(obs, key), calls)}
-    result["dispatch"] = p50_ms(dispatch, calls)
-    jax.block_until_ready(pending)
-    pending.clear()
-    result["wait_after_dispatch"] = wait_ms(calls)
+    result.update(dispatch=float(dispatch), wait_after_dispatch=float(wait))
     result["call_numpy_obs"] = p50_ms(lambda: exported(obs, key), calls)
     result["call_device_obs"] = p50_ms(lambda: np.asarray(compiled(weights, *device_args)), calls)
     return result

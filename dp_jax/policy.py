@@ -147,20 +147,17 @@ class DiffusionPolicy:
             raise ValueError(
                 f"config.policy.backbone: unknown backbone {p.backbone!r} (use 'unet' or 'transformer')"
             )
-        encoder_impls = {
-            "encoder_norm_impl": ("flax", NORM_IMPLS),
-            "encoder_conv_impl": ("xla", ENCODER_CONV_IMPLS),
-        }
-        for name, (default, known) in encoder_impls.items():
-            if p.get(name, default) not in known:
-                raise ValueError(f"config.policy.{name}={p.get(name)!r}: expected one of {', '.join(known)}")
+        known = {"encoder_norm_impl": ("flax", NORM_IMPLS), "encoder_conv_impl": ("xla", ENCODER_CONV_IMPLS)}
+        encoder_impls = {name: p.get(name, default) for name, (default, _) in known.items()}
+        for name, value in encoder_impls.items():
+            if value not in known[name][1]:
+                raise ValueError(f"config.policy.{name}={value!r}: expected one of {', '.join(known[name][1])}")
         net = PolicyNet(
             denoiser=denoiser,
             image_keys=tuple(p.image_keys),
             lowdim_keys=tuple(p.lowdim_keys),
             dtype=dtype,
-            encoder_norm_impl=p.get("encoder_norm_impl", "flax"),
-            encoder_conv_impl=p.get("encoder_conv_impl", "xla"),
+            **encoder_impls,
         )
         d = config.diffusion
         return cls(

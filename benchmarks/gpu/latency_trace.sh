@@ -21,7 +21,7 @@ declare -A SETS=(  # name -> XLA_FLAGS. The fusion flags that merge reductions w
   [default]=""
   [cmdbuf_unrolled]="$CMDBUF --xla_gpu_command_buffer_unroll_loops=true"
   # Programmatic dependent launch: a kernel may start while the one before it finishes (our CUDA kernels took back
-  # ~45 of ~55 us of launch dependencies a step with it, NOTES.md session 35). Never tried on XLA's kernels.
+  # ~45 of ~55 us of launch dependencies a step with it, NOTES.md session 35). On XLA's kernels a tie (session 39).
   [pdl]="--xla_gpu_enable_pdl=true"
   # Command buffers that remap their buffers (VMM) instead of updating every command when a call's arguments
   # move (updating may be why session 37's command buffers gained nothing).
