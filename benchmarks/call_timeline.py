@@ -44,7 +44,10 @@ _ENCODER_CONV_IMPL = flags.DEFINE_enum(
     "encoder_conv_impl", "im2col", ["im2col", "xla"], "ResNet convolutions (dp_jax.export's encoder_conv_impl)."
 )
 _OBS_BUFFER = flags.DEFINE_bool(
-    "obs_buffer", False, "The observations and key in one host-to-device copy (ExportedPolicy(obs_buffer=True))."
+    "obs_buffer",
+    True,
+    "The observations and key in one host-to-device copy (ExportedPolicy's default); "
+    "--noobs_buffer: one copy per array.",
 )
 _TOP = flags.DEFINE_integer("top", 40, "Host events kept per setting, the longest first.")
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")

@@ -65,8 +65,8 @@ _BACKENDS = flags.DEFINE_list(
 _PACKS = flags.DEFINE_list("packs", ["none"], "Runtime weight packings (dp_jax.runtime.PACKS).")
 _OBS_TRANSFERS = flags.DEFINE_list(
     "obs_transfers",
-    ["arrays"],
-    "How a call's observations reach the device: arrays (one copy each), buffer (one).",
+    ["buffer"],
+    "How a call's observations reach the device: buffer (one copy, ExportedPolicy's default), arrays (one each).",
 )
 _THROUGHPUT_BATCH = flags.DEFINE_integer("throughput_batch", 256, "Batch of the throughput call; 0 skips it.")
 _TRACE = flags.DEFINE_bool("trace", False, "Profile 3 batch-1 calls per setting; list the top kernels.")
@@ -158,9 +158,14 @@ def write_results(rows: list[dict], platform: str) -> dict:
     if _MERGE_INTO.value and best:  # the robot-host figures beside the CPU loopback ones of deploy_latency.py
         src, dst = _MERGE_INTO.value.split(":")
         merged = json.loads(Path(src).read_text())
+        note = (
+            f"benchmarks/infer_latency.py --out={_OUT.value or '(none)'}: exported two-view image CNN policy"
+            f" ({rows[0]['n_params'] / 1e6:.0f}M parameters, random weights), batch 1, DDIM 16, {_CALLS.value} timed"
+            " calls a row; the fastest row at each camera size, its settings in the *_ddim16_* keys"
+        )
         merged.update(best, inference_device=result["device"], inference_jax_version=jax.__version__,
                       inference_commit=_COMMIT.value, inference_date=result["date"],
-                      inference_xla_flags=result["xla_flags"])  # fmt: skip
+                      inference_xla_flags=result["xla_flags"], inference_note=note)  # fmt: skip
         train.write_json_atomic(Path(dst), merged)
     return best
 

@@ -17,10 +17,11 @@ policy's 276 weight arrays) as one flat buffer per dtype that the call slices, s
 call. An experiment: whether the GPU call's fixed host time grows with its argument count (benchmarks/NOTES.md,
 session 39).
 
-``ExportedPolicy(path, obs_buffer=True)`` sends a call's observations and key to the device as one uint8 buffer
-(one host-to-device copy instead of one per array; the call bit-casts them back). On an H100 the six copies of the
-two-view policy cost 0.3-0.8 ms a call (device-resident observations against numpy ones, benchmarks/NOTES.md,
-session 40). The same actions either way.
+By default a call's observations and key go to the device as one uint8 buffer (one host-to-device copy instead of
+one per array; the call bit-casts them back). On an H100 that took 0.2-0.8 ms off the two-view policy's DDIM-16 call
+in 3 of 4 settings (8.10 against 8.90 ms with int8 kernels; benchmarks/NOTES.md, session 41).
+``ExportedPolicy(path, obs_buffer=False)`` sends each array on its own, which suits observations already on the
+device. The same actions either way.
 """
 
 from __future__ import annotations
@@ -58,11 +59,11 @@ class ExportedPolicy:
         backend: str = "xla",
         target_blocks: int = 264,
         pack: str = "none",
-        obs_buffer: bool = False,
+        obs_buffer: bool = True,
     ):
         """backend: "xla" (the exported function) or "unet_kernels" (see the module docstring; target_blocks: the
         kernels' grid size per launch). pack: "none", "vectors" or "all"; obs_buffer: the observations and key in
-        one transfer (see the module docstring)."""
+        one transfer, or one per array (see the module docstring)."""
         if backend not in ("xla", "unet_kernels"):
             raise ArtifactError(f"backend {backend!r}: expected 'xla' or 'unet_kernels'")
         if pack not in PACKS:

@@ -110,7 +110,8 @@ def test_image_policy_exports_im2col_resnets_that_act_like_the_trained_convoluti
     """write_artifact's default runs the ResNets' convolutions as matrix products (encoder_conv_impl "im2col"; the
     same parameters): its actions equal the in-process im2col policy's bitwise and the convolution-op policy's
     (how it trained) to float32 rounding; "xla" and None keep convolution ops; the function and the manifest say
-    which. One uint8 buffer for the uint8 images, float32 state and key (obs_buffer) gives the same actions."""
+    which. One uint8 buffer for the uint8 images, float32 state and key (obs_buffer, the default) gives the same
+    actions as one transfer per array."""
     from dp_jax import normalizer
     from dp_jax.policy import DiffusionPolicy
 
@@ -137,7 +138,7 @@ def test_image_policy_exports_im2col_resnets_that_act_like_the_trained_convoluti
         exported = ExportedPolicy(out)
         assert ("stablehlo.convolution" in exported._fn.mlir_module()) == (impl != "im2col")
         actions[impl] = exported(obs, key_data)
-        np.testing.assert_array_equal(ExportedPolicy(out, obs_buffer=True)(obs, key_data), actions[impl])
+        np.testing.assert_array_equal(ExportedPolicy(out, obs_buffer=False)(obs, key_data), actions[impl])
     np.testing.assert_array_equal(actions["im2col"], np.asarray(act(im2col_policy)))
     np.testing.assert_array_equal(actions["xla"], np.asarray(act(policy)))
     np.testing.assert_array_equal(actions[None], actions["xla"])
@@ -151,11 +152,11 @@ def test_image_policy_exports_im2col_resnets_that_act_like_the_trained_convoluti
 
 
 def test_runtime_obs_buffer_gives_the_same_actions_from_one_transfer(workdir, tmp_path):
-    """obs_buffer=True sends the observations and key as one uint8 buffer that the call bit-casts back: the
-    actions are bitwise the plain call's at every batch size (one executable each, taking the weights and one
+    """obs_buffer=True (the default) sends the observations and key as one uint8 buffer that the call bit-casts
+    back: the actions are bitwise those of one transfer per array (obs_buffer=False) at every batch size (one executable each, taking the weights and one
     (B * To * 20 * 4 + 8,) buffer), with a weight pack too, and bad observations are refused as before."""
     out = export_policy(workdir, tmp_path / "policy", platforms=("cpu",))
-    plain, one = ExportedPolicy(out), ExportedPolicy(out, obs_buffer=True)
+    plain, one = ExportedPolicy(out, obs_buffer=False), ExportedPolicy(out)
     both = ExportedPolicy(out, pack="all", obs_buffer=True)
     rng = np.random.default_rng(4)
     for batch in (1, 3):
