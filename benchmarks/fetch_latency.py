@@ -6,13 +6,14 @@ Why: on an H100 the DDIM-1 call's last kernel ended 1.1-1.2 ms before the call r
 "tail"), and a call with device-resident observations took 2.84 ms where its dispatch and its wait took 1.73
 (benchmarks/NOTES.md, session 41). What is left after the GPU finishes is copying a (1, Ta, 10) float32 chunk
 to the host. The ways timed, each on the same compiled call (bf16, im2col ResNets and U-Net, the runtime's
-defaults), p50 and p99 ms over --calls calls with numpy observations, as a robot host calls it:
+defaults but its output), p50 and p99 ms over --calls calls with numpy observations, as a robot host calls it:
 
 - "asarray": ``np.asarray(result)``, what ``ExportedPolicy.__call__`` does;
 - "async": ``result.copy_to_host_async()`` right after the dispatch, so the copy is queued behind the kernels
   while the host waits, then ``np.asarray``;
 - "pinned_host": the call compiled to write its result into pinned host memory (``out_shardings`` with
-  ``memory_kind="pinned_host"``), then ``np.asarray``; only where the device has that memory.
+  ``memory_kind="pinned_host"``; ``ExportedPolicy``'s default since this probe), then ``np.asarray``; only where
+  the device has that memory.
 
 For each way, "ready_to_host": the same calls split at ``block_until_ready``, the ms from the result being
 computed to the numpy array. The "tiny" rows time the same three ways on ``2 * x`` of a (1, 8, 10) float32 device
@@ -35,21 +36,13 @@ from two_view_policy import make_policy, random_obs
 
 from dp_jax import cli, train
 from dp_jax.export import write_artifact
-from dp_jax.runtime import ExportedPolicy, observations_from_buffer
+from dp_jax.runtime import ExportedPolicy, pinned_host_memory
 
 _SAMPLERS = flags.DEFINE_list("samplers", ["ddim1", "ddim16"], "DDIM settings ddim<steps> to time.")
 _CALLS = flags.DEFINE_integer("calls", 200, "Timed calls per way and split (after 5 warm-up calls).")
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
 _COMMIT = flags.DEFINE_string("commit", None, "Commit SHA to record (default: git HEAD).")
 PROBE_ERRORS = (jax.errors.JaxRuntimeError, ValueError, TypeError, NotImplementedError)  # a way the card cannot do
-
-
-def pinned_host() -> jax.sharding.Sharding | None:
-    """A sharding on the first device's pinned host memory, or None where it has none (e.g. the CPU)."""
-    device = jax.devices()[0]
-    if "pinned_host" not in [m.kind for m in device.addressable_memories()]:
-        return None
-    return jax.sharding.SingleDeviceSharding(device, memory_kind="pinned_host")
 
 
 def time_way(call, prepare, way: str, calls: int) -> dict:
@@ -88,13 +81,9 @@ def policy_calls(exported: ExportedPolicy, obs: dict, key: np.ndarray) -> dict:
         "asarray": (lambda *a: compiled(weights, *a), prepare),
         "async": (lambda *a: compiled(weights, *a), prepare),
     }
-    sharding = pinned_host()
-    if sharding is not None:
-        fn = observations_from_buffer(exported._fn.call, exported._input_avals(args[1].size))
-        formats = compiled.input_formats[0][0]
+    if pinned_host_memory() is not None:
         try:
-            to_host = jax.jit(fn, in_shardings=(formats, None), out_shardings=sharding)
-            to_host = to_host.lower(weights, *args[1:]).compile()
+            to_host, _ = exported._compiled(exported._fn.call, args, to_host=True)
             ways["pinned_host"] = (lambda *a: to_host(weights, *a), prepare)
         except PROBE_ERRORS as e:
             ways["pinned_host"] = f"{type(e).__name__}: {str(e)[:300]}"
@@ -106,7 +95,7 @@ def tiny_calls() -> dict:
     x = jax.device_put(np.ones((1, 8, 10), np.float32))
     double = jax.jit(lambda v: 2 * v)
     ways = {"asarray": (double, lambda: (x,)), "async": (double, lambda: (x,))}
-    sharding = pinned_host()
+    sharding = pinned_host_memory()
     if sharding is not None:
         ways["pinned_host"] = (jax.jit(lambda v: 2 * v, out_shardings=sharding), lambda: (x,))
     return ways

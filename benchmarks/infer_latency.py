@@ -68,6 +68,9 @@ _OBS_TRANSFERS = flags.DEFINE_list(
     ["buffer"],
     "How a call's observations reach the device: buffer (one copy, ExportedPolicy's default), arrays (one each).",
 )
+_HOST_OUTPUTS = flags.DEFINE_list(
+    "host_outputs", ["pinned"], "Where the call writes its actions: pinned (host memory, the default), device."
+)
 _THROUGHPUT_BATCH = flags.DEFINE_integer("throughput_batch", 256, "Batch of the throughput call; 0 skips it.")
 _TRACE = flags.DEFINE_bool("trace", False, "Profile 3 batch-1 calls per setting; list the top kernels.")
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
@@ -140,6 +143,7 @@ def summarize(rows: list[dict], platform: str) -> tuple[dict, dict]:
             best[f"{prefix}_{name}_ddim16_backend"] = r.get("backend", "xla")
             best[f"{prefix}_{name}_ddim16_encoder_conv_impl"] = r["encoder_conv_impl"]
             best[f"{prefix}_{name}_ddim16_obs_transfer"] = r["obs_transfer"]
+            best[f"{prefix}_{name}_ddim16_host_output"] = r["host_output"]
     result = {
         **train.provenance(_COMMIT.value),
         "platform": platform,
@@ -195,14 +199,22 @@ def main(argv):
                     check = [(random_obs(obs_spec, 1, n_obs, rng), np.array([4, i], np.uint32)) for i in range(4)]
                     xla_actions = None
                     backends = [b for b in _BACKENDS.value if b == "xla" or kernels]
-                    for backend, pack, transfer in itertools.product(backends, _PACKS.value, _OBS_TRANSFERS.value):
-                        exported = ExportedPolicy(out, backend=backend, pack=pack, obs_buffer=transfer == "buffer")
+                    settings = itertools.product(backends, _PACKS.value, _OBS_TRANSFERS.value, _HOST_OUTPUTS.value)
+                    for backend, pack, transfer, host_output in settings:
+                        exported = ExportedPolicy(
+                            out,
+                            backend,
+                            pack=pack,
+                            obs_buffer=transfer == "buffer",
+                            host_output=host_output == "pinned",
+                        )
                         actions = [exported(o, k) for o, k in check] if kernels else None  # to compare backends
                         ms = time_calls(exported, random_obs(obs_spec, 1, n_obs, rng), _CALLS.value)
                         row = {
                             "backend": backend,
                             "pack": pack,
                             "obs_transfer": transfer,
+                            "host_output": host_output,
                             "image_size": list(size),
                             "crop": list(CROPS[size]),
                             "views": 2,
@@ -235,7 +247,7 @@ def main(argv):
                         print(
                             f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d} {quantize:4s} {conv_impl:9s} "
                             f"{norm_impl:8s} resnet {encoder_conv_impl:6s} {backend:12s} pack {pack:7s} "
-                            f"obs {transfer:6s}: p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
+                            f"obs {transfer:6s} out {host_output:6s}: p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
                             + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else "")
                             + (f", max |kernels - xla| {row['max_abs_diff_vs_xla']:.3g} (actions spread "
                                f"{row['xla_action_spread']:.3g})" if "max_abs_diff_vs_xla" in row else "")

@@ -22,6 +22,12 @@ one per array; the call bit-casts them back). On an H100 that took 0.2-0.8 ms of
 in 3 of 4 settings (8.10 against 8.90 ms with int8 kernels; benchmarks/NOTES.md, session 41).
 ``ExportedPolicy(path, obs_buffer=False)`` sends each array on its own, which suits observations already on the
 device. The same actions either way.
+
+The call also writes its actions straight into pinned host memory where the device has it (``out_shardings``
+with ``memory_kind="pinned_host"``), so no copy is set up after the GPU finishes: on an H100 the DDIM-16 call took
+7.52 against 8.17 ms, the actions reaching numpy 0.06 instead of 0.69 ms after they were computed
+(benchmarks/fetch_latency.py, NOTES.md session 41). ``host_output=False`` leaves them on the device until
+``np.asarray`` copies them.
 """
 
 from __future__ import annotations
@@ -60,10 +66,12 @@ class ExportedPolicy:
         target_blocks: int = 264,
         pack: str = "none",
         obs_buffer: bool = True,
+        host_output: bool = True,
     ):
         """backend: "xla" (the exported function) or "unet_kernels" (see the module docstring; target_blocks: the
         kernels' grid size per launch). pack: "none", "vectors" or "all"; obs_buffer: the observations and key in
-        one transfer, or one per array (see the module docstring)."""
+        one transfer, or one per array; host_output: the call writes the actions into pinned host memory where the
+        device has it (see the module docstring)."""
         if backend not in ("xla", "unet_kernels"):
             raise ArtifactError(f"backend {backend!r}: expected 'xla' or 'unet_kernels'")
         if pack not in PACKS:
@@ -84,6 +92,7 @@ class ExportedPolicy:
         self._executables: dict = {}  # (function, observation shapes) -> compiled function, weights it takes
         self._placements: list = []  # (weight formats, the weights placed in them)
         self.pack, self.obs_buffer = pack, obs_buffer
+        self._host_memory = pinned_host_memory() if host_output else None
         with np.load(self.path / self.manifest["weights"]) as w:  # in the dtypes the function takes (bf16 kernels)
             avals = self._fn.in_avals[: len(w.files)]  # the weights come first
             self._weights = [jax.device_put(w[f"w{i}"].astype(aval.dtype)) for i, aval in enumerate(avals)]
@@ -153,13 +162,15 @@ class ExportedPolicy:
             inputs = [np.concatenate([np.ascontiguousarray(x).reshape(-1).view(np.uint8) for x in inputs])]
         return [self._weights, *inputs]
 
-    def _compiled(self, fn, args: list) -> tuple:
+    def _compiled(self, fn, args: list, to_host: bool = False) -> tuple:
         """(fn compiled for args' shapes, its weight arguments placed in the layouts it takes them in). XLA picks
         the weights' layouts: on a GPU it takes the ResNets' convolution kernels in cuDNN's OHWI order, so the call
         does not transpose them every time (42 kernels a call of the two-view policy; benchmarks/NOTES.md,
         session 38); on a CPU every layout stays the default. Each layout set is placed on the device once. With
-        a pack the weight arguments are (the other weights, {dtype: flat buffer}) (see packed_weights)."""
-        key = (fn, *(np.shape(a) for a in args[1:]))
+        a pack the weight arguments are (the other weights, {dtype: flat buffer}) (see packed_weights). to_host:
+        the result goes to the pinned host memory of host_output, if any."""
+        out_sharding = self._host_memory if to_host else None
+        key = (fn, out_sharding, *(np.shape(a) for a in args[1:]))
         if key not in self._executables:
             if self.obs_buffer:
                 fn = observations_from_buffer(fn, self._input_avals(args[1].size))
@@ -170,7 +181,7 @@ class ExportedPolicy:
             in_formats, weight_args = (
                 (auto, weights) if flats is None else ((auto, {d: None for d in flats}), (weights, flats))
             )
-            jitted = jax.jit(fn, in_shardings=(in_formats, *[None] * (len(args) - 1)))
+            jitted = jax.jit(fn, in_shardings=(in_formats, *[None] * (len(args) - 1)), out_shardings=out_sharding)
             compiled = jitted.lower(weight_args, *args[1:]).compile()
             formats = compiled.input_formats[0][0] if flats is None else compiled.input_formats[0][0][0]
             placed = next((w for f, w in self._placements if f == formats), None)
@@ -187,8 +198,8 @@ class ExportedPolicy:
         batch = (buffer_bytes - 8) // per_sample
         return [((batch, *shape), dtype) for shape, dtype in frames] + [((2,), np.dtype(np.uint32))]
 
-    def _run(self, fn, args: list):
-        compiled, weight_args = self._compiled(fn, args)
+    def _run(self, fn, args: list, to_host: bool = False):
+        compiled, weight_args = self._compiled(fn, args, to_host)
         return compiled(weight_args, *args[1:])
 
     def __call__(self, obs: dict, key_data) -> np.ndarray:
@@ -197,7 +208,7 @@ class ExportedPolicy:
         Returns the executed action chunk (B, Ta, Da) float32 in the dataset's units.
         """
         if self.backend == "xla":
-            return np.asarray(self._run(self._fn.call, self._arguments(obs, key_data)))
+            return np.asarray(self._run(self._fn.call, self._arguments(obs, key_data), to_host=True))
         x0 = self.sampler(*self.prelude(obs, key_data))
         start = self.n_obs_steps - 1
         actions = (x0[start : start + self.manifest["n_action_steps"]] - self._action_offset) / self._action_scale
@@ -218,7 +229,15 @@ class ExportedPolicy:
     def compiled_text(self, obs: dict, key_data) -> str:
         """Optimized HLO text of the call at obs' batch size, as this process compiles it. For profiling: a device
         trace names XLA's kernels after its instructions (benchmarks/trace_summary.top_kernels)."""
-        return self._compiled(self._fn.call, self._arguments(obs, key_data))[0].as_text()
+        return self._compiled(self._fn.call, self._arguments(obs, key_data), to_host=True)[0].as_text()
+
+
+def pinned_host_memory() -> jax.sharding.Sharding | None:
+    """The default device's pinned host memory as a sharding, or None where the device has none."""
+    device = jax.devices()[0]
+    if "pinned_host" not in [m.kind for m in device.addressable_memories()]:
+        return None
+    return jax.sharding.SingleDeviceSharding(device, memory_kind="pinned_host")
 
 
 def packed_weights(fn, weights: list, pack: str) -> tuple:

@@ -151,12 +151,14 @@ def test_image_policy_exports_im2col_resnets_that_act_like_the_trained_convoluti
     assert not (tmp_path / "fft").exists()
 
 
-def test_runtime_obs_buffer_gives_the_same_actions_from_one_transfer(workdir, tmp_path):
+def test_runtime_obs_buffer_and_host_output_give_the_same_actions(workdir, tmp_path):
     """obs_buffer=True (the default) sends the observations and key as one uint8 buffer that the call bit-casts
-    back: the actions are bitwise those of one transfer per array (obs_buffer=False) at every batch size (one executable each, taking the weights and one
-    (B * To * 20 * 4 + 8,) buffer), with a weight pack too, and bad observations are refused as before."""
+    back, and host_output=True (the default) has the call write the actions into pinned host memory: the actions
+    are bitwise those of one transfer per array and a device-memory result (both off) at every batch size (one
+    executable each, taking the weights and one (B * To * 20 * 4 + 8,) buffer), with a weight pack too, and bad
+    observations are refused as before."""
     out = export_policy(workdir, tmp_path / "policy", platforms=("cpu",))
-    plain, one = ExportedPolicy(out, obs_buffer=False), ExportedPolicy(out)
+    plain, one = ExportedPolicy(out, obs_buffer=False, host_output=False), ExportedPolicy(out)
     both = ExportedPolicy(out, pack="all", obs_buffer=True)
     rng = np.random.default_rng(4)
     for batch in (1, 3):
@@ -165,7 +167,12 @@ def test_runtime_obs_buffer_gives_the_same_actions_from_one_transfer(workdir, tm
         actions = plain(obs, key_data)
         np.testing.assert_array_equal(one(obs, key_data), actions)
         np.testing.assert_array_equal(both(obs, key_data), actions)
-    assert [shapes for _, *shapes in one._executables] == [[(1 * 160 + 8,)], [(3 * 160 + 8,)]]
+    assert [shapes for _, _, *shapes in one._executables] == [[(1 * 160 + 8,)], [(3 * 160 + 8,)]]
+    result = one._run(one._fn.call, one._arguments(obs, key_data), to_host=True)
+    assert result.sharding.memory_kind == "pinned_host"
+    assert (
+        plain._run(plain._fn.call, plain._arguments(obs, key_data), to_host=True).sharding.memory_kind == "device"
+    )
     with pytest.raises(ArtifactError, match="dtype float64, expected float32"):
         one({"obs": np.zeros((1, 2, 20))}, np.zeros(2, np.uint32))
 

@@ -27,7 +27,7 @@ elif [ "$PART" = 2 ]; then
     --conv_impls=im2col,shift_add --obs_transfers=arrays,buffer --out=$OUT/lat_grid.json 2>&1 | grep "p50 \|Error" | cut -c1-220
 else
   timeout 560 python benchmarks/infer_latency.py ${LAT/--calls=200/--calls=300} --sizes=96x96,240x320 \
-    --unrolls=${UNROLL:-1} --quantize=${QUANTIZE:-int8} --conv_impls=${CONV:-im2col} --obs_transfers=${OBS:-arrays} \
+    --unrolls=${UNROLL:-1} --quantize=${QUANTIZE:-int8} --conv_impls=${CONV:-im2col} --obs_transfers=${OBS:-buffer} --host_outputs=${HOST:-pinned} \
     --out=$OUT/lat_sizes.json --merge_into=benchmarks/results/deploy_latency.json:$OUT/deploy_latency.json 2>&1 \
     | grep "p50 \|Error" | cut -c1-220
 fi
