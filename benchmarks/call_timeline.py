@@ -8,8 +8,9 @@ for 1.35 ms (benchmarks/NOTES.md, sessions 39-40), while a jitted call costs onl
 pack "none", --encoder_conv_impl's ResNets, --obs_buffer's transfer) four ways, p50 ms over --calls calls each:
 
 - "phases": the runtime's argument check; the call's return (asynchronous dispatch) with the observations already
-  on the device; the wait until its result is computed; and whole calls host to host with numpy observations (as
-  a robot host calls it) and with device-resident ones (the rest of which is the actions' copy to the host).
+  on the device; the wait until its result is in pinned host memory (the runtime's default output); and whole
+  calls host to host with numpy observations (as a robot host calls it) and with device-resident ones (the rest of
+  which is handing the actions to numpy).
 - "host_events": a profile of 3 calls, every host-thread event inside the last two summed by name (ms and count
   per call): PjRt's execute, command-buffer updates, CUDA API calls.
 - "gpu": per profiled call, the kernel window (first kernel start to last kernel end), the busy time inside it,
@@ -69,7 +70,7 @@ def p50_ms(fn, calls: int) -> float:
 def phases(exported: ExportedPolicy, obs: dict, key: np.ndarray, calls: int) -> dict:
     """p50 ms of each part of a call (see the module docstring)."""
     args = exported._arguments(obs, key)
-    compiled, weights = exported._compiled(exported._fn.call, args)
+    compiled, weights = exported._compiled(exported._fn.call, args, to_host=True)  # as ExportedPolicy calls it
     device_args = [jax.device_put(a) for a in args[1:]]
 
     def dispatch_then_wait() -> tuple[float, float]:
