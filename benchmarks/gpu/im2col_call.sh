@@ -5,9 +5,10 @@
 #     buffers for loops (WHILE, CONDITIONAL; session 40's 70 s printed nothing, so 200 s here).
 #   part 2 (~6 min): infer_latency.py, DDIM 16, unroll 1 and 16 x none and int8 x im2col and shift_add U-Net convs x
 #     the observations as arrays or one buffer, in one process; its JSON is the row set to commit.
-#   part 3 (~3 min): part 2's fastest setting (UNROLL, QUANTIZE, CONV, OBS) at both camera sizes, 300 calls, merged
-#     into deploy_latency.json (#5's figures; $OUT/deploy_latency.json replaces benchmarks/results/'s).
-# Usage: [UNROLL=1 QUANTIZE=int8 CONV=im2col OBS=arrays] bash benchmarks/gpu/im2col_call.sh 1|2|3 SHA
+#   part 3 (~3 min): part 2's fastest setting (UNROLL, QUANTIZE, CONV, OBS; HOST: pinned and/or device output) at
+#     both camera sizes, 300 calls, merged into deploy_latency.json (#5's figures; $OUT/deploy_latency.json replaces
+#     benchmarks/results/'s).
+# Usage: [UNROLL=1 QUANTIZE=int8 CONV=im2col OBS=buffer HOST=pinned] bash benchmarks/gpu/im2col_call.sh 1|2|3 SHA
 PART=$1; SHA=$2
 [[ $PART =~ ^[123]$ && $SHA =~ ^[0-9a-f]{7,40}$ ]] \
   || { echo "usage: im2col_call.sh 1|2|3 SHA (got '$PART' '$SHA')"; exit 2; }
