@@ -5,7 +5,7 @@ r"""Where the wall time of one exported batch-1 call goes: host phases, host tra
 Why: on an H200 the two-view DDIM-1 call took 3.51 ms of wall time for 0.93 ms of GPU work, and on an H100 8.07 ms
 for 1.35 ms (benchmarks/NOTES.md, sessions 39-40), while a jitted call costs only ~1.4 us per argument
 (dispatch_overhead.py). This splits one call of the bf16 two-view 96x96 policy (infer_latency.py's, fresh weights,
-pack "none", --encoder_conv_impl's ResNets, --obs_buffer's transfer) four ways, p50 ms over --calls calls each:
+pack "none", --encoder_conv_impl's ResNets, --obs_transfer's transfer) four ways, p50 ms over --calls calls each:
 
 - "phases": the runtime's argument check; the call's return (asynchronous dispatch) with the observations already
   on the device; the wait until its result is in pinned host memory (the runtime's default output); and whole
@@ -37,18 +37,15 @@ from two_view_policy import make_policy, random_obs
 
 from dp_jax import cli, train
 from dp_jax.export import write_artifact
-from dp_jax.runtime import ExportedPolicy
+from dp_jax.runtime import OBS_TRANSFERS, ExportedPolicy
 
 _SAMPLERS = flags.DEFINE_list("samplers", ["ddim1", "ddim16"], "DDIM settings ddim<steps> to split.")
 _CALLS = flags.DEFINE_integer("calls", 200, "Timed calls per phase (after 5 warm-up calls).")
 _ENCODER_CONV_IMPL = flags.DEFINE_enum(
     "encoder_conv_impl", "im2col", ["im2col", "xla"], "ResNet convolutions (dp_jax.export's encoder_conv_impl)."
 )
-_OBS_BUFFER = flags.DEFINE_bool(
-    "obs_buffer",
-    True,
-    "The observations and key in one host-to-device copy (ExportedPolicy's default); "
-    "--noobs_buffer: one copy per array.",
+_OBS_TRANSFER = flags.DEFINE_enum(
+    "obs_transfer", "buffer", list(OBS_TRANSFERS), "How the observations travel (ExportedPolicy(obs_transfer=))."
 )
 _TOP = flags.DEFINE_integer("top", 40, "Host events kept per setting, the longest first.")
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
@@ -170,7 +167,7 @@ def main(argv):
                 (platform,),
                 encoder_conv_impl=_ENCODER_CONV_IMPL.value,
             )
-            exported = ExportedPolicy(out, obs_buffer=_OBS_BUFFER.value)
+            exported = ExportedPolicy(out, obs_transfer=_OBS_TRANSFER.value)
             row = {"sampler": setting, "phases_p50_ms": phases(exported, obs, key, _CALLS.value)}
             events = profile(functools.partial(exported, obs, key))
             row["host_events"], row["gpu"] = host_events(events, _TOP.value), gpu_timeline(events)

@@ -16,7 +16,9 @@ at that batch (actions/s, the evaluation setting). ``--backends=xla,unet_kernels
 with ``unet_kernels`` and times `dp_jax.runtime`'s kernel backend on the same artifact, its actions beside the XLA
 function's (max_abs_diff_vs_xla). ``--packs=none,vectors,all`` times each backend with each of the runtime's
 weight packings (``ExportedPolicy(pack=)``: fewer arguments a call), ``--obs_transfers=arrays,buffer`` with the
-observations sent one array at a time or as one buffer (``ExportedPolicy(obs_buffer=True)``), and
+observations sent one array at a time, as one buffer or as one buffer in pinned host memory
+(``ExportedPolicy(obs_transfer=)``), ``--host_outputs=pinned,device`` with the actions written to pinned host memory
+or left on the device (``ExportedPolicy(host_output=)``), and
 ``--encoder_conv_impls=im2col,xla`` with the ResNets exported as matrix products or convolution ops
 (``write_artifact(encoder_conv_impl=)``). ``--trace`` profiles 3 batch-1 calls per setting and lists the GPU
 kernels that take the most device time (the row's "trace": device ms per call by stream and by kernel;
@@ -66,7 +68,8 @@ _PACKS = flags.DEFINE_list("packs", ["none"], "Runtime weight packings (dp_jax.r
 _OBS_TRANSFERS = flags.DEFINE_list(
     "obs_transfers",
     ["buffer"],
-    "How a call's observations reach the device: buffer (one copy, ExportedPolicy's default), arrays (one each).",
+    "How a call's observations reach the device: buffer (one copy, ExportedPolicy's default), arrays (one each), "
+    "pinned_buffer (one buffer in pinned host memory, copied by the call).",
 )
 _HOST_OUTPUTS = flags.DEFINE_list(
     "host_outputs", ["pinned"], "Where the call writes its actions: pinned (host memory, the default), device."
@@ -205,7 +208,7 @@ def main(argv):
                             out,
                             backend,
                             pack=pack,
-                            obs_buffer=transfer == "buffer",
+                            obs_transfer=transfer,
                             host_output=host_output == "pinned",
                         )
                         actions = [exported(o, k) for o, k in check] if kernels else None  # to compare backends

@@ -17,11 +17,12 @@ policy's 276 weight arrays) as one flat buffer per dtype that the call slices, s
 call. An experiment: whether the GPU call's fixed host time grows with its argument count (benchmarks/NOTES.md,
 session 39).
 
-By default a call's observations and key go to the device as one uint8 buffer (one host-to-device copy instead of
-one per array; the call bit-casts them back). On an H100 that took 0.2-0.8 ms off the two-view policy's DDIM-16 call
-in 3 of 4 settings (8.10 against 8.90 ms with int8 kernels; benchmarks/NOTES.md, session 41).
-``ExportedPolicy(path, obs_buffer=False)`` sends each array on its own, which suits observations already on the
-device. The same actions either way.
+By default (``obs_transfer="buffer"``) a call's observations and key go to the device as one uint8 buffer (one
+host-to-device copy instead of one per array; the call bit-casts them back). On an H100 that took 0.2-0.8 ms off the
+two-view policy's DDIM-16 call in 5 of 6 settings (8.10 against 8.90 ms with int8 kernels; benchmarks/NOTES.md,
+session 41). ``obs_transfer="arrays"`` sends each array on its own, which suits observations already on the device.
+``obs_transfer="pinned_buffer"`` (an experiment, not yet timed on a card) puts the buffer in pinned host memory and
+has the call copy it to the device itself, as the first operation on its own stream. The same actions every way.
 
 The call also writes its actions straight into pinned host memory where the device has it (``out_shardings``
 with ``memory_kind="pinned_host"``), so no copy is set up after the GPU finishes: on an H100 the DDIM-16 call took
@@ -42,6 +43,7 @@ from jax.experimental.layout import Format, Layout
 
 MANIFEST = "manifest.json"
 PACKS = ("none", "vectors", "all")  # ExportedPolicy(pack=): which weights travel in flat buffers
+OBS_TRANSFERS = ("arrays", "buffer", "pinned_buffer")  # ExportedPolicy(obs_transfer=): how observations travel
 
 
 class ArtifactError(ValueError):
@@ -65,17 +67,22 @@ class ExportedPolicy:
         backend: str = "xla",
         target_blocks: int = 264,
         pack: str = "none",
-        obs_buffer: bool = True,
+        obs_transfer: str = "buffer",
         host_output: bool = True,
     ):
         """backend: "xla" (the exported function) or "unet_kernels" (see the module docstring; target_blocks: the
-        kernels' grid size per launch). pack: "none", "vectors" or "all"; obs_buffer: the observations and key in
-        one transfer, or one per array; host_output: the call writes the actions into pinned host memory where the
+        kernels' grid size per launch). pack: "none", "vectors" or "all"; obs_transfer: "buffer" (the
+        observations and key in one transfer), "arrays" (one per array) or "pinned_buffer"; host_output: the call writes the actions into pinned host memory where the
         device has it (see the module docstring)."""
         if backend not in ("xla", "unet_kernels"):
             raise ArtifactError(f"backend {backend!r}: expected 'xla' or 'unet_kernels'")
         if pack not in PACKS:
             raise ArtifactError(f"pack {pack!r}: expected one of {', '.join(PACKS)}")
+        if obs_transfer not in OBS_TRANSFERS:
+            raise ArtifactError(f"obs_transfer {obs_transfer!r}: expected one of {', '.join(OBS_TRANSFERS)}")
+        self._pinned = pinned_host_memory()
+        if self._pinned is None and obs_transfer == "pinned_buffer":
+            raise ArtifactError(f"obs_transfer 'pinned_buffer': {jax.devices()[0]} has no pinned host memory")
         self.path, self.backend = Path(path), backend
         manifest_path = self.path / MANIFEST
         if not manifest_path.exists():
@@ -91,8 +98,7 @@ class ExportedPolicy:
         # Compiled once per batch size (Exported.call outside jit re-lowers on every call: ~5 ms of host time).
         self._executables: dict = {}  # (function, observation shapes) -> compiled function, weights it takes
         self._placements: list = []  # (weight formats, the weights placed in them)
-        self.pack, self.obs_buffer = pack, obs_buffer
-        self._host_memory = pinned_host_memory() if host_output else None
+        self.pack, self.obs_transfer, self.host_output = pack, obs_transfer, host_output
         with np.load(self.path / self.manifest["weights"]) as w:  # in the dtypes the function takes (bf16 kernels)
             avals = self._fn.in_avals[: len(w.files)]  # the weights come first
             self._weights = [jax.device_put(w[f"w{i}"].astype(aval.dtype)) for i, aval in enumerate(avals)]
@@ -158,8 +164,12 @@ class ExportedPolicy:
         if key_data.shape != (2,) or key_data.dtype != np.uint32:
             raise ArtifactError(f"key_data: shape {key_data.shape} dtype {key_data.dtype}, expected (2,) uint32")
         inputs = [*(obs[k] for k in self.obs_spec), key_data]
-        if self.obs_buffer:  # one uint8 buffer, in the function's argument order (observations_from_buffer)
+        if (
+            self.obs_transfer != "arrays"
+        ):  # one uint8 buffer, in the function's argument order (observations_from_buffer)
             inputs = [np.concatenate([np.ascontiguousarray(x).reshape(-1).view(np.uint8) for x in inputs])]
+        if self.obs_transfer == "pinned_buffer":
+            inputs = [jax.device_put(inputs[0], self._pinned)]
         return [self._weights, *inputs]
 
     def _compiled(self, fn, args: list, to_host: bool = False) -> tuple:
@@ -168,11 +178,16 @@ class ExportedPolicy:
         does not transpose them every time (42 kernels a call of the two-view policy; benchmarks/NOTES.md,
         session 38); on a CPU every layout stays the default. Each layout set is placed on the device once. With
         a pack the weight arguments are (the other weights, {dtype: flat buffer}) (see packed_weights). to_host:
-        the result goes to the pinned host memory of host_output, if any."""
-        out_sharding = self._host_memory if to_host else None
+        the result goes to pinned host memory if host_output and the device has it."""
+        out_sharding = self._pinned if to_host and self.host_output else None
         key = (fn, out_sharding, *(np.shape(a) for a in args[1:]))
         if key not in self._executables:
-            if self.obs_buffer:
+            input_shardings = [None] * (len(args) - 1)
+            if self.obs_transfer == "pinned_buffer":
+                device = jax.sharding.SingleDeviceSharding(jax.devices()[0], memory_kind="device")
+                fn = observations_from_buffer(fn, self._input_avals(args[1].size), device)
+                input_shardings = [self._pinned]
+            elif self.obs_transfer == "buffer":
                 fn = observations_from_buffer(fn, self._input_avals(args[1].size))
             weights, flats = self._weights, None
             if self.pack != "none":
@@ -181,7 +196,7 @@ class ExportedPolicy:
             in_formats, weight_args = (
                 (auto, weights) if flats is None else ((auto, {d: None for d in flats}), (weights, flats))
             )
-            jitted = jax.jit(fn, in_shardings=(in_formats, *[None] * (len(args) - 1)), out_shardings=out_sharding)
+            jitted = jax.jit(fn, in_shardings=(in_formats, *input_shardings), out_shardings=out_sharding)
             compiled = jitted.lower(weight_args, *args[1:]).compile()
             formats = compiled.input_formats[0][0] if flats is None else compiled.input_formats[0][0][0]
             placed = next((w for f, w in self._placements if f == formats), None)
@@ -275,12 +290,14 @@ def packed_weights(fn, weights: list, pack: str) -> tuple:
     return packed, others, flats
 
 
-def observations_from_buffer(fn, avals: list):
+def observations_from_buffer(fn, avals: list, device: jax.sharding.Sharding | None = None):
     """fn(weights, *inputs) as unpacked(weights, buffer): buffer (n,) uint8 holds the inputs' bytes one after another
     (avals: their (shape, dtype) in order, little-endian as numpy and XLA both lay them out); each is sliced out
-    and bit-cast back inside the call."""
+    and bit-cast back inside the call, after the buffer is moved to ``device`` if given (from pinned host memory)."""
 
     def unpacked(weights, buffer):
+        if device is not None:
+            buffer = jax.device_put(buffer, device)
         inputs, start = [], 0
         for shape, dtype in avals:
             stop = start + int(np.prod(shape)) * dtype.itemsize

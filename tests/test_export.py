@@ -110,7 +110,7 @@ def test_image_policy_exports_im2col_resnets_that_act_like_the_trained_convoluti
     """write_artifact's default runs the ResNets' convolutions as matrix products (encoder_conv_impl "im2col"; the
     same parameters): its actions equal the in-process im2col policy's bitwise and the convolution-op policy's
     (how it trained) to float32 rounding; "xla" and None keep convolution ops; the function and the manifest say
-    which. One uint8 buffer for the uint8 images, float32 state and key (obs_buffer, the default) gives the same
+    which. One uint8 buffer for the uint8 images, float32 state and key (obs_transfer "buffer", the default) gives the same
     actions as one transfer per array."""
     from dp_jax import normalizer
     from dp_jax.policy import DiffusionPolicy
@@ -138,7 +138,7 @@ def test_image_policy_exports_im2col_resnets_that_act_like_the_trained_convoluti
         exported = ExportedPolicy(out)
         assert ("stablehlo.convolution" in exported._fn.mlir_module()) == (impl != "im2col")
         actions[impl] = exported(obs, key_data)
-        np.testing.assert_array_equal(ExportedPolicy(out, obs_buffer=False)(obs, key_data), actions[impl])
+        np.testing.assert_array_equal(ExportedPolicy(out, obs_transfer="arrays")(obs, key_data), actions[impl])
     np.testing.assert_array_equal(actions["im2col"], np.asarray(act(im2col_policy)))
     np.testing.assert_array_equal(actions["xla"], np.asarray(act(policy)))
     np.testing.assert_array_equal(actions[None], actions["xla"])
@@ -151,15 +151,16 @@ def test_image_policy_exports_im2col_resnets_that_act_like_the_trained_convoluti
     assert not (tmp_path / "fft").exists()
 
 
-def test_runtime_obs_buffer_and_host_output_give_the_same_actions(workdir, tmp_path):
-    """obs_buffer=True (the default) sends the observations and key as one uint8 buffer that the call bit-casts
-    back, and host_output=True (the default) has the call write the actions into pinned host memory: the actions
-    are bitwise those of one transfer per array and a device-memory result (both off) at every batch size (one
-    executable each, taking the weights and one (B * To * 20 * 4 + 8,) buffer), with a weight pack too, and bad
-    observations are refused as before."""
+def test_runtime_obs_transfers_and_host_output_give_the_same_actions(workdir, tmp_path):
+    """obs_transfer "buffer" (the default) sends the observations and key as one uint8 buffer that the call
+    bit-casts back, "pinned_buffer" puts it in pinned host memory for the call to copy, and host_output=True (the
+    default) has the call write the actions into pinned host memory: the actions are bitwise those of one transfer
+    per array and a device-memory result at every batch size (one executable each, taking the weights and one
+    (B * To * 20 * 4 + 8,) buffer), with a weight pack too, and bad observations and settings are refused."""
     out = export_policy(workdir, tmp_path / "policy", platforms=("cpu",))
-    plain, one = ExportedPolicy(out, obs_buffer=False, host_output=False), ExportedPolicy(out)
-    both = ExportedPolicy(out, pack="all", obs_buffer=True)
+    plain, one = ExportedPolicy(out, obs_transfer="arrays", host_output=False), ExportedPolicy(out)
+    both = ExportedPolicy(out, pack="all", obs_transfer="buffer")
+    pinned = ExportedPolicy(out, obs_transfer="pinned_buffer")
     rng = np.random.default_rng(4)
     for batch in (1, 3):
         obs = {"obs": rng.uniform(0, 512, (batch, 2, 20)).astype(np.float32)}
@@ -167,7 +168,9 @@ def test_runtime_obs_buffer_and_host_output_give_the_same_actions(workdir, tmp_p
         actions = plain(obs, key_data)
         np.testing.assert_array_equal(one(obs, key_data), actions)
         np.testing.assert_array_equal(both(obs, key_data), actions)
+        np.testing.assert_array_equal(pinned(obs, key_data), actions)
     assert [shapes for _, _, *shapes in one._executables] == [[(1 * 160 + 8,)], [(3 * 160 + 8,)]]
+    assert pinned._arguments(obs, key_data)[1].sharding.memory_kind == "pinned_host"
     result = one._run(one._fn.call, one._arguments(obs, key_data), to_host=True)
     assert result.sharding.memory_kind == "pinned_host"
     assert (
@@ -175,6 +178,8 @@ def test_runtime_obs_buffer_and_host_output_give_the_same_actions(workdir, tmp_p
     )
     with pytest.raises(ArtifactError, match="dtype float64, expected float32"):
         one({"obs": np.zeros((1, 2, 20))}, np.zeros(2, np.uint32))
+    with pytest.raises(ArtifactError, match="obs_transfer 'one': expected one of arrays, buffer, pinned_buffer"):
+        ExportedPolicy(out, obs_transfer="one")
 
 
 def test_runtime_refuses_bad_observations_and_altered_files(workdir, tmp_path):

@@ -1,8 +1,8 @@
 #!/bin/bash
 # Two device calls on the exported two-view call with im2col ResNets (session 40's change; GPU.md, next runs, item 0).
 # Carry: .whl_min. Send part 2 at once after part 1 (the machine goes back 30 s after a call).
-#   part 1 (~5 min): call_timeline.py for DDIM 1 and 16, again with --obs_buffer, and the DDIM-16 row under command
-#     buffers for loops (WHILE, CONDITIONAL; session 40's 70 s printed nothing, so 200 s here).
+#   part 1 (~5 min): call_timeline.py for DDIM 1 and 16, DDIM 1 again with --obs_transfer=pinned_buffer, and the
+#     DDIM-16 row under command buffers for loops (WHILE, CONDITIONAL; session 40's 70 s printed nothing, so 200 s).
 #   part 2 (~6 min): infer_latency.py, DDIM 16, unroll 1 and 16 x none and int8 x im2col and shift_add U-Net convs x
 #     the observations as arrays or one buffer, in one process; its JSON is the row set to commit.
 #   part 3 (~3 min): part 2's fastest setting (UNROLL, QUANTIZE, CONV, OBS; HOST: pinned and/or device output) at
@@ -19,8 +19,8 @@ quiet() { grep -v "Warning\|cuda_timer\|^    @" | cut -c1-220; }
 LAT="--samplers=ddim16 --dtypes=bfloat16 --sizes=96x96 --calls=200 --throughput_batch=0 --quantize=none --commit=$SHA"
 if [ "$PART" = 1 ]; then
   timeout 150 python benchmarks/call_timeline.py --top=30 --commit=$SHA --out=$OUT/timeline.json 2>&1 | quiet
-  timeout 100 python benchmarks/call_timeline.py --samplers=ddim1 --obs_buffer --top=30 --commit=$SHA \
-    --out=$OUT/timeline_obs_buffer.json 2>&1 | quiet
+  timeout 100 python benchmarks/call_timeline.py --samplers=ddim1 --obs_transfer=pinned_buffer --top=30 --commit=$SHA \
+    --out=$OUT/timeline_pinned_buffer.json 2>&1 | quiet
   XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL timeout 200 \
     python benchmarks/infer_latency.py $LAT --out=$OUT/lat_cmdbuf_loops.json 2>&1 | grep "p50 \|Error" | cut -c1-220
 elif [ "$PART" = 2 ]; then
