@@ -8,7 +8,7 @@ Why: on an H100 the DDIM-1 call's last kernel ended 1.1-1.2 ms before the call r
 to the host. The ways timed, each on the same compiled call (bf16, im2col ResNets and U-Net, the runtime's
 defaults but its output), p50 and p99 ms over --calls calls with numpy observations, as a robot host calls it:
 
-- "asarray": ``np.asarray(result)``, what ``ExportedPolicy.__call__`` does;
+- "asarray": ``np.asarray(result)``, what ``ExportedPolicy.__call__`` did before this probe (``host_output=False``);
 - "async": ``result.copy_to_host_async()`` right after the dispatch, so the copy is queued behind the kernels
   while the host waits, then ``np.asarray``;
 - "pinned_host": the call compiled to write its result into pinned host memory (``out_shardings`` with

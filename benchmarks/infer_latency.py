@@ -2,7 +2,8 @@ r"""Batch-1 inference latency of the exported two-view image CNN policy, as a ro
 
   python benchmarks/infer_latency.py [--calls=300] [--samplers=ddim16,ddim10,ddpm100] [--dtypes=float32,bfloat16] \
       [--unrolls=1,16] [--quantize=none,int8] [--norm_impls=flax,dot_sums] [--encoder_conv_impls=im2col,xla] \
-      [--packs=none,vectors,all] [--obs_transfers=arrays,buffer] [--throughput_batch=256] [--out=latency.json] \
+      [--packs=none,vectors,all] [--obs_transfers=arrays,buffer,pinned_buffer] \
+      [--host_outputs=pinned,device] [--throughput_batch=256] [--out=latency.json] \
       [--commit=SHA]
 
 The policy is the robomimic image CNN of configs/square.py:image (two ResNet-18 views with GroupNorm and
@@ -15,8 +16,8 @@ convolution kernels as int8 (``dp_jax.models.unet1d.int8_conv_kernels``). ``--th
 at that batch (actions/s, the evaluation setting). ``--backends=xla,unet_kernels`` also exports the DDIM settings
 with ``unet_kernels`` and times `dp_jax.runtime`'s kernel backend on the same artifact, its actions beside the XLA
 function's (max_abs_diff_vs_xla). ``--packs=none,vectors,all`` times each backend with each of the runtime's
-weight packings (``ExportedPolicy(pack=)``: fewer arguments a call), ``--obs_transfers=arrays,buffer`` with the
-observations sent one array at a time, as one buffer or as one buffer in pinned host memory
+weight packings (``ExportedPolicy(pack=)``: fewer arguments a call), ``--obs_transfers=arrays,buffer,pinned_buffer``
+with the observations sent one array at a time, as one buffer or as one buffer in pinned host memory
 (``ExportedPolicy(obs_transfer=)``), ``--host_outputs=pinned,device`` with the actions written to pinned host memory
 or left on the device (``ExportedPolicy(host_output=)``), and
 ``--encoder_conv_impls=im2col,xla`` with the ResNets exported as matrix products or convolution ops
@@ -250,7 +251,8 @@ def main(argv):
                         print(
                             f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d} {quantize:4s} {conv_impl:9s} "
                             f"{norm_impl:8s} resnet {encoder_conv_impl:6s} {backend:12s} pack {pack:7s} "
-                            f"obs {transfer:6s} out {host_output:6s}: p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
+                            f"obs {transfer:6s} out {host_output:6s}: "
+                            f"p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
                             + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else "")
                             + (f", max |kernels - xla| {row['max_abs_diff_vs_xla']:.3g} (actions spread "
                                f"{row['xla_action_spread']:.3g})" if "max_abs_diff_vs_xla" in row else "")

@@ -22,7 +22,7 @@ host-to-device copy instead of one per array; the call bit-casts them back). On 
 two-view policy's DDIM-16 call in 5 of 6 settings (8.10 against 8.90 ms with int8 kernels; benchmarks/NOTES.md,
 session 41). ``obs_transfer="arrays"`` sends each array on its own, which suits observations already on the device.
 ``obs_transfer="pinned_buffer"`` (an experiment, not yet timed on a card) puts the buffer in pinned host memory and
-has the call copy it to the device itself, as the first operation on its own stream. The same actions every way.
+has the call copy it to the device itself, as its first operation. The same actions every way.
 
 The call also writes its actions straight into pinned host memory where the device has it (``out_shardings``
 with ``memory_kind="pinned_host"``), so no copy is set up after the GPU finishes: on an H100 the DDIM-16 call took
@@ -72,8 +72,8 @@ class ExportedPolicy:
     ):
         """backend: "xla" (the exported function) or "unet_kernels" (see the module docstring; target_blocks: the
         kernels' grid size per launch). pack: "none", "vectors" or "all"; obs_transfer: "buffer" (the
-        observations and key in one transfer), "arrays" (one per array) or "pinned_buffer"; host_output: the call writes the actions into pinned host memory where the
-        device has it (see the module docstring)."""
+        observations and key in one transfer), "arrays" (one per array) or "pinned_buffer"; host_output: the call
+        writes the actions into pinned host memory where the device has it (see the module docstring)."""
         if backend not in ("xla", "unet_kernels"):
             raise ArtifactError(f"backend {backend!r}: expected 'xla' or 'unet_kernels'")
         if pack not in PACKS:
@@ -96,7 +96,7 @@ class ExportedPolicy:
                 raise ArtifactError(f"{file}: SHA-256 differs from {MANIFEST}; the artifact was altered")
         self._fn = jax.export.deserialize(bytearray((self.path / self.manifest["function"]).read_bytes()))
         # Compiled once per batch size (Exported.call outside jit re-lowers on every call: ~5 ms of host time).
-        self._executables: dict = {}  # (function, observation shapes) -> compiled function, weights it takes
+        self._executables: dict = {}  # (function, output sharding, input shapes) -> compiled function, its weights
         self._placements: list = []  # (weight formats, the weights placed in them)
         self.pack, self.obs_transfer, self.host_output = pack, obs_transfer, host_output
         with np.load(self.path / self.manifest["weights"]) as w:  # in the dtypes the function takes (bf16 kernels)
@@ -164,9 +164,7 @@ class ExportedPolicy:
         if key_data.shape != (2,) or key_data.dtype != np.uint32:
             raise ArtifactError(f"key_data: shape {key_data.shape} dtype {key_data.dtype}, expected (2,) uint32")
         inputs = [*(obs[k] for k in self.obs_spec), key_data]
-        if (
-            self.obs_transfer != "arrays"
-        ):  # one uint8 buffer, in the function's argument order (observations_from_buffer)
+        if self.obs_transfer != "arrays":  # one uint8 buffer in the function's argument order
             inputs = [np.concatenate([np.ascontiguousarray(x).reshape(-1).view(np.uint8) for x in inputs])]
         if self.obs_transfer == "pinned_buffer":
             inputs = [jax.device_put(inputs[0], self._pinned)]

@@ -110,8 +110,8 @@ def test_image_policy_exports_im2col_resnets_that_act_like_the_trained_convoluti
     """write_artifact's default runs the ResNets' convolutions as matrix products (encoder_conv_impl "im2col"; the
     same parameters): its actions equal the in-process im2col policy's bitwise and the convolution-op policy's
     (how it trained) to float32 rounding; "xla" and None keep convolution ops; the function and the manifest say
-    which. One uint8 buffer for the uint8 images, float32 state and key (obs_transfer "buffer", the default) gives the same
-    actions as one transfer per array."""
+    which. One uint8 buffer for the uint8 images, float32 state and key (obs_transfer "buffer", the default) gives
+    the same actions as one transfer per array."""
     from dp_jax import normalizer
     from dp_jax.policy import DiffusionPolicy
 
