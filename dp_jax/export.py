@@ -269,7 +269,7 @@ if __name__ == "__main__":
     flags.DEFINE_enum("quantize", "", ["", "int8"], "int8: U-Net convolution kernels as int8 (weight-only).")
     flags.DEFINE_bool("unet_kernels", False, "Also export the prelude of the CUDA-kernel DDIM loop (batch 1).")
     flags.DEFINE_enum(
-        "encoder_conv_impl", "im2col", ["im2col", "xla", "trained"],
+        "encoder_conv_impl", "im2col", [*ENCODER_CONV_IMPLS, "trained"],
         "How the ResNets run their convolutions: im2col (matrix products; fastest measured), xla (convolution ops) "
         "or trained (as the training config says).",
     )  # fmt: skip

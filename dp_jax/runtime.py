@@ -180,13 +180,11 @@ class ExportedPolicy:
         out_sharding = self._pinned if to_host and self.host_output else None
         key = (fn, out_sharding, *(np.shape(a) for a in args[1:]))
         if key not in self._executables:
-            input_shardings = [None] * (len(args) - 1)
-            if self.obs_transfer == "pinned_buffer":
-                device = jax.sharding.SingleDeviceSharding(jax.devices()[0], memory_kind="device")
+            pinned_input = self.obs_transfer == "pinned_buffer"
+            if self.obs_transfer != "arrays":
+                device = self._pinned.with_memory_kind("device") if pinned_input else None
                 fn = observations_from_buffer(fn, self._input_avals(args[1].size), device)
-                input_shardings = [self._pinned]
-            elif self.obs_transfer == "buffer":
-                fn = observations_from_buffer(fn, self._input_avals(args[1].size))
+            input_shardings = [self._pinned] if pinned_input else [None] * (len(args) - 1)
             weights, flats = self._weights, None
             if self.pack != "none":
                 fn, weights, flats = packed_weights(fn, weights, self.pack)
