@@ -149,7 +149,8 @@ def main(argv):
         )
         row = {"weights": fmt, "xla_rel_err": rel_err(xla_out[0], reference["final_conv/out"][:ROWS])}
         if FLAGS.check_only:  # the kernels' outputs only (fast enough under compute-sanitizer)
-            step = CudaStep(plan, np_params, step_films, np.asarray(sample[0]), targets[0])
+            step = CudaStep(plan, np_params, step_films, np.asarray(sample[0]), targets[0],
+                            stages=int(FLAGS.stages[0]), max_warps=int(FLAGS.warps[0]))  # fmt: skip
             err, errs, _ = check_step(cp, stream, step, plan, reference)
             row["cuda"] = [{"target_blocks": targets[0], "rel_err": err, "layer_rel_err": errs}]
             print(
@@ -278,7 +279,7 @@ if __name__ == "__main__":  # the flags live here: tests import this module besi
     flags.DEFINE_string("out", None, "JSON output path (written after each format).")
     flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
     flags.DEFINE_list("skips", [], "SKIP masks (1 prologue, 2 products, 4 atomics) to time the fastest row with.")
-    flags.DEFINE_bool("check_only", False, "Only check the kernels' outputs (first target), no timings.")
+    flags.DEFINE_bool("check_only", False, "Only check the kernels' outputs (first target, stages, warps), no timings.")
     os.environ.setdefault(
         "XLA_PYTHON_CLIENT_PREALLOCATE", "false"
     )  # read at JAX's first device use; CuPy needs it
