@@ -5,23 +5,31 @@
 // 16 * NW output channels and k_slice input channels. Before it reads any activation it starts copying its first
 // weight tiles (they depend on nothing), then computes the GroupNorm statistics of the groups its slice touches,
 // builds the slice of the input (normalize, Mish, FiLM, residual add) in shared memory as bf16, and multiplies it
-// tap by tap with the streamed (k, 16, 16 * NW) weight tiles: warp w owns 16 output channels (bf16 through WMMA;
-// int8 through mma.m16n8k16, each lane reading its own B fragments from the staged tile and widening them in
-// registers). Partial sums go to the output with atomicAdd (the output is zeroed before the step); the first split
-// adds the bias.
+// tap by tap with the streamed (k, 16, 16 * NW) weight tiles: warp w owns 16 output channels (bf16 weights through
+// WMMA on a bf16 slice; int8 weights, stored biased by 128, through mma.m16n8k16 on an f16 slice, each lane reading
+// its own B fragments from the staged tile and widening them to f16 in registers). Partial sums go to the output
+// with atomicAdd (the output is zeroed before the step); the first split adds the bias.
 //
 // The layer's description is a row of int64 (the D_* indices) so that the host needs no struct layout.
 #include <cuda_bf16.h>
+#include <cuda_fp16.h>
 #include <mma.h>
 
 using namespace nvcuda;
 
 template <bool INT8> struct WeightType { using type = __nv_bfloat16; };
-template <> struct WeightType<true> { using type = signed char; };
+template <> struct WeightType<true> { using type = unsigned char; };
+// The input slice's type: bf16 beside bf16 weights; f16 beside int8 ones (exact for the weights, 3 more mantissa
+// bits for the activations, and a cheaper widening), saturated at f16's largest finite value.
+template <bool INT8> struct ActType { using type = __nv_bfloat16; };
+template <> struct ActType<true> { using type = __half; };
+__device__ __forceinline__ __nv_bfloat16 to_act(float x, __nv_bfloat16*) { return __float2bfloat16(x); }
+__device__ __forceinline__ __half to_act(float x, __half*) { return __float2half_rn(fminf(fmaxf(x, -65504.f), 65504.f)); }
 
 // PADR (shared rows before input row 0), AROWS (shared input rows), STAGES (weight tiles in flight per block),
 // MAXK (taps at most), SRC_LEN and the D_* indices of the description row come from the host
-// (unet_kernels.cuda_defines), which prepends them to this source. SKIP (0 but when profiling) leaves parts out so
+// (unet_kernels.cuda_defines), which prepends them to this source, with MIN_BLOCKS (the 8-warp kernels' register
+// budget: that many blocks an SM, so that the next launch's blocks can start beside a running one). SKIP (0 but when profiling) leaves parts out so
 // that timing a launch without them says what they cost; its outputs are then wrong: bit 1 the prologue (GroupNorm
 // statistics and the input build), bit 2 the products (and int8 widening), bit 4 the atomic adds into the output.
 
@@ -52,34 +60,34 @@ __device__ __forceinline__ void load_shared(Frag& f, const __nv_bfloat16* p, uns
     asm volatile("wmma.load.b.sync.aligned.row.m16n16k16.shared.bf16 {%0, %1, %2, %3}, [%4], %5;\n"
                  : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3]) : "r"(s), "r"(ldm));
 }
-// ldmatrix x4: lane i gives the address of row i % 8 of 8 x 8 bf16 matrix i / 8 (16 bytes, 16-byte aligned); r[m]
-// receives the two elements (lane / 4, 2 (lane % 4) + {0, 1}) of matrix m.
-__device__ __forceinline__ void ldmatrix_x4(unsigned r[4], const __nv_bfloat16* row) {
+// ldmatrix x4: lane i gives the address of row i % 8 of 8 x 8 16-bit matrix i / 8 (16 bytes, 16-byte aligned);
+// r[m] receives the two elements (lane / 4, 2 (lane % 4) + {0, 1}) of matrix m.
+__device__ __forceinline__ void ldmatrix_x4(unsigned r[4], const void* row) {
   const unsigned s = static_cast<unsigned>(__cvta_generic_to_shared(row));
   asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0, %1, %2, %3}, [%4];\n"
                : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3]) : "r"(s));
 }
-// d += A B for a 16 x 16 bf16 A (row-major fragment a), a 16 x 8 bf16 B (column fragment b0, b1) and a 16 x 8 float
+// d += A B for a 16 x 16 f16 A (row-major fragment a), a 16 x 8 f16 B (column fragment b0, b1) and a 16 x 8 float
 // d, in the register layouts of PTX's mma.m16n8k16 (lane / 4 and lane % 4 pick the rows and column pairs).
 __device__ __forceinline__ void mma_16816(float d[4], const unsigned a[4], unsigned b0, unsigned b1) {
-  asm volatile("mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 {%0, %1, %2, %3}, {%4, %5, %6, %7}, {%8, %9}, "
+  asm volatile("mma.sync.aligned.m16n8k16.row.col.f32.f16.f16.f32 {%0, %1, %2, %3}, {%4, %5, %6, %7}, {%8, %9}, "
                "{%0, %1, %2, %3};\n"
                : "+f"(d[0]), "+f"(d[1]), "+f"(d[2]), "+f"(d[3])
                : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
 }
+// a - b on two f16 pairs.
+__device__ __forceinline__ unsigned sub_f16x2(unsigned a, unsigned b) {
+  unsigned d;
+  asm("sub.f16x2 %0, %1, %2;\n" : "=r"(d) : "r"(a), "r"(b));
+  return d;
+}
 #endif
 
-// Four int8 values (one 32-bit word, byte 0 first) as two bf16 pairs (exact: |q| <= 127). Per value, one byte
-// permute puts q + 128 in the low byte of float32 2^23 + (q + 128) and one add takes 2^23 + 128 off; a permute per
-// pair keeps the two floats' upper halves, their bf16.
-__device__ __forceinline__ void widen_int8(unsigned word, unsigned& lo, unsigned& hi) {
-  const unsigned biased = word ^ 0x80808080u;
-  unsigned bits[4];
-#pragma unroll
-  for (int b = 0; b < 4; ++b)
-    bits[b] = __float_as_uint(__uint_as_float(__byte_perm(biased, 0x4B000000u, 0x7440 + b)) - 8388736.f);
-  lo = __byte_perm(bits[0], bits[1], 0x7632);
-  hi = __byte_perm(bits[2], bits[3], 0x7632);
+// Four int8 weights stored biased (one word, byte 0 first, each byte q + 128) as two f16 pairs, exactly: a byte
+// permute puts each byte in the mantissa of f16 1024 (giving 1024 + q + 128), one subtraction per pair takes 1152 off.
+__device__ __forceinline__ void widen_biased(unsigned word, unsigned& lo, unsigned& hi) {
+  lo = sub_f16x2(__byte_perm(word, 0x64646464u, 0x4140), 0x64806480u);
+  hi = sub_f16x2(__byte_perm(word, 0x64646464u, 0x4342), 0x64806480u);
 }
 
 __device__ __forceinline__ float mish(float x) {  // x * tanh(softplus(x)) with one exp, as unet1d.mish
@@ -101,6 +109,7 @@ __device__ void conv_body(const long long* __restrict__ desc) {
   // different banks (ldmatrix without conflicts); 16-row tiles stay 32-byte aligned, as wmma.load needs.
   constexpr int BLD = NTILE + 8;
   using Weight = typename WeightType<INT8>::type;
+  using Act = typename ActType<INT8>::type;
   DYNAMIC_SHARED(smem);
   __shared__ float stats[2][8];
   __shared__ float red[2][32];
@@ -109,12 +118,14 @@ __device__ void conv_body(const long long* __restrict__ desc) {
   const Weight* w = ptr<const Weight>(d, D_W);
   const int cin = val(d, D_CIN), cin_pad = val(d, D_CIN_PAD), cout = val(d, D_COUT);
   const int k = val(d, D_K), t_in = val(d, D_TIN), t_out = val(d, D_TOUT), k_slice = val(d, D_KSLICE);
-  const int ald = k_slice + 16;  // shared row pitch of the input slice
-  __nv_bfloat16* As = reinterpret_cast<__nv_bfloat16*>(smem);
+  // Shared row pitch of the input slice: int8's ldmatrix rows 16 bytes over a multiple of 128 (8 rows in different
+  // banks); bf16's wmma.load rows 32-byte aligned.
+  const int ald = k_slice + (INT8 ? 8 : 16);
+  Act* As = reinterpret_cast<Act*>(smem);
   float* Ps = reinterpret_cast<float*>(As + AROWS * ald);  // the slice's GroupNorm scale and bias, FiLM scale and shift
   __nv_bfloat16* Bs = reinterpret_cast<__nv_bfloat16*>(Ps + 4 * k_slice);  // bf16: the stages; int8: room for the
   // partial sums, then the stages
-  signed char* Qs = reinterpret_cast<signed char*>(Bs) + NW * 2048;
+  unsigned char* Qs = reinterpret_cast<unsigned char*>(Bs) + NW * 2048;
   const int n0 = blockIdx.x * NTILE, gc0 = blockIdx.y * k_slice, chunks = k_slice / 16;
 
   // The weights are stored tile by tile (unet_kernels.pack_tiles; int8: pack_fragments, the same tiles with each
@@ -176,7 +187,7 @@ __device__ void conv_body(const long long* __restrict__ desc) {
   const int n_in = t_in * k_slice;  // input rows 0 .. t_in - 1 (shared rows PADR ..)
   for (int i = threadIdx.x; !(SKIP & 1) && i < (AROWS - t_in) * k_slice; i += blockDim.x) {
     const int r = i / k_slice;
-    As[(r < PADR ? r : r + t_in) * ald + i % k_slice] = __float2bfloat16(0.f);
+    As[(r < PADR ? r : r + t_in) * ald + i % k_slice] = to_act(0.f, As);
   }
   // Every thread takes the first pass (it holds the statistics' barriers), whether or not it has input elements.
   for (int base = threadIdx.x; !(SKIP & 1) && (base == threadIdx.x || base < n_in); base += UNROLL * blockDim.x) {
@@ -230,7 +241,7 @@ __device__ void conv_body(const long long* __restrict__ desc) {
         h += ad[u];
         if (save != nullptr && blockIdx.x == 0) save[t * cin + gc0 + c] = h;
       }
-      As[(PADR + t) * ald + c] = __float2bfloat16(h);
+      As[(PADR + t) * ald + c] = to_act(h, As);
     }
   }
 
@@ -249,22 +260,30 @@ __device__ void conv_body(const long long* __restrict__ desc) {
     if (ch + STAGES - 1 < chunks) load_stage(ch + STAGES - 1, (ch + STAGES - 1) % STAGES);
     cp_commit();
     if constexpr (INT8) {  // each lane reads its own B fragments (8 bytes a tap) and widens them in registers
-      const signed char* q = Qs + (ch % STAGES) * MAXK * 16 * NTILE + (warp * 32 + lane) * 8;
+      const unsigned char* q = Qs + (ch % STAGES) * MAXK * 16 * NTILE + (warp * 32 + lane) * 8;
       const int a_row = lane % 16, a_col = 8 * (lane / 16);  // the lane's ldmatrix row
+      unsigned a[MAXK][4];
+      uint2 raw[MAXK];
+#pragma unroll
+      for (int j = 0; j < MAXK; ++j) {  // every tap's operands first, so that their shared loads overlap
+        if (j < k && !(SKIP & 2)) {
+          ldmatrix_x4(a[j], As + (PADR + offset[j] + in_stride * a_row) * ald + ch * 16 + a_col);
+          raw[j] = *reinterpret_cast<const uint2*>(q + j * NW * 256);
+        }
+      }
 #pragma unroll
       for (int j = 0; j < MAXK; ++j) {
-        if (j >= k || (SKIP & 2)) break;
-        unsigned a[4], b[4];
-        ldmatrix_x4(a, As + (PADR + offset[j] + in_stride * a_row) * ald + ch * 16 + a_col);
-        const uint2 raw = *reinterpret_cast<const uint2*>(q + j * NW * 256);
-        widen_int8(raw.x, b[0], b[1]);
-        widen_int8(raw.y, b[2], b[3]);
-        if (phase[j]) {
-          mma_16816(acc8[1][0], a, b[0], b[1]);
-          mma_16816(acc8[1][1], a, b[2], b[3]);
-        } else {
-          mma_16816(acc8[0][0], a, b[0], b[1]);
-          mma_16816(acc8[0][1], a, b[2], b[3]);
+        if (j < k && !(SKIP & 2)) {
+          unsigned b[4];
+          widen_biased(raw[j].x, b[0], b[1]);
+          widen_biased(raw[j].y, b[2], b[3]);
+          if (phase[j]) {  // (a branch: a runtime index into acc8 would put it in local memory)
+            mma_16816(acc8[1][0], a[j], b[0], b[1]);
+            mma_16816(acc8[1][1], a[j], b[2], b[3]);
+          } else {
+            mma_16816(acc8[0][0], a[j], b[0], b[1]);
+            mma_16816(acc8[0][1], a[j], b[2], b[3]);
+          }
         }
       }
     } else {
@@ -313,9 +332,9 @@ __device__ void conv_body(const long long* __restrict__ desc) {
   }
 }
 
-extern "C" __global__ void __launch_bounds__(256) conv_w8(const long long* desc) { conv_body<8, false>(desc); }
+extern "C" __global__ void __launch_bounds__(256, MIN_BLOCKS) conv_w8(const long long* desc) { conv_body<8, false>(desc); }
 extern "C" __global__ void __launch_bounds__(32) conv_w1(const long long* desc) { conv_body<1, false>(desc); }
-extern "C" __global__ void __launch_bounds__(256) conv_w8_int8(const long long* desc) { conv_body<8, true>(desc); }
+extern "C" __global__ void __launch_bounds__(256, MIN_BLOCKS) conv_w8_int8(const long long* desc) { conv_body<8, true>(desc); }
 extern "C" __global__ void __launch_bounds__(32) conv_w1_int8(const long long* desc) { conv_body<1, true>(desc); }
 
 

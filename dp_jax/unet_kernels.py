@@ -205,9 +205,10 @@ def run_plan(plan: list[Launch], params: dict, films: dict, sample: np.ndarray) 
 
 # The kernels' layout, prepended to unet_kernels.cu as #defines (cuda_defines). PADR: shared rows before input row 0
 # (the most negative tap offset, -2 at k = 5); AROWS: shared input rows, PADR + in_stride * 15 + the largest offset
-# + 1 <= 2 + 30 + 1 + 1; STAGES: the default number of weight-tile buffers per block (STAGES - 1 in flight); MAXK: taps at most; SRC_LEN: description entries
-# per source (x, gamma, beta, film, add, channels).
-PADR, AROWS, STAGES, MAXK = 2, 34, 3, 5
+# + 1 <= 2 + 30 + 1 + 1; STAGES: the default number of weight-tile buffers per block (STAGES - 1 in flight); MAXK:
+# taps at most; MIN_BLOCKS: the default 8-warp blocks an SM that the kernels' registers must allow; SRC_LEN:
+# description entries per source (x, gamma, beta, film, add, channels).
+PADR, AROWS, STAGES, MAXK, MIN_BLOCKS = 2, 34, 3, 5, 3
 DESC_LEN, SRC_LEN = 40, 6
 FIELDS = [
     "W",
@@ -232,10 +233,12 @@ D["PHASES"], D["NPHASES"], D["SCALE"] = D["OFFSETS"] + MAXK, D["OFFSETS"] + 2 * 
 assert max(D.values()) < DESC_LEN
 
 
-def cuda_defines(stages: int = STAGES, skip: int = 0) -> str:
-    """The #defines unet_kernels.cu expects: the layout constants above (``stages`` weight-tile buffers), the
-    description row's indices, and ``skip`` (profiling only: parts of each launch left out, see SKIP there)."""
-    constants = {"PADR": PADR, "AROWS": AROWS, "STAGES": stages, "MAXK": MAXK, "SRC_LEN": SRC_LEN, "SKIP": skip}
+def cuda_defines(stages: int = STAGES, skip: int = 0, min_blocks: int = MIN_BLOCKS) -> str:
+    """The #defines unet_kernels.cu expects: the layout constants above (``stages`` weight-tile buffers,
+    ``min_blocks`` 8-warp blocks an SM the registers must allow), the description row's indices, and ``skip``
+    (profiling only: parts of each launch left out, see SKIP there)."""
+    constants = {"PADR": PADR, "AROWS": AROWS, "STAGES": stages, "MAXK": MAXK, "SRC_LEN": SRC_LEN, "SKIP": skip,
+                 "MIN_BLOCKS": min_blocks}  # fmt: skip
     constants.update({f"D_{name}": index for name, index in D.items()})
     return "".join(f"#define {name} {value}\n" for name, value in constants.items())
 
@@ -315,6 +318,7 @@ class CudaStep:
     stages: weight-tile buffers per block (stages - 1 tiles in flight while one is multiplied).
     max_warps: warps a block (8: 128 output channels a block; 1: 16, so 8x the blocks for the same split of the
     input channels), for launches of 128 output channels or more (``warps_for``).
+    min_blocks: 8-warp blocks an SM that the kernels' registers must allow (unet_kernels.cu's MIN_BLOCKS).
     skip: profiling only (wrong outputs): the SKIP bits of unet_kernels.cu, parts of every launch left out.
     """
 
@@ -328,13 +332,14 @@ class CudaStep:
         ddim: np.ndarray | None = None,
         stages: int = STAGES,
         max_warps: int = 8,
+        min_blocks: int = MIN_BLOCKS,
         skip: int = 0,
     ):
         import cupy as cp
         import ml_dtypes
 
         self.cp, self.plan = cp, plan
-        source = cuda_defines(stages, skip) + (Path(__file__).parent / "unet_kernels.cu").read_text()
+        source = cuda_defines(stages, skip, min_blocks) + (Path(__file__).parent / "unet_kernels.cu").read_text()
         options = ("-std=c++17", *(f"-I{d}" for d in cuda_include_dirs()))
         self.kernels = {
             (nw, q): cp.RawKernel(source, f"conv_w{nw}{'_int8' if q else ''}", options=options)
@@ -375,8 +380,8 @@ class CudaStep:
                 (k, round_up(c_in, 16), round_up(c_out, 16 * nw)), kernel.dtype if int8 else np.float32
             )
             padded[:, :c_in, :c_out] = kernel
-            if int8:
-                tiles = pack_fragments(padded, 16 * nw)
+            if int8:  # stored biased, q + 128 (the kernel's widen_biased)
+                tiles = pack_fragments(padded, 16 * nw).view(np.uint8) ^ np.uint8(0x80)
             else:
                 tiles = pack_tiles(padded.astype(ml_dtypes.bfloat16).view(np.uint16), 16 * nw)
             self.weights.append((cp.asarray(tiles), f32(p["bias"]), f32(p["kernel_scale"]) if int8 else None))

@@ -2,7 +2,8 @@
 // CUDA thread, the blocks of a launch one after another (so a function's static arrays are its block's shared
 // memory), std::barrier for __syncthreads and __syncwarp, warp shuffles through a per-warp exchange, WMMA fragments
 // as whole 16x16 float tiles that each thread of a warp computes alike, ldmatrix and mma.m16n8k16 in the register
-// layouts PTX documents (lanes exchange their registers), bf16 rounded to nearest even, and cp.async
+// layouts PTX documents (lanes exchange their registers), bf16 and f16 (g++'s _Float16) rounded to nearest even,
+// and cp.async
 // copies queued per thread and done at the cp_wait that the PTX semantics require (so a stage read before its
 // wait reads stale data, as on the GPU). Force-included before the kernel source (g++ -include).
 #pragma once
@@ -25,7 +26,7 @@
 #define __device__
 #define __forceinline__ inline
 #define __restrict__ __restrict
-#define __launch_bounds__(n)
+#define __launch_bounds__(...)
 #define __shared__ static
 
 struct dim3 {
@@ -112,6 +113,27 @@ inline void cp_wait() {
 inline void pdl_launch_dependents() {}
 inline void pdl_wait() {}
 
+struct __half {
+  _Float16 value;
+};
+inline __half __float2half_rn(float f) { return {static_cast<_Float16>(f)}; }
+inline float f16_half(uint32_t word, int upper) {  // the f16 in bits 16 * upper .. of word
+  const uint16_t bits = static_cast<uint16_t>(word >> (16 * upper));
+  _Float16 h;
+  std::memcpy(&h, &bits, 2);
+  return static_cast<float>(h);
+}
+inline unsigned sub_f16x2(unsigned a, unsigned b) {
+  unsigned d = 0;
+  for (int e = 0; e < 2; ++e) {
+    const _Float16 r = static_cast<_Float16>(f16_half(a, e) - f16_half(b, e));
+    uint16_t bits;
+    std::memcpy(&bits, &r, 2);
+    d |= static_cast<unsigned>(bits) << (16 * e);
+  }
+  return d;
+}
+
 struct __nv_bfloat16 {
   uint16_t bits;
   operator float() const {
@@ -167,18 +189,17 @@ inline void store_matrix_sync(float* p, const F& f, unsigned ldm, layout_t) {
 
 // ldmatrix and mma.m16n8k16 as PTX defines their register layouts: each lane posts its operands in the warp's
 // words, and after a warp barrier reads what its own registers receive.
-inline void ldmatrix_x4(unsigned r[4], const __nv_bfloat16* row) {
+inline void ldmatrix_x4(unsigned r[4], const void* row) {
   const int lane = threadIdx.x % 32;
   std::memcpy(emu::warp_words + 2 * lane, &row, sizeof row);
   __syncwarp();
   for (int m = 0; m < 4; ++m) {
-    const __nv_bfloat16* src;
+    const uint16_t* src;
     std::memcpy(&src, emu::warp_words + 2 * (8 * m + lane / 4), sizeof src);
-    r[m] = src[2 * (lane % 4)].bits | static_cast<unsigned>(src[2 * (lane % 4) + 1].bits) << 16;
+    r[m] = src[2 * (lane % 4)] | static_cast<unsigned>(src[2 * (lane % 4) + 1]) << 16;
   }
   __syncwarp();
 }
-inline float bf16_half(uint32_t word, int upper) { return __nv_bfloat16{static_cast<uint16_t>(word >> (16 * upper))}; }
 inline void mma_16816(float d[4], const unsigned a[4], unsigned b0, unsigned b1) {
   const int lane = threadIdx.x % 32;
   uint32_t* mine = emu::warp_words + 16 * lane;
@@ -190,9 +211,9 @@ inline void mma_16816(float d[4], const unsigned a[4], unsigned b0, unsigned b1)
     const uint32_t* w = emu::warp_words + 16 * l;
     const int g = l / 4, c = 2 * (l % 4);
     for (int e = 0; e < 2; ++e) {
-      A[g][c + e] = bf16_half(w[0], e), A[g + 8][c + e] = bf16_half(w[1], e);
-      A[g][c + 8 + e] = bf16_half(w[2], e), A[g + 8][c + 8 + e] = bf16_half(w[3], e);
-      B[c + e][g] = bf16_half(w[4], e), B[c + 8 + e][g] = bf16_half(w[5], e);
+      A[g][c + e] = f16_half(w[0], e), A[g + 8][c + e] = f16_half(w[1], e);
+      A[g][c + 8 + e] = f16_half(w[2], e), A[g + 8][c + 8 + e] = f16_half(w[3], e);
+      B[c + e][g] = f16_half(w[4], e), B[c + 8 + e][g] = f16_half(w[5], e);
     }
   }
   __syncwarp();

@@ -86,7 +86,7 @@ def _library(source: str) -> ctypes.CDLL:
     """The source built with g++ against emulation.h, an emu_<name> launcher per extern "C" kernel (cached)."""
     digest = hashlib.sha256(source.encode()).hexdigest()[:16]
     if digest not in _LIBRARIES:
-        names = re.findall(r'extern "C" __global__ void (?:__launch_bounds__\(\d+\) )?(\w+)\(', source)
+        names = re.findall(r'extern "C" __global__ void (?:__launch_bounds__\([\w, ]+\) )?(\w+)\(', source)
         build = Path(tempfile.mkdtemp(prefix="cuda_emulation_"))
         (build / "kernels.cpp").write_text(source + "".join(f"\nEMU_EXPORT({n})" for n in names) + "\n")
         command = ["g++", "-std=c++20", "-O2", "-shared", "-fPIC", "-pthread", "-include", str(HERE / "emulation.h"),
