@@ -185,7 +185,9 @@ __device__ void conv_body(const long long* __restrict__ desc) {
   constexpr int UNROLL = 8, UNROLL_STATS = 16;
   float* save = ptr<float>(d, D_SAVE);
   const int n_in = t_in * k_slice;  // input rows 0 .. t_in - 1 (shared rows PADR ..)
-  for (int i = threadIdx.x; !(SKIP & 1) && i < (AROWS - t_in) * k_slice; i += blockDim.x) {
+  // Zero padding: PADR rows before the input and PADR after it, all that an output row below t_out reads (rows
+  // further down feed only the product's rows at or past t_out, which are never stored).
+  for (int i = threadIdx.x; !(SKIP & 1) && i < 2 * PADR * k_slice; i += blockDim.x) {
     const int r = i / k_slice;
     As[(r < PADR ? r : r + t_in) * ald + i % k_slice] = to_act(0.f, As);
   }

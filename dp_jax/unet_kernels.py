@@ -208,7 +208,7 @@ def run_plan(plan: list[Launch], params: dict, films: dict, sample: np.ndarray) 
 # + 1 <= 2 + 30 + 1 + 1; STAGES: the default number of weight-tile buffers per block (STAGES - 1 in flight); MAXK:
 # taps at most; MIN_BLOCKS: the default 8-warp blocks an SM that the kernels' registers must allow; SRC_LEN:
 # description entries per source (x, gamma, beta, film, add, channels).
-PADR, AROWS, STAGES, MAXK, MIN_BLOCKS = 2, 34, 3, 5, 3
+PADR, AROWS, STAGES, MAXK, MIN_BLOCKS = 2, 34, 3, 5, 2
 DESC_LEN, SRC_LEN = 40, 6
 FIELDS = [
     "W",
