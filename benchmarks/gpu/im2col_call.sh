@@ -5,10 +5,11 @@
 #     DDIM-16 row under command buffers for loops (WHILE, CONDITIONAL; session 40's 70 s printed nothing, so 200 s).
 #   part 2 (~6 min): infer_latency.py, DDIM 16, unroll 1 and 16 x none and int8 x im2col and shift_add U-Net convs x
 #     the observations as arrays or one buffer, in one process; its JSON is the row set to commit.
-#   part 3 (~3 min): part 2's fastest setting (UNROLL, QUANTIZE, CONV, OBS; HOST: pinned and/or device output) at
+#   part 3 (~3 min): part 2's fastest setting (UNROLL, QUANTIZE, CONV, OBS; HOST: pinned and/or device output;
+#     BACKENDS: xla and/or unet_kernels) at
 #     both camera sizes, 300 calls, merged into deploy_latency.json (#5's figures; $OUT/deploy_latency.json replaces
 #     benchmarks/results/'s).
-# Usage: [UNROLL=1 QUANTIZE=int8 CONV=im2col OBS=buffer HOST=pinned] bash benchmarks/gpu/im2col_call.sh 1|2|3 SHA
+# Usage: [UNROLL=1 QUANTIZE=int8 CONV=im2col OBS=buffer HOST=pinned BACKENDS=xla] bash benchmarks/gpu/im2col_call.sh 1|2|3 SHA
 PART=$1; SHA=$2
 [[ $PART =~ ^[123]$ && $SHA =~ ^[0-9a-f]{7,40}$ ]] \
   || { echo "usage: im2col_call.sh 1|2|3 SHA (got '$PART' '$SHA')"; exit 2; }
@@ -29,6 +30,7 @@ elif [ "$PART" = 2 ]; then
 else
   timeout 560 python benchmarks/infer_latency.py ${LAT/--calls=200/--calls=300} --sizes=96x96,240x320 \
     --unrolls=${UNROLL:-1} --quantize=${QUANTIZE:-int8} --conv_impls=${CONV:-im2col} --obs_transfers=${OBS:-buffer} --host_outputs=${HOST:-pinned} \
+    --backends=${BACKENDS:-xla} \
     --out=$OUT/lat_sizes.json --merge_into=benchmarks/results/deploy_latency.json:$OUT/deploy_latency.json 2>&1 \
     | grep "p50 \|Error" | cut -c1-220
 fi
