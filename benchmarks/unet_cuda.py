@@ -3,7 +3,7 @@ same card (#5, #6), every launch's output checked against the float64 NumPy plan
 
   python benchmarks/unet_cuda.py [--targets=132,264,528] [--stages=3] [--warps=8,1] [--formats=bf16,int8]
       [--out=unet_cuda.json] [--xla_impls=im2col,shift_add] [--commit=SHA] [--check_only]
-      [--skips=1,2,4,7] [--min_blocks=2,3,4]
+      [--skips=1,2,4,7] [--min_blocks=2,3,4] [--sources=a.cu,b.cu]
 
 runs on a GPU machine with CuPy and CUDA's headers (the lent machine's image has both; benchmarks/gpu/unet_cuda.sh).
 """
@@ -151,7 +151,7 @@ def main(argv):
         if FLAGS.check_only:  # the kernels' outputs only (fast enough under compute-sanitizer)
             step = CudaStep(plan, np_params, step_films, np.asarray(sample[0]), targets[0],
                             stages=int(FLAGS.stages[0]), max_warps=int(FLAGS.warps[0]),
-                            min_blocks=int(FLAGS.min_blocks[0]))  # fmt: skip
+                            min_blocks=int(FLAGS.min_blocks[0]), source=(FLAGS.sources or [None])[0])  # fmt: skip
             err, errs, _ = check_step(cp, stream, step, plan, reference)
             row["cuda"] = [{"target_blocks": targets[0], "rel_err": err, "layer_rel_err": errs}]
             print(
@@ -167,10 +167,12 @@ def main(argv):
         print(f"{fmt} XLA: " + ", ".join(f"{i} {row[f'xla_{i}_ms_per_step']:.4f}" for i in FLAGS.xla_impls)
               + f" ms/step, rel err {row['xla_rel_err']:.2e}", flush=True)  # fmt: skip
         row["cuda"] = []
-        settings = itertools.product(map(int, FLAGS.stages), targets, map(int, FLAGS.warps), map(int, FLAGS.min_blocks))
-        for stages, target, warps, min_blocks in settings:
+        settings = itertools.product(
+            FLAGS.sources or [None], map(int, FLAGS.stages), targets, map(int, FLAGS.warps), map(int, FLAGS.min_blocks)
+        )
+        for source, stages, target, warps, min_blocks in settings:
             step = CudaStep(plan, np_params, step_films, np.asarray(sample[0]), target, stages=stages,
-                            max_warps=warps, min_blocks=min_blocks)  # fmt: skip
+                            max_warps=warps, min_blocks=min_blocks, source=source)  # fmt: skip
             err, errs, launch_us = check_step(cp, stream, step, plan, reference)
             ms = time_graph(cp, stream, step)
             alone_us = time_launches(cp, stream, step)
@@ -185,6 +187,7 @@ def main(argv):
                 "target_blocks": target,
                 "max_warps": warps,
                 "min_blocks": min_blocks,
+                "source": source or "dp_jax/unet_kernels.cu",
                 "ms_per_step": ms,
                 "rel_err": err,
                 **pdl,
@@ -195,7 +198,7 @@ def main(argv):
                     for l, g, us, alone in zip(plan, step.grids, launch_us, alone_us)
                 ],
             })  # fmt: skip
-            print(f"{fmt} CUDA, {stages} stages, {target} blocks a launch, {warps}-warp blocks, min {min_blocks} an SM: {ms:.4f} ms/step, rel err {err:.2e}, worst layer "
+            print(f"{fmt} CUDA{'' if source is None else ' (' + source + ')'}, {stages} stages, {target} blocks a launch, {warps}-warp blocks, min {min_blocks} an SM: {ms:.4f} ms/step, rel err {err:.2e}, worst layer "
                   f"{row['cuda'][-1]['worst_layer_rel_err']}; launches alone {sum(alone_us):.0f} us; {pdl}", flush=True)  # fmt: skip
             del step
         best = min(row["cuda"], key=lambda r: min(r["ms_per_step"], r.get("pdl_ms_per_step", np.inf)))
@@ -225,7 +228,8 @@ def skip_parts(cp, stream, plan, params, films, sample, best: dict) -> list[dict
     rows, full = [], [l["us_alone"] for l in best["launches"]]
     for skip in map(int, FLAGS.skips):
         step = CudaStep(plan, params, films, np.asarray(sample[0]), best["target_blocks"], stages=best["stages"],
-                        max_warps=best["max_warps"], min_blocks=best["min_blocks"], skip=skip)  # fmt: skip
+                        max_warps=best["max_warps"], min_blocks=best["min_blocks"], skip=skip,
+                        source=best["source"])  # fmt: skip
         us = time_launches(cp, stream, step)
         rows.append({"skip": skip, "pdl_ms_per_step": time_graph(cp, stream, step, pdl=True), "us_alone": us})
         del step
@@ -276,7 +280,9 @@ if __name__ == "__main__":  # the flags live here: tests import this module besi
     flags.DEFINE_list("targets", ["132", "264", "528"], "Blocks per launch to aim for (one row each).")
     flags.DEFINE_list("stages", ["3"], "Weight-tile buffers per block (one row per stages x target x warps).")
     flags.DEFINE_list("warps", ["8"], "Warps a block for launches of 128+ output channels: 8 and/or 1.")
-    flags.DEFINE_list("min_blocks", ["3"], "8-warp blocks an SM the kernels' registers must allow (MIN_BLOCKS).")
+    flags.DEFINE_list("sources", [], "unet_kernels.cu versions to time in turn (A/B in one process); default: "
+                      "dp_jax's. --check_only uses the first, --skips the fastest row's.")  # fmt: skip
+    flags.DEFINE_list("min_blocks", ["2"], "8-warp blocks an SM the kernels' registers must allow (MIN_BLOCKS).")
     flags.DEFINE_list("xla_impls", ["im2col", "shift_add"], "XLA U-Net conv_impls to time beside the kernels.")
     flags.DEFINE_list("formats", ["bf16", "int8"], "Convolution kernel formats: bf16, int8.")
     flags.DEFINE_string("out", None, "JSON output path (written after each format).")
