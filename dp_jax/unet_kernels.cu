@@ -163,20 +163,16 @@ __device__ void conv_body(const long long* __restrict__ desc) {
   const int gs = gamma != nullptr ? channels / val(d, D_NGROUPS) : 1;  // GroupNorm group size
   const int g_lo = c0 / gs;
   // What no earlier launch writes (the description, the parameters, this step's FiLM) is read before the wait
-  // below, into registers. They go to shared memory (Ps) only once the activations' loads are in flight, so that a
-  // block that starts after the previous launch has finished waits one round trip for both.
-  constexpr int PS_PER = 512 / (32 * NW);  // slice channels a thread stages (k_slice <= 512)
-  float ps[PS_PER][4];
-#pragma unroll
-  for (int u = 0; u < PS_PER; ++u) {
-    const int c = threadIdx.x + u * blockDim.x, cc = c0 + c;
-    const bool in = !(SKIP & 1) && c < k_slice && cc < channels;
-    const bool norm = in && gamma != nullptr, shift = in && film != nullptr;
-    ps[u][0] = norm ? __ldg(gamma + cc) : 0.f;
-    ps[u][1] = norm ? __ldg(beta + cc) : 0.f;
-    ps[u][2] = shift ? __ldg(film + cc) : 0.f;
-    ps[u][3] = shift ? __ldg(film + channels + cc) : 0.f;
+  // below, so that after it only the activations are left to fetch.
+  for (int c = threadIdx.x; !(SKIP & 1) && c < k_slice; c += blockDim.x) {
+    const int cc = c0 + c;
+    const bool norm = cc < channels && gamma != nullptr, shift = cc < channels && film != nullptr;
+    Ps[c] = norm ? __ldg(gamma + cc) : 0.f;
+    Ps[k_slice + c] = norm ? __ldg(beta + cc) : 0.f;
+    Ps[2 * k_slice + c] = shift ? __ldg(film + cc) : 0.f;
+    Ps[3 * k_slice + c] = shift ? __ldg(film + channels + cc) : 0.f;
   }
+  __syncthreads();
   // Launched with programmatic stream serialization, the next launch may start now (its weight copies overlap
   // this one's tail), and this one waits here for the previous launch's sums.
   pdl_launch_dependents();
@@ -204,15 +200,6 @@ __device__ void conv_body(const long long* __restrict__ desc) {
       const bool in = i < n_in && cc < channels;
       v[u] = in ? __ldg(x + t * channels + cc) : 0.f;
       ad[u] = in && add != nullptr ? __ldg(add + t * channels + cc) : 0.f;
-    }
-    if (base == threadIdx.x) {  // the staged parameters, read by other threads after the next barrier
-#pragma unroll
-      for (int u = 0; u < PS_PER; ++u) {
-        const int c = threadIdx.x + u * blockDim.x;
-        if (c < k_slice)
-          Ps[c] = ps[u][0], Ps[k_slice + c] = ps[u][1], Ps[2 * k_slice + c] = ps[u][2], Ps[3 * k_slice + c] = ps[u][3];
-      }
-      if (gamma == nullptr) __syncthreads();  // (with GroupNorm, the statistics' barriers below)
     }
     if (base == threadIdx.x && gamma != nullptr) {  // GroupNorm statistics of every group the slice touches
       const int g_hi = min(c0 + k_slice, channels) - 1, n = t_in * gs;
