@@ -90,19 +90,10 @@ __device__ __forceinline__ void widen_biased(unsigned word, unsigned& lo, unsign
   hi = sub_f16x2(__byte_perm(word, 0x64646464u, 0x4342), 0x64806480u);
 }
 
-// n / d for the prologue's per-launch divisors by one multiply-high, not a division (~20 instructions each):
-// m = ceil(2^32 / d), exact while n * d < 2^32 (here n < 2^14, d <= 512).
-struct Divisor {
-  unsigned d, m;
-  __device__ explicit Divisor(unsigned divisor)
-      : d(divisor), m(divisor > 1 ? static_cast<unsigned>(0xFFFFFFFFull / divisor + 1) : 0u) {}
-  __device__ __forceinline__ int quot(int n) const { return d > 1 ? static_cast<int>(__umulhi(n, m)) : n; }
-};
-
 __device__ __forceinline__ float mish(float x) {  // x * tanh(softplus(x)) with one exp, as unet1d.mish
   float n = __expf(fminf(x, 20.f));
   float p = n * (n + 2.f);
-  return __fdividef(x * p, p + 2.f);  // (2 ulp; p + 2 <= ~2.4e17, well inside its range)
+  return x * p / (p + 2.f);
 }
 
 template <typename T>
@@ -171,7 +162,6 @@ __device__ void conv_body(const long long* __restrict__ desc) {
   const int channels = val(s, 5), c0 = gc0 - c_base;
   const int gs = gamma != nullptr ? channels / val(d, D_NGROUPS) : 1;  // GroupNorm group size
   const int g_lo = c0 / gs;
-  const Divisor by_slice(k_slice), by_group(gs);
   // What no earlier launch writes (the description, the parameters, this step's FiLM) is read before the wait
   // below, so that after it only the activations are left to fetch.
   for (int c = threadIdx.x; !(SKIP & 1) && c < k_slice; c += blockDim.x) {
@@ -198,15 +188,15 @@ __device__ void conv_body(const long long* __restrict__ desc) {
   // Zero padding: PADR rows before the input and PADR after it, all that an output row below t_out reads (rows
   // further down feed only the product's rows at or past t_out, which are never stored).
   for (int i = threadIdx.x; !(SKIP & 1) && i < 2 * PADR * k_slice; i += blockDim.x) {
-    const int r = by_slice.quot(i);
-    As[(r < PADR ? r : r + t_in) * ald + i - r * k_slice] = to_act(0.f, As);
+    const int r = i / k_slice;
+    As[(r < PADR ? r : r + t_in) * ald + i % k_slice] = to_act(0.f, As);
   }
   // Every thread takes the first pass (it holds the statistics' barriers), whether or not it has input elements.
   for (int base = threadIdx.x; !(SKIP & 1) && (base == threadIdx.x || base < n_in); base += UNROLL * blockDim.x) {
     float v[UNROLL], ad[UNROLL];
 #pragma unroll
     for (int u = 0; u < UNROLL; ++u) {
-      const int i = base + u * blockDim.x, t = by_slice.quot(i), cc = c0 + i - t * k_slice;
+      const int i = base + u * blockDim.x, t = i / k_slice, cc = c0 + i % k_slice;
       const bool in = i < n_in && cc < channels;
       v[u] = in ? __ldg(x + t * channels + cc) : 0.f;
       ad[u] = in && add != nullptr ? __ldg(add + t * channels + cc) : 0.f;
@@ -220,8 +210,7 @@ __device__ void conv_body(const long long* __restrict__ desc) {
 #pragma unroll
           for (int u = 0; u < UNROLL_STATS; ++u) {
             const int i = b + u * blockDim.x;
-            const int row = by_group.quot(i);
-            w[u] = i < n ? __ldg(x + row * channels + g * gs + i - row * gs) : 0.f;
+            w[u] = i < n ? __ldg(x + (i / gs) * channels + g * gs + i % gs) : 0.f;
           }
 #pragma unroll
           for (int u = 0; u < UNROLL_STATS; ++u) sum += w[u], sq += w[u] * w[u];
@@ -244,14 +233,12 @@ __device__ void conv_body(const long long* __restrict__ desc) {
     }
 #pragma unroll
     for (int u = 0; u < UNROLL; ++u) {
-      const int i = base + u * blockDim.x, t = by_slice.quot(i), c = i - t * k_slice, cc = c0 + c;
+      const int i = base + u * blockDim.x, t = i / k_slice, c = i % k_slice, cc = c0 + c;
       if (i >= n_in) break;
       float h = v[u];
       if (cc < channels) {
-        if (gamma != nullptr) {
-          const int g = by_group.quot(cc) - g_lo;
-          h = mish((h - stats[0][g]) * stats[1][g] * Ps[c] + Ps[k_slice + c]);
-        }
+        if (gamma != nullptr)
+          h = mish((h - stats[0][cc / gs - g_lo]) * stats[1][cc / gs - g_lo] * Ps[c] + Ps[k_slice + c]);
         if (film != nullptr) h = h * Ps[2 * k_slice + c] + Ps[3 * k_slice + c];
         h += ad[u];
         if (save != nullptr && blockIdx.x == 0) save[t * cin + gc0 + c] = h;

@@ -91,8 +91,6 @@ inline float __shfl_down_sync(unsigned, float v, int offset) {
 template <typename T>
 inline T __ldg(const T* p) { return *p; }
 inline float __expf(float x) { return std::exp(x); }
-inline float __fdividef(float a, float b) { return a / b; }
-inline unsigned __umulhi(unsigned a, unsigned b) { return static_cast<unsigned>(static_cast<uint64_t>(a) * b >> 32); }
 inline float rsqrtf(float x) { return 1.f / std::sqrt(x); }
 using std::fmaxf;
 using std::fminf;
