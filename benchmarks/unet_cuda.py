@@ -168,7 +168,11 @@ def main(argv):
               + f" ms/step, rel err {row['xla_rel_err']:.2e}", flush=True)  # fmt: skip
         row["cuda"] = []
         settings = itertools.product(
-            FLAGS.sources or [None], map(int, FLAGS.stages), targets, map(int, FLAGS.warps), map(int, FLAGS.min_blocks)
+            FLAGS.sources or [None],
+            map(int, FLAGS.stages),
+            targets,
+            map(int, FLAGS.warps),
+            map(int, FLAGS.min_blocks),
         )
         for source, stages, target, warps, min_blocks in settings:
             step = CudaStep(plan, np_params, step_films, np.asarray(sample[0]), target, stages=stages,
@@ -233,11 +237,15 @@ def skip_parts(cp, stream, plan, params, films, sample, best: dict) -> list[dict
         us = time_launches(cp, stream, step)
         rows.append({"skip": skip, "pdl_ms_per_step": time_graph(cp, stream, step, pdl=True), "us_alone": us})
         del step
-    print("  us alone by part left out (SKIP bits: 1 prologue, 2 products, 4 atomics); launches of 10+ MB, then all:")
+    print(
+        "  us alone by part left out (SKIP bits: 1 prologue, 2 products, 4 atomics); launches of 10+ MB, then all:"
+    )
     print("  " + " " * 32 + f"{'full':>7s}" + "".join(f"{'skip ' + str(r['skip']):>9s}" for r in rows))
     big = [i for i, l in enumerate(best["launches"]) if l["weight_mb"] >= 10]
     for i in big:
-        print(f"  {best['launches'][i]['out']:32s}{full[i]:7.1f}" + "".join(f"{r['us_alone'][i]:9.1f}" for r in rows))
+        print(
+            f"  {best['launches'][i]['out']:32s}{full[i]:7.1f}" + "".join(f"{r['us_alone'][i]:9.1f}" for r in rows)
+        )
     print(f"  {'sum of all launches':32s}{sum(full):7.1f}" + "".join(f"{sum(r['us_alone']):9.1f}" for r in rows))
     print(f"  {'ms per step (PDL)':32s}{best.get('pdl_ms_per_step', float('nan')):7.3f}"
           + "".join(f"{r['pdl_ms_per_step']:9.3f}" for r in rows))  # fmt: skip
@@ -288,7 +296,9 @@ if __name__ == "__main__":  # the flags live here: tests import this module besi
     flags.DEFINE_string("out", None, "JSON output path (written after each format).")
     flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
     flags.DEFINE_list("skips", [], "SKIP masks (1 prologue, 2 products, 4 atomics) to time the fastest row with.")
-    flags.DEFINE_bool("check_only", False, "Only check the kernels' outputs (first target, stages, warps), no timings.")
+    flags.DEFINE_bool(
+        "check_only", False, "Only check the kernels' outputs (first target, stages, warps), no timings."
+    )
     os.environ.setdefault(
         "XLA_PYTHON_CLIENT_PREALLOCATE", "false"
     )  # read at JAX's first device use; CuPy needs it

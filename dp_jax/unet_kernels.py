@@ -14,9 +14,11 @@ weights stored tile by tile (`pack_tiles`, session 37) they stream at 2.15 TB/s 
 0.371 ms, where XLA's own GEMM streams the same weights at 3.6 TB/s. Session 42 (H100): with the fragments loaded
 through ldmatrix and the prologue's reads batched, 0.369 against XLA's 0.396 ms a step (int8: 0.395 against
 0.423). Timed without each part (``CudaStep(skip=...)``), the weights stream at 3.1-3.8 TB/s. The prologue and the
-int8 widening do not hide behind that stream (benchmarks/NOTES.md, session 42). The int8 kernels now widen in
-registers from `pack_fragments`' layout, and every launch reads its static operands before waiting on the previous
-one (both checked on the emulated kernels, not yet timed on a card).
+int8 widening do not hide behind that stream (benchmarks/NOTES.md, session 42). Session 43: int8 weights stored
+biased and widened in registers from `pack_fragments`' layout onto an f16 input slice, every tap's operands loaded
+first: the int8 step takes 0.268 ms with PDL on an H100 against XLA's 0.380 (0.258 against 0.336 on an H200), 4e-4
+from the plan, and the runtime's exported call on this backend beats the XLA one in the same process (6.21 against
+7.30 ms on an H100, 5.56 against 6.51 on an H200).
 
 `unet_plan` lists the launches for a U-Net config (the same lazy-input bookkeeping the kernels follow), and
 `run_plan` executes that list with NumPy in float64: tests check it against the Flax module, and the kernels
