@@ -4,7 +4,7 @@
 // Every activation is a float32 (16, C) buffer of sums (rows at or past the layer's length are zero). A block owns
 // 16 * NW output channels and k_slice input channels. Before it reads any activation it starts copying its first
 // weight tiles (they depend on nothing), then computes the GroupNorm statistics of the groups its slice touches,
-// builds the slice of the input (normalize, Mish, FiLM, residual add) in shared memory as bf16, and multiplies it
+// builds the slice of the input (normalize, Mish, FiLM, residual add) in shared memory, and multiplies it
 // tap by tap with the streamed (k, 16, 16 * NW) weight tiles: warp w owns 16 output channels (bf16 weights through
 // WMMA on a bf16 slice; int8 weights, stored biased by 128, through mma.m16n8k16 on an f16 slice, each lane reading
 // its own B fragments from the staged tile and widening them to f16 in registers). Partial sums go to the output
@@ -24,14 +24,16 @@ template <> struct WeightType<true> { using type = unsigned char; };
 template <bool INT8> struct ActType { using type = __nv_bfloat16; };
 template <> struct ActType<true> { using type = __half; };
 __device__ __forceinline__ __nv_bfloat16 to_act(float x, __nv_bfloat16*) { return __float2bfloat16(x); }
-__device__ __forceinline__ __half to_act(float x, __half*) { return __float2half_rn(fminf(fmaxf(x, -65504.f), 65504.f)); }
+__device__ __forceinline__ __half to_act(float x, __half*) {
+  return __float2half_rn(fminf(fmaxf(x, -65504.f), 65504.f));
+}
 
 // PADR (shared rows before input row 0), AROWS (shared input rows), STAGES (weight tiles in flight per block),
 // MAXK (taps at most), SRC_LEN and the D_* indices of the description row come from the host
 // (unet_kernels.cuda_defines), which prepends them to this source, with MIN_BLOCKS (the 8-warp kernels' register
-// budget: that many blocks an SM, so that the next launch's blocks can start beside a running one). SKIP (0 but when profiling) leaves parts out so
-// that timing a launch without them says what they cost; its outputs are then wrong: bit 1 the prologue (GroupNorm
-// statistics and the input build), bit 2 the products (and int8 widening), bit 4 the atomic adds into the output.
+// budget: registers for that many blocks an SM). SKIP (0 but when profiling) leaves parts out so that timing a
+// launch without them says what they cost; its outputs are then wrong: bit 1 the prologue (GroupNorm statistics
+// and the input build), bit 2 the products (and int8 widening), bit 4 the atomic adds into the output.
 
 // The PTX the kernels use, in helpers that tests/cuda_emulation/emulation.h replaces to run this file on the CPU.
 #ifndef UNET_CUDA_EMULATION
@@ -334,9 +336,13 @@ __device__ void conv_body(const long long* __restrict__ desc) {
   }
 }
 
-extern "C" __global__ void __launch_bounds__(256, MIN_BLOCKS) conv_w8(const long long* desc) { conv_body<8, false>(desc); }
+extern "C" __global__ void __launch_bounds__(256, MIN_BLOCKS) conv_w8(const long long* desc) {
+  conv_body<8, false>(desc);
+}
 extern "C" __global__ void __launch_bounds__(32) conv_w1(const long long* desc) { conv_body<1, false>(desc); }
-extern "C" __global__ void __launch_bounds__(256, MIN_BLOCKS) conv_w8_int8(const long long* desc) { conv_body<8, true>(desc); }
+extern "C" __global__ void __launch_bounds__(256, MIN_BLOCKS) conv_w8_int8(const long long* desc) {
+  conv_body<8, true>(desc);
+}
 extern "C" __global__ void __launch_bounds__(32) conv_w1_int8(const long long* desc) { conv_body<1, true>(desc); }
 
 
