@@ -151,7 +151,7 @@ def main(argv):
         if FLAGS.check_only:  # the kernels' outputs only (fast enough under compute-sanitizer)
             step = CudaStep(plan, np_params, step_films, np.asarray(sample[0]), targets[0],
                             stages=int(FLAGS.stages[0]), max_warps=int(FLAGS.warps[0]),
-                            min_blocks=int(FLAGS.min_blocks[0]), source=(FLAGS.sources or [None])[0])  # fmt: skip
+                            min_blocks=int(FLAGS.min_blocks[0]), cu_path=(FLAGS.sources or [None])[0])  # fmt: skip
             err, errs, _ = check_step(cp, stream, step, plan, reference)
             row["cuda"] = [{"target_blocks": targets[0], "rel_err": err, "layer_rel_err": errs}]
             print(
@@ -176,7 +176,7 @@ def main(argv):
         )
         for source, stages, target, warps, min_blocks in settings:
             step = CudaStep(plan, np_params, step_films, np.asarray(sample[0]), target, stages=stages,
-                            max_warps=warps, min_blocks=min_blocks, source=source)  # fmt: skip
+                            max_warps=warps, min_blocks=min_blocks, cu_path=source)  # fmt: skip
             err, errs, launch_us = check_step(cp, stream, step, plan, reference)
             ms = time_graph(cp, stream, step)
             alone_us = time_launches(cp, stream, step)
@@ -191,7 +191,7 @@ def main(argv):
                 "target_blocks": target,
                 "max_warps": warps,
                 "min_blocks": min_blocks,
-                "source": source or "dp_jax/unet_kernels.cu",
+                "source": source,  # None: dp_jax/unet_kernels.cu
                 "ms_per_step": ms,
                 "rel_err": err,
                 **pdl,
@@ -233,7 +233,7 @@ def skip_parts(cp, stream, plan, params, films, sample, best: dict) -> list[dict
     for skip in map(int, FLAGS.skips):
         step = CudaStep(plan, params, films, np.asarray(sample[0]), best["target_blocks"], stages=best["stages"],
                         max_warps=best["max_warps"], min_blocks=best["min_blocks"], skip=skip,
-                        source=best["source"])  # fmt: skip
+                        cu_path=best["source"])  # fmt: skip
         us = time_launches(cp, stream, step)
         rows.append({"skip": skip, "pdl_ms_per_step": time_graph(cp, stream, step, pdl=True), "us_alone": us})
         del step

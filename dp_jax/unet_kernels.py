@@ -321,7 +321,7 @@ class CudaStep:
     max_warps: warps a block (8: 128 output channels a block; 1: 16, so 8x the blocks for the same split of the
     input channels), for launches of 128 output channels or more (``warps_for``).
     min_blocks: 8-warp blocks an SM that the kernels' registers must allow (unet_kernels.cu's MIN_BLOCKS).
-    source: another version of unet_kernels.cu to build (benchmarks' A/B timings in one process), or None.
+    cu_path: another version of unet_kernels.cu to build (benchmarks' A/B timings in one process), or None.
     skip: profiling only (wrong outputs): the SKIP bits of unet_kernels.cu, parts of every launch left out.
     """
 
@@ -337,14 +337,14 @@ class CudaStep:
         max_warps: int = 8,
         min_blocks: int = MIN_BLOCKS,
         skip: int = 0,
-        source: str | None = None,
+        cu_path: str | None = None,
     ):
         import cupy as cp
         import ml_dtypes
 
         self.cp, self.plan = cp, plan
-        kernels = Path(source or Path(__file__).parent / "unet_kernels.cu").read_text()
-        source = cuda_defines(stages, skip, min_blocks) + kernels
+        kernels_cu = Path(cu_path or Path(__file__).parent / "unet_kernels.cu")
+        source = cuda_defines(stages, skip, min_blocks) + kernels_cu.read_text()
         options = ("-std=c++17", *(f"-I{d}" for d in cuda_include_dirs()))
         self.kernels = {
             (nw, q): cp.RawKernel(source, f"conv_w{nw}{'_int8' if q else ''}", options=options)

@@ -20,8 +20,7 @@ JAX_PLATFORMS=cpu timeout 300 $NCU --clock-control none -k regex:conv_w8 --launc
 if [ -f $OUT/unet_ncu.ncu-rep ]; then
   $NCU -i $OUT/unet_ncu.ncu-rep --page details > $OUT/unet_ncu_details.txt 2>&1
   $NCU -i $OUT/unet_ncu.ncu-rep --page raw --csv > $OUT/unet_ncu_raw.csv 2>&1
-  $NCU -i $OUT/unet_ncu.ncu-rep --page source --csv --print-source sass > $OUT/unet_ncu_source.csv 2>&1 \
-    || $NCU --help | grep -i -A3 "page\|print-source" | head -40
+  $NCU -i $OUT/unet_ncu.ncu-rep --page source --csv --print-source sass > $OUT/unet_ncu_source.csv 2>&1
   ls -la $OUT
   grep -E "conv_w8|Duration|DRAM Throughput|Warp Cycles Per Issued|Issue Slots Busy|No Eligible|Eligible Warps|Achieved Occupancy|Registers Per|Stall|stall" \
     $OUT/unet_ncu_details.txt | head -90

@@ -39,21 +39,11 @@ struct uint2 {
   unsigned x, y;
 };
 inline float4 make_float4(float x, float y, float z, float w) { return {x, y, z, w}; }
-inline float __uint_as_float(unsigned u) {
-  float f;
-  std::memcpy(&f, &u, 4);
-  return f;
-}
 inline unsigned __byte_perm(unsigned x, unsigned y, unsigned s) {  // byte n of the result: byte (s >> 4n) & 7 of y:x
   const uint64_t both = static_cast<uint64_t>(y) << 32 | x;
   unsigned r = 0;
   for (int n = 0; n < 4; ++n) r |= static_cast<unsigned>((both >> (8 * ((s >> (4 * n)) & 7))) & 0xFF) << (8 * n);
   return r;
-}
-inline unsigned __float_as_uint(float f) {
-  unsigned u;
-  std::memcpy(&u, &f, 4);
-  return u;
 }
 
 namespace emu {
