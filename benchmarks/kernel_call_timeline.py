@@ -1,0 +1,136 @@
+r"""Where the wall time of one batch-1 call on the runtime's "unet_kernels" backend goes (#5): host phases and CUDA
+events on the sampler's stream, for three ways of handing the prelude its observations.
+
+  python benchmarks/kernel_call_timeline.py [--calls=200] [--quantize=int8] [--inputs=numpy,device_fresh,device_same]
+      [--out=timeline.json] [--commit=SHA]
+
+The policy is infer_latency.py's two-view 96x96 CNN (fresh weights, bf16, im2col), exported for DDIM 16 with
+``--unet_kernels``. A call is the runtime's: the prelude (an XLA call: encoders, every step's FiLM, x_T) dispatched
+without waiting, its outputs copied into the sampler's arena on the sampler's stream (the copies wait for the
+prelude on the GPU), the sampler's CUDA graph launched, x_0 back to the host. Per call (p50 ms over --calls):
+
+- host: ``dispatch`` (the prelude call returns), ``launched`` (the graph is launched), ``call`` (x_0 on the host);
+- GPU, from an event recorded on the idle sampler stream as the call starts: ``inputs_ready`` (the prelude is done
+  and its outputs copied) and ``graph`` (the sampler graph alone, inputs_ready to its end).
+
+``--inputs`` picks how the prelude gets its observation buffer: ``numpy`` (the runtime's way: a host buffer that
+PjRt copies to a new device buffer each call), ``device_fresh`` (copied to a new device buffer before the call
+starts: the copy's cost leaves the figures, the new address stays) and ``device_same`` (one device buffer made once:
+the same address every call). XLA re-records a command buffer's commands when a buffer they use moves
+(CommandBufferThunk); run with ``TF_CPP_VMODULE=command_buffer_thunk=3`` to see whether and how long it does.
+``prelude_alone`` is the prelude waited on, and ``tiny_call`` a jitted ``x + 1`` on a device scalar: the host's
+floor for one XLA call.
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax
+import numpy as np
+from absl import flags
+from two_view_policy import make_policy, random_obs
+
+from dp_jax import cli, train
+from dp_jax.export import write_artifact
+from dp_jax.runtime import ExportedPolicy
+
+INPUTS = ("numpy", "device_fresh", "device_same")
+_CALLS = flags.DEFINE_integer("calls", 200, "Timed calls per setting (after 5 warm-up calls).")
+_QUANTIZE = flags.DEFINE_enum("quantize", "int8", ["none", "int8"], "The U-Net's weight format.")
+_INPUTS = flags.DEFINE_list("inputs", list(INPUTS), f"How the prelude gets its observations: {', '.join(INPUTS)}.")
+_OUT = flags.DEFINE_string("out", None, "JSON output path.")
+_COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
+
+
+def timeline(exported: ExportedPolicy, obs: dict, inputs: str, calls: int) -> dict:
+    """p50 ms of each phase of a call (see the module docstring) with the prelude's observations as ``inputs``."""
+    import cupy as cp
+
+    sampler, step = exported.sampler, exported.sampler.step
+    args = exported._arguments(obs, np.array([1, 0], np.uint32))
+    compiled, weights = exported._compiled(exported._prelude, args)
+    same = jax.device_put(args[1])
+    events = [cp.cuda.Event() for _ in range(3)]
+
+    def call(i: int) -> list[float]:
+        key = np.array([1, i], np.uint32)
+        if inputs == "device_fresh":
+            buffer = jax.device_put(exported._arguments(obs, key)[1])
+            buffer.block_until_ready()
+        t0 = time.perf_counter()
+        with sampler.stream:
+            events[0].record(sampler.stream)
+            if inputs == "numpy":
+                films, x_t = exported.prelude(obs, key, wait=False)
+            else:
+                films, x_t = compiled(weights, same if inputs == "device_same" else buffer)
+            t1 = time.perf_counter()
+            step.film_arena[...] = cp.from_dlpack(films)
+            step.buffers["sample"][...] = cp.from_dlpack(x_t)
+            events[1].record(sampler.stream)
+            sampler.graph.launch(sampler.stream)
+            events[2].record(sampler.stream)
+            t2 = time.perf_counter()
+            cp.asnumpy(step.buffers["sample"], stream=sampler.stream)
+            sampler.stream.synchronize()
+        t3 = time.perf_counter()
+        gpu = [cp.cuda.get_elapsed_time(events[0], e) for e in events[1:]]
+        return [(t1 - t0) * 1e3, (t2 - t0) * 1e3, (t3 - t0) * 1e3, gpu[0], gpu[1] - gpu[0]]
+
+    for i in range(5):
+        call(i)
+    p50 = np.median([call(i) for i in range(calls)], axis=0)
+    return dict(zip(("dispatch", "launched", "call", "inputs_ready", "graph"), map(float, p50)))
+
+
+def p50_ms(fn, calls: int) -> float:
+    for _ in range(5):
+        fn()
+    ms = []
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        fn()
+        ms.append((time.perf_counter() - t0) * 1e3)
+    return float(np.median(ms))
+
+
+def main(argv):
+    del argv
+    for inputs in _INPUTS.value:
+        if inputs not in INPUTS:
+            raise ValueError(f"--inputs: {inputs!r} is not one of {', '.join(INPUTS)}")
+    policy, params, obs_spec, n_obs = make_policy((96, 96), "bfloat16", "im2col", "dot_sums")
+    obs = random_obs(obs_spec, 1, n_obs, np.random.default_rng(1))
+    result = {**train.provenance(_COMMIT.value), "quantize": _QUANTIZE.value, "calls": _CALLS.value, "rows": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        out = write_artifact(
+            policy, params, "square", obs_spec, Path(tmp) / "policy", "ddim", 16, ("cuda",), unet_kernels=True,
+            quantize=None if _QUANTIZE.value == "none" else _QUANTIZE.value,
+        )  # fmt: skip
+        exported = ExportedPolicy(out, "unet_kernels")
+        one = jax.device_put(np.float32(0))
+        tiny = jax.jit(lambda x: x + 1)
+        result["tiny_call_p50_ms"] = p50_ms(lambda: tiny(one).block_until_ready(), _CALLS.value)
+        key = np.array([2, 0], np.uint32)
+        result["prelude_alone_p50_ms"] = p50_ms(lambda: exported.prelude(obs, key), _CALLS.value)
+        result["runtime_call_p50_ms"] = p50_ms(lambda: exported(obs, key), _CALLS.value)
+        print(f"tiny call {result['tiny_call_p50_ms']:.3f} ms, prelude alone {result['prelude_alone_p50_ms']:.3f}"
+              f" ms, runtime call {result['runtime_call_p50_ms']:.3f} ms", flush=True)  # fmt: skip
+        for inputs in _INPUTS.value:
+            row = {"inputs": inputs, **timeline(exported, obs, inputs, _CALLS.value)}
+            result["rows"].append(row)
+            print(
+                f"{inputs:12s} " + ", ".join(f"{k} {v:.3f}" for k, v in row.items() if k != "inputs"), flush=True
+            )
+            if _OUT.value:
+                train.write_json_atomic(Path(_OUT.value), result)
+
+
+if __name__ == "__main__":
+    cli.run(main)
