@@ -70,7 +70,8 @@ _OBS_TRANSFERS = flags.DEFINE_list(
     "obs_transfers",
     ["buffer"],
     "How a call's observations reach the device: buffer (one copy, ExportedPolicy's default), arrays (one each), "
-    "pinned_buffer (one buffer in pinned host memory, copied by the call).",
+    "pinned_buffer (one buffer in pinned host memory, copied by the call), fixed_buffer (unet_kernels rows only: one "
+    "device buffer that every call reads).",
 )
 _HOST_OUTPUTS = flags.DEFINE_list(
     "host_outputs", ["pinned"], "Where the call writes its actions: pinned (host memory, the default), device."
@@ -205,6 +206,8 @@ def main(argv):
                     backends = [b for b in _BACKENDS.value if b == "xla" or kernels]
                     settings = itertools.product(backends, _PACKS.value, _OBS_TRANSFERS.value, _HOST_OUTPUTS.value)
                     for backend, pack, transfer, host_output in settings:
+                        if transfer == "fixed_buffer" and backend != "unet_kernels":
+                            continue  # the kernel backend's only (it copies with CuPy)
                         exported = ExportedPolicy(
                             out,
                             backend,

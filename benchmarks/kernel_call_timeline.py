@@ -1,7 +1,7 @@
 r"""Where the wall time of one batch-1 call on the runtime's "unet_kernels" backend goes (#5): host phases and CUDA
 events on the sampler's stream, for three ways of handing the prelude its observations.
 
-  python benchmarks/kernel_call_timeline.py [--calls=200] [--quantize=int8] [--inputs=numpy,device_fresh,device_same]
+  python benchmarks/kernel_call_timeline.py [--calls=200] [--quantize=int8] [--inputs=numpy,fixed_buffer,...]
       [--out=timeline.json] [--commit=SHA]
 
 The policy is infer_latency.py's two-view 96x96 CNN (fresh weights, bf16, im2col), exported for DDIM 16 with
@@ -13,8 +13,9 @@ prelude on the GPU), the sampler's CUDA graph launched, x_0 back to the host. Pe
 - GPU, from an event recorded on the idle sampler stream as the call starts: ``inputs_ready`` (the prelude is done
   and its outputs copied) and ``graph`` (the sampler graph alone, inputs_ready to its end).
 
-``--inputs`` picks how the prelude gets its observation buffer: ``numpy`` (the runtime's way: a host buffer that
-PjRt copies to a new device buffer each call), ``device_fresh`` (copied to a new device buffer before the call
+``--inputs`` picks how the prelude gets its observation buffer: ``numpy`` (the runtime's default: a host buffer
+that PjRt copies to a new device buffer each call), ``fixed_buffer`` (the runtime's ``obs_transfer="fixed_buffer"``:
+copied by CuPy into one device buffer that every call reads as the same JAX array), ``device_fresh`` (copied to a new device buffer before the call
 starts: the copy's cost leaves the figures, the new address stays) and ``device_same`` (one device buffer made once:
 the same address every call). XLA re-records a command buffer's commands when a buffer they use moves
 (CommandBufferThunk); run with ``TF_CPP_VMODULE=command_buffer_thunk=3`` to see whether and how long it does.
@@ -40,7 +41,7 @@ from dp_jax import cli, train
 from dp_jax.export import write_artifact
 from dp_jax.runtime import ExportedPolicy
 
-INPUTS = ("numpy", "device_fresh", "device_same")
+INPUTS = ("numpy", "fixed_buffer", "device_fresh", "device_same")
 _CALLS = flags.DEFINE_integer("calls", 200, "Timed calls per setting (after 5 warm-up calls).")
 _QUANTIZE = flags.DEFINE_enum("quantize", "int8", ["none", "int8"], "The U-Net's weight format.")
 _INPUTS = flags.DEFINE_list("inputs", list(INPUTS), f"How the prelude gets its observations: {', '.join(INPUTS)}.")
@@ -49,7 +50,8 @@ _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that 
 
 
 def timeline(exported: ExportedPolicy, obs: dict, inputs: str, calls: int) -> dict:
-    """p50 ms of each phase of a call (see the module docstring) with the prelude's observations as ``inputs``."""
+    """p50 ms of each phase of a call (see the module docstring) with the prelude's observations as ``inputs``
+    (numpy and fixed_buffer: exported's obs_transfer)."""
     import cupy as cp
 
     sampler, step = exported.sampler, exported.sampler.step
@@ -66,7 +68,7 @@ def timeline(exported: ExportedPolicy, obs: dict, inputs: str, calls: int) -> di
         t0 = time.perf_counter()
         with sampler.stream:
             events[0].record(sampler.stream)
-            if inputs == "numpy":
+            if inputs in ("numpy", "fixed_buffer"):
                 films, x_t = exported.prelude(obs, key, wait=False)
             else:
                 films, x_t = compiled(weights, same if inputs == "device_same" else buffer)
@@ -122,8 +124,12 @@ def main(argv):
         result["runtime_call_p50_ms"] = p50_ms(lambda: exported(obs, key), _CALLS.value)
         print(f"tiny call {result['tiny_call_p50_ms']:.3f} ms, prelude alone {result['prelude_alone_p50_ms']:.3f}"
               f" ms, runtime call {result['runtime_call_p50_ms']:.3f} ms", flush=True)  # fmt: skip
+        fixed = ExportedPolicy(out, "unet_kernels", obs_transfer="fixed_buffer")
+        result["runtime_call_fixed_buffer_p50_ms"] = p50_ms(lambda: fixed(obs, key), _CALLS.value)
+        print(f"runtime call, fixed_buffer {result['runtime_call_fixed_buffer_p50_ms']:.3f} ms", flush=True)
         for inputs in _INPUTS.value:
-            row = {"inputs": inputs, **timeline(exported, obs, inputs, _CALLS.value)}
+            policy = fixed if inputs == "fixed_buffer" else exported
+            row = {"inputs": inputs, **timeline(policy, obs, inputs, _CALLS.value)}
             result["rows"].append(row)
             print(
                 f"{inputs:12s} " + ", ".join(f"{k} {v:.3f}" for k, v in row.items() if k != "inputs"), flush=True

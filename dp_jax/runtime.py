@@ -23,7 +23,11 @@ two-view policy's DDIM-16 call in 5 of 6 settings (8.10 against 8.90 ms with int
 session 41). ``obs_transfer="arrays"`` sends each array on its own, which suits observations already on the device.
 ``obs_transfer="pinned_buffer"`` (an experiment) puts the buffer in pinned host memory and has the call copy it to
 the device itself, as its first operation; on an H100 it was 0.1-1.1 ms slower than "buffer" in all four settings
-timed (benchmarks/NOTES.md, session 42). The same actions every way.
+timed (benchmarks/NOTES.md, session 42). ``obs_transfer="fixed_buffer"`` (backend "unet_kernels", which has CuPy) copies
+the buffer through pinned host memory into one device buffer made at the first call, which every prelude call reads
+as the same JAX array (a DLPack view of it): on an H100 the prelude's dispatch returned after 0.95 ms given one
+device array every call against 1.47-1.57 ms given a new one (benchmarks/kernel_call_timeline.py, NOTES.md session
+44). The same actions every way.
 
 The call also writes its actions straight into pinned host memory where the device has it (``out_shardings``
 with ``memory_kind="pinned_host"``), so no copy is set up after the GPU finishes: on an H100 the DDIM-16 call took
@@ -44,7 +48,8 @@ from jax.experimental.layout import Format, Layout
 
 MANIFEST = "manifest.json"
 PACKS = ("none", "vectors", "all")  # ExportedPolicy(pack=): which weights travel in flat buffers
-OBS_TRANSFERS = ("arrays", "buffer", "pinned_buffer")  # ExportedPolicy(obs_transfer=): how observations travel
+# ExportedPolicy(obs_transfer=): how observations travel
+OBS_TRANSFERS = ("arrays", "buffer", "pinned_buffer", "fixed_buffer")
 
 
 class ArtifactError(ValueError):
@@ -73,7 +78,8 @@ class ExportedPolicy:
     ):
         """backend: "xla" (the exported function) or "unet_kernels" (see the module docstring; target_blocks: the
         kernels' grid size per launch). pack: "none", "vectors" or "all"; obs_transfer: "buffer" (the
-        observations and key in one transfer), "arrays" (one per array) or "pinned_buffer"; host_output: the call
+        observations and key in one transfer), "arrays" (one per array), "pinned_buffer" or "fixed_buffer"
+        (backend "unet_kernels"); host_output: the call
         writes the actions into pinned host memory where the device has it (see the module docstring)."""
         if backend not in ("xla", "unet_kernels"):
             raise ArtifactError(f"backend {backend!r}: expected 'xla' or 'unet_kernels'")
@@ -84,6 +90,8 @@ class ExportedPolicy:
         self._pinned = pinned_host_memory()
         if self._pinned is None and obs_transfer == "pinned_buffer":
             raise ArtifactError(f"obs_transfer 'pinned_buffer': {jax.devices()[0]} has no pinned host memory")
+        if obs_transfer == "fixed_buffer" and backend != "unet_kernels":
+            raise ArtifactError("obs_transfer 'fixed_buffer': backend 'unet_kernels' only (it copies with CuPy)")
         self.path, self.backend = Path(path), backend
         manifest_path = self.path / MANIFEST
         if not manifest_path.exists():
@@ -133,6 +141,8 @@ class ExportedPolicy:
         )  # fmt: skip
         self._action_offset = np.asarray(spec["action_offset"], np.float32)
         self._action_scale = np.asarray(spec["action_scale"], np.float32)
+        self._fixed = None  # obs_transfer "fixed_buffer": (pinned host buffer, device buffer, its JAX view)
+        self._pending = ()  # the outputs of a prelude called without waiting, until they are read
 
     def check(self, obs: dict) -> None:
         """Raises ArtifactError naming the first observation that does not fit the manifest."""
@@ -222,6 +232,7 @@ class ExportedPolicy:
         if self.backend == "xla":
             return np.asarray(self._run(self._fn.call, self._arguments(obs, key_data), to_host=True))
         x0 = self.sampler(*self.prelude(obs, key_data, wait=False))
+        self._pending = ()  # the sampler's copies of them are done
         start = self.n_obs_steps - 1
         actions = (x0[start : start + self.manifest["n_action_steps"]] - self._action_offset) / self._action_scale
         return actions[None].astype(np.float32)
@@ -236,8 +247,39 @@ class ExportedPolicy:
         batch = next(iter(obs.values())).shape[0]
         if batch != 1:
             raise ArtifactError(f"batch {batch}: backend 'unet_kernels' runs batch 1 only")
+        if self.obs_transfer == "fixed_buffer":
+            args[1] = self._fixed_buffer(args[1])
         films, x_t = self._run(self._prelude, args)
-        return (films.block_until_ready(), x_t.block_until_ready()) if wait else (films, x_t)
+        if wait:
+            return films.block_until_ready(), x_t.block_until_ready()
+        self._pending = films, x_t  # until the sampler has read them (__call__) or the next prelude waits
+        return films, x_t
+
+    def _fixed_buffer(self, buffer: np.ndarray) -> jax.Array:
+        """obs_transfer "fixed_buffer": buffer (n,) uint8 copied into the one device buffer that every call reads, as
+        the same JAX array each time (made at the first call, and checked to alias the device buffer), after the last
+        prelude is done reading it. The copy goes through pinned host memory on the sampler's stream, which the host
+        waits for (~0.1 MB), so the prelude on JAX's stream reads the new bytes."""
+        cp = self.sampler.cp
+        if self._fixed is None:
+            import cupyx
+
+            device = cp.zeros(buffer.size, cp.uint8)
+            view = jax.dlpack.from_dlpack(device)
+            count = jax.jit(lambda v: jax.numpy.sum(v, dtype=jax.numpy.int32))
+            cp.cuda.Device().synchronize()
+            before = int(count(view))
+            device.fill(1)
+            cp.cuda.Device().synchronize()
+            if before != 0 or int(count(view)) != buffer.size:
+                raise ArtifactError("obs_transfer 'fixed_buffer': JAX's DLPack view copies CuPy's buffer here")
+            self._fixed = cupyx.empty_pinned(buffer.shape, np.uint8), device, view
+        host, device, view = self._fixed
+        jax.block_until_ready(self._pending)
+        host[...] = buffer
+        device.set(host, stream=self.sampler.stream)
+        self.sampler.stream.synchronize()
+        return view
 
     def compiled_text(self, obs: dict, key_data) -> str:
         """Optimized HLO text of the call at obs' batch size, as this process compiles it. For profiling: a device

@@ -156,7 +156,8 @@ def test_runtime_obs_transfers_and_host_output_give_the_same_actions(workdir, tm
     bit-casts back, "pinned_buffer" puts it in pinned host memory for the call to copy, and host_output=True (the
     default) has the call write the actions into pinned host memory: the actions are bitwise those of one transfer
     per array and a device-memory result at every batch size (one executable each, taking the weights and one
-    (B * To * 20 * 4 + 8,) buffer), with a weight pack too, and bad observations and settings are refused."""
+    (B * To * 20 * 4 + 8,) buffer), with a weight pack too, and bad observations and settings are refused
+    ("fixed_buffer" is the CUDA-kernel backend's; tests/test_unet_cuda.py runs it on a GPU)."""
     out = export_policy(workdir, tmp_path / "policy", platforms=("cpu",))
     plain, one = ExportedPolicy(out, obs_transfer="arrays", host_output=False), ExportedPolicy(out)
     both = ExportedPolicy(out, pack="all", obs_transfer="buffer")
@@ -180,6 +181,8 @@ def test_runtime_obs_transfers_and_host_output_give_the_same_actions(workdir, tm
         one({"obs": np.zeros((1, 2, 20))}, np.zeros(2, np.uint32))
     with pytest.raises(ArtifactError, match="obs_transfer 'one': expected one of arrays, buffer, pinned_buffer"):
         ExportedPolicy(out, obs_transfer="one")
+    with pytest.raises(ArtifactError, match="'fixed_buffer': backend 'unet_kernels' only"):
+        ExportedPolicy(out, obs_transfer="fixed_buffer")
 
 
 def test_runtime_refuses_bad_observations_and_altered_files(workdir, tmp_path):

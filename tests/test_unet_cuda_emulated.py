@@ -30,6 +30,7 @@ def emulated_cupy(monkeypatch):
     """CuPy replaced; a programmatic dependent launch (the driver's cuLaunchKernelEx) becomes a plain launch,
     which is what it amounts to when launches run one at a time (the kernels' PDL waits are no-ops here)."""
     monkeypatch.setitem(sys.modules, "cupy", fake_cupy)
+    monkeypatch.setitem(sys.modules, "cupyx", fake_cupy)
     monkeypatch.setattr(
         unet_kernels,
         "launch_pdl",
@@ -97,7 +98,8 @@ def test_int8_ddim_steps_match_the_plan_with_dequantized_kernels():
 
 
 def test_runtime_kernel_backend_gives_the_exported_functions_actions(tmp_path, smoke_unet_policy):
-    """An artifact exported with unet_kernels: its DDIM loop on the (emulated) kernels against its XLA function."""
+    """An artifact exported with unet_kernels: its DDIM loop on the (emulated) kernels against its XLA function;
+    the observations copied into one fixed device buffer (obs_transfer "fixed_buffer") give the same actions."""
     from dp_jax.export import write_artifact
     from dp_jax.runtime import ArtifactError, ExportedPolicy
 
@@ -106,6 +108,7 @@ def test_runtime_kernel_backend_gives_the_exported_functions_actions(tmp_path, s
                          platforms=("cpu",), unet_kernels=True)  # fmt: skip
 
     kernels, xla = ExportedPolicy(out, backend="unet_kernels", target_blocks=4), ExportedPolicy(out)
+    fixed = ExportedPolicy(out, backend="unet_kernels", target_blocks=4, obs_transfer="fixed_buffer")
     for seed in range(2):
         obs = {"obs": rng.uniform(0, 512, (1, 2, 20)).astype(np.float32)}
         key_data = np.array([0, seed], np.uint32)
@@ -113,6 +116,7 @@ def test_runtime_kernel_backend_gives_the_exported_functions_actions(tmp_path, s
         assert got.shape == want.shape == (1, 8, 2) and got.dtype == np.float32
         np.testing.assert_allclose(got, want, atol=2.0)  # pixels of the 512-pixel workspace; bf16 products
         assert np.abs(want - want.mean()).max() > 20  # the actions differ from one another by more than that
+        np.testing.assert_array_equal(fixed(obs, key_data), got)
     films, x_t = kernels.prelude(obs, key_data)  # the two phases a profile times alone
     assert films.shape[0] == 3 and x_t.shape == (16, 2)  # a row of FiLMs per DDIM step; x_T
     with pytest.raises(ArtifactError, match="prelude: backend 'xla' has none"):

@@ -1,4 +1,4 @@
-"""A CPU stand-in for the part of CuPy that dp_jax.unet_kernels uses, so that its kernels (dp_jax/unet_kernels.cu,
+"""A CPU stand-in for the part of CuPy (and cupyx) that dp_jax.unet_kernels and dp_jax.runtime use, so that its kernels (dp_jax/unet_kernels.cu,
 built with g++ against emulation.h) and its host code run in tests: arrays are NumPy arrays whose ``.data.ptr`` is
 their address; a RawKernel is the kernel compiled into a shared library and called through ctypes; a stream runs
 each launch at once, or records it while capturing, and the captured graph replays the launches."""
@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-float32, int64 = np.float32, np.int64
+float32, int64, uint8 = np.float32, np.int64, np.uint8
 
 
 class ndarray(np.ndarray):  # CuPy's name
@@ -24,13 +24,20 @@ class ndarray(np.ndarray):  # CuPy's name
     def data(self):
         return types.SimpleNamespace(ptr=self.ctypes.data)
 
+    def set(self, arr, stream=None):  # a host-to-device copy
+        self[...] = arr
+
 
 def asarray(a, dtype=None) -> ndarray:
     return np.ascontiguousarray(np.asarray(a, dtype)).view(ndarray)
 
 
 def zeros(shape, dtype=np.float64) -> ndarray:
-    return np.zeros(shape, dtype).view(ndarray)
+    """Aligned to 256 bytes, as CuPy's allocations are (JAX views only aligned memory through DLPack)."""
+    n = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    raw = np.zeros(n + 256, np.uint8)
+    start = -raw.ctypes.data % 256
+    return raw[start : start + n].view(dtype).reshape(shape).view(ndarray)
 
 
 def asnumpy(a, stream=None) -> np.ndarray:
@@ -39,6 +46,10 @@ def asnumpy(a, stream=None) -> np.ndarray:
 
 def from_dlpack(a) -> ndarray:
     return asarray(np.from_dlpack(a))
+
+
+def empty_pinned(shape, dtype=np.float64) -> np.ndarray:  # cupyx's: host memory the device copies from directly
+    return np.empty(shape, dtype)
 
 
 _capture: list | None = None  # the launches recorded while a stream captures
@@ -76,7 +87,7 @@ class Stream:
         pass
 
 
-cuda = types.SimpleNamespace(Stream=Stream)
+cuda = types.SimpleNamespace(Stream=Stream, Device=lambda: types.SimpleNamespace(synchronize=lambda: None))
 
 
 _LIBRARIES: dict[str, ctypes.CDLL] = {}
