@@ -148,6 +148,7 @@ def summarize(rows: list[dict], platform: str) -> tuple[dict, dict]:
             best[f"{prefix}_{name}_ddim16_backend"] = r.get("backend", "xla")
             best[f"{prefix}_{name}_ddim16_encoder_conv_impl"] = r["encoder_conv_impl"]
             best[f"{prefix}_{name}_ddim16_obs_transfer"] = r["obs_transfer"]
+            best[f"{prefix}_{name}_ddim16_pack"] = r["pack"]
             best[f"{prefix}_{name}_ddim16_host_output"] = r["host_output"]
     result = {
         **train.provenance(_COMMIT.value),

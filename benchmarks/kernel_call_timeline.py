@@ -2,7 +2,7 @@ r"""Where the wall time of one batch-1 call on the runtime's "unet_kernels" back
 events on the sampler's stream, for three ways of handing the prelude its observations.
 
   python benchmarks/kernel_call_timeline.py [--calls=200] [--quantize=int8] [--inputs=numpy,fixed_buffer,...]
-      [--out=timeline.json] [--commit=SHA]
+      [--packs=none,all] [--out=timeline.json] [--commit=SHA]
 
 The policy is infer_latency.py's two-view 96x96 CNN (fresh weights, bf16, im2col), exported for DDIM 16 with
 ``--unet_kernels``. A call is the runtime's: the prelude (an XLA call: encoders, every step's FiLM, x_T) dispatched
@@ -15,12 +15,15 @@ prelude on the GPU), the sampler's CUDA graph launched, x_0 back to the host. Pe
 
 ``--inputs`` picks how the prelude gets its observation buffer: ``numpy`` (the runtime's default: a host buffer
 that PjRt copies to a new device buffer each call), ``fixed_buffer`` (the runtime's ``obs_transfer="fixed_buffer"``:
-copied by CuPy into one device buffer that every call reads as the same JAX array), ``device_fresh`` (copied to a new device buffer before the call
+the same JAX array every call, its memory written in place by CuPy), ``device_premade`` (a new device buffer each
+call, all of them made before the first: none is freed or new when its call starts), ``device_fresh`` (copied to a new device buffer before the call
 starts: the copy's cost leaves the figures, the new address stays) and ``device_same`` (one device buffer made once:
-the same address every call). XLA re-records a command buffer's commands when a buffer they use moves
+the same address every call). ``--packs`` times each with the runtime's weight packs (``ExportedPolicy(pack=)``:
+282 or 7 weight arrays a call). XLA re-records a command buffer's commands when a buffer they use moves
 (CommandBufferThunk); run with ``TF_CPP_VMODULE=command_buffer_thunk=3`` to see whether and how long it does.
-``prelude_alone`` is the prelude waited on, and ``tiny_call`` a jitted ``x + 1`` on a device scalar: the host's
-floor for one XLA call.
+Per pack and runtime obs_transfer ("buffer", "fixed_buffer") the rows also have ``prelude_alone`` (the prelude
+waited on) and ``runtime_call`` (``ExportedPolicy.__call__``); ``tiny_call`` is a jitted ``x + 1`` on a device
+scalar: the host's floor for one XLA call.
 """
 
 from __future__ import annotations
@@ -41,10 +44,13 @@ from dp_jax import cli, train
 from dp_jax.export import write_artifact
 from dp_jax.runtime import ExportedPolicy
 
-INPUTS = ("numpy", "fixed_buffer", "device_fresh", "device_same")
+INPUTS = ("numpy", "fixed_buffer", "device_premade", "device_fresh", "device_same")
 _CALLS = flags.DEFINE_integer("calls", 200, "Timed calls per setting (after 5 warm-up calls).")
 _QUANTIZE = flags.DEFINE_enum("quantize", "int8", ["none", "int8"], "The U-Net's weight format.")
 _INPUTS = flags.DEFINE_list("inputs", list(INPUTS), f"How the prelude gets its observations: {', '.join(INPUTS)}.")
+_PACKS = flags.DEFINE_list(
+    "packs", ["none"], "Runtime weight packs (dp_jax.runtime.PACKS) to time each input with."
+)
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
 _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
 
@@ -58,10 +64,15 @@ def timeline(exported: ExportedPolicy, obs: dict, inputs: str, calls: int) -> di
     args = exported._arguments(obs, np.array([1, 0], np.uint32))
     compiled, weights = exported._compiled(exported._prelude, args)
     same = jax.device_put(args[1])
+    premade = []
+    if inputs == "device_premade":
+        premade = [jax.device_put(exported._arguments(obs, np.array([1, i], np.uint32))[1]) for i in range(calls)]
+        jax.block_until_ready(premade)
     events = [cp.cuda.Event() for _ in range(3)]
 
     def call(i: int) -> list[float]:
         key = np.array([1, i], np.uint32)
+        buffer = None
         if inputs == "device_fresh":
             buffer = jax.device_put(exported._arguments(obs, key)[1])
             buffer.block_until_ready()
@@ -71,7 +82,10 @@ def timeline(exported: ExportedPolicy, obs: dict, inputs: str, calls: int) -> di
             if inputs in ("numpy", "fixed_buffer"):
                 films, x_t = exported.prelude(obs, key, wait=False)
             else:
-                films, x_t = compiled(weights, same if inputs == "device_same" else buffer)
+                buffer = {"device_same": same, "device_premade": premade[i % max(len(premade), 1)]}.get(
+                    inputs, buffer
+                )
+                films, x_t = compiled(weights, buffer)
             t1 = time.perf_counter()
             step.film_arena[...] = cp.from_dlpack(films)
             step.buffers["sample"][...] = cp.from_dlpack(x_t)
@@ -82,6 +96,7 @@ def timeline(exported: ExportedPolicy, obs: dict, inputs: str, calls: int) -> di
             cp.asnumpy(step.buffers["sample"], stream=sampler.stream)
             sampler.stream.synchronize()
         t3 = time.perf_counter()
+        exported._pending = ()  # as ExportedPolicy.__call__ does: the sampler has read the prelude's outputs
         gpu = [cp.cuda.get_elapsed_time(events[0], e) for e in events[1:]]
         return [(t1 - t0) * 1e3, (t2 - t0) * 1e3, (t3 - t0) * 1e3, gpu[0], gpu[1] - gpu[0]]
 
@@ -115,27 +130,34 @@ def main(argv):
             policy, params, "square", obs_spec, Path(tmp) / "policy", "ddim", 16, ("cuda",), unet_kernels=True,
             quantize=None if _QUANTIZE.value == "none" else _QUANTIZE.value,
         )  # fmt: skip
-        exported = ExportedPolicy(out, "unet_kernels")
         one = jax.device_put(np.float32(0))
         tiny = jax.jit(lambda x: x + 1)
         result["tiny_call_p50_ms"] = p50_ms(lambda: tiny(one).block_until_ready(), _CALLS.value)
+        print(f"tiny call {result['tiny_call_p50_ms']:.3f} ms", flush=True)
         key = np.array([2, 0], np.uint32)
-        result["prelude_alone_p50_ms"] = p50_ms(lambda: exported.prelude(obs, key), _CALLS.value)
-        result["runtime_call_p50_ms"] = p50_ms(lambda: exported(obs, key), _CALLS.value)
-        print(f"tiny call {result['tiny_call_p50_ms']:.3f} ms, prelude alone {result['prelude_alone_p50_ms']:.3f}"
-              f" ms, runtime call {result['runtime_call_p50_ms']:.3f} ms", flush=True)  # fmt: skip
-        fixed = ExportedPolicy(out, "unet_kernels", obs_transfer="fixed_buffer")
-        result["runtime_call_fixed_buffer_p50_ms"] = p50_ms(lambda: fixed(obs, key), _CALLS.value)
-        print(f"runtime call, fixed_buffer {result['runtime_call_fixed_buffer_p50_ms']:.3f} ms", flush=True)
-        for inputs in _INPUTS.value:
-            policy = fixed if inputs == "fixed_buffer" else exported
-            row = {"inputs": inputs, **timeline(policy, obs, inputs, _CALLS.value)}
-            result["rows"].append(row)
-            print(
-                f"{inputs:12s} " + ", ".join(f"{k} {v:.3f}" for k, v in row.items() if k != "inputs"), flush=True
-            )
-            if _OUT.value:
-                train.write_json_atomic(Path(_OUT.value), result)
+        for pack in _PACKS.value:
+            policies = {
+                t: ExportedPolicy(out, "unet_kernels", pack=pack, obs_transfer=t)
+                for t in ("buffer", "fixed_buffer")
+            }
+            for transfer, exported in policies.items():
+                row = {"pack": pack, "obs_transfer": transfer}
+                row["prelude_alone"] = p50_ms(lambda e=exported: e.prelude(obs, key), _CALLS.value)
+                row["runtime_call"] = p50_ms(lambda e=exported: e(obs, key), _CALLS.value)
+                result["rows"].append(row)
+                print(f"pack {pack:4s} {transfer:12s} prelude alone {row['prelude_alone']:.3f} ms, runtime call "
+                      f"{row['runtime_call']:.3f} ms", flush=True)  # fmt: skip
+            for inputs in _INPUTS.value:
+                exported = policies["fixed_buffer" if inputs == "fixed_buffer" else "buffer"]
+                row = {"pack": pack, "inputs": inputs, **timeline(exported, obs, inputs, _CALLS.value)}
+                result["rows"].append(row)
+                print(
+                    f"pack {pack:4s} {inputs:14s} "
+                    + ", ".join(f"{k} {v:.3f}" for k, v in row.items() if k not in ("inputs", "pack")),
+                    flush=True,
+                )
+                if _OUT.value:
+                    train.write_json_atomic(Path(_OUT.value), result)
 
 
 if __name__ == "__main__":

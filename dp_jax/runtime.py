@@ -23,11 +23,11 @@ two-view policy's DDIM-16 call in 5 of 6 settings (8.10 against 8.90 ms with int
 session 41). ``obs_transfer="arrays"`` sends each array on its own, which suits observations already on the device.
 ``obs_transfer="pinned_buffer"`` (an experiment) puts the buffer in pinned host memory and has the call copy it to
 the device itself, as its first operation; on an H100 it was 0.1-1.1 ms slower than "buffer" in all four settings
-timed (benchmarks/NOTES.md, session 42). ``obs_transfer="fixed_buffer"`` (backend "unet_kernels", which has CuPy) copies
-the buffer through pinned host memory into one device buffer made at the first call, which every prelude call reads
-as the same JAX array (a DLPack view of it): on an H100 the prelude's dispatch returned after 0.95 ms given one
-device array every call against 1.47-1.57 ms given a new one (benchmarks/kernel_call_timeline.py, NOTES.md session
-44). The same actions every way.
+timed (benchmarks/NOTES.md, session 42). ``obs_transfer="fixed_buffer"`` (backend "unet_kernels", which has CuPy) writes
+the buffer, through pinned host memory, into the memory of one device array made at the first call, which every
+prelude call then reads: on an H100 the prelude's dispatch returned after 0.95 ms given one device array every call
+against 1.47-1.57 ms given a new one (benchmarks/kernel_call_timeline.py, NOTES.md session 44). The same actions
+every way.
 
 The call also writes its actions straight into pinned host memory where the device has it (``out_shardings``
 with ``memory_kind="pinned_host"``), so no copy is set up after the GPU finishes: on an H100 the DDIM-16 call took
@@ -141,7 +141,7 @@ class ExportedPolicy:
         )  # fmt: skip
         self._action_offset = np.asarray(spec["action_offset"], np.float32)
         self._action_scale = np.asarray(spec["action_scale"], np.float32)
-        self._fixed = None  # obs_transfer "fixed_buffer": (pinned host buffer, device buffer, its JAX view)
+        self._fixed = None  # obs_transfer "fixed_buffer": (pinned host buffer, the device array, as CuPy and JAX)
         self._pending = ()  # the outputs of a prelude called without waiting, until they are read
 
     def check(self, obs: dict) -> None:
@@ -256,30 +256,32 @@ class ExportedPolicy:
         return films, x_t
 
     def _fixed_buffer(self, buffer: np.ndarray) -> jax.Array:
-        """obs_transfer "fixed_buffer": buffer (n,) uint8 copied into the one device buffer that every call reads, as
-        the same JAX array each time (made at the first call, and checked to alias the device buffer), after the last
-        prelude is done reading it. The copy goes through pinned host memory on the sampler's stream, which the host
-        waits for (~0.1 MB), so the prelude on JAX's stream reads the new bytes."""
+        """obs_transfer "fixed_buffer": buffer (n,) uint8 written into the one device array that every call reads
+        (made by JAX at the first call; CuPy writes its memory in place, through pinned host memory on the
+        sampler's stream, which the host waits for, ~0.1 MB), after the last prelude is done reading it. Returns
+        that array. Raises ArtifactError where writing its memory does not change what JAX reads."""
         cp = self.sampler.cp
         if self._fixed is None:
             import cupyx
 
-            device = cp.zeros(buffer.size, cp.uint8)
-            view = jax.dlpack.from_dlpack(device)
+            array = jax.device_put(np.zeros(buffer.size, np.uint8))
+            memory = cp.cuda.UnownedMemory(array.unsafe_buffer_pointer(), buffer.size, array)
+            device = cp.ndarray(buffer.shape, cp.uint8, cp.cuda.MemoryPointer(memory, 0))
             count = jax.jit(lambda v: jax.numpy.sum(v, dtype=jax.numpy.int32))
-            cp.cuda.Device().synchronize()
-            before = int(count(view))
+            array.block_until_ready()
             device.fill(1)
             cp.cuda.Device().synchronize()
-            if before != 0 or int(count(view)) != buffer.size:
-                raise ArtifactError("obs_transfer 'fixed_buffer': JAX's DLPack view copies CuPy's buffer here")
-            self._fixed = cupyx.empty_pinned(buffer.shape, np.uint8), device, view
-        host, device, view = self._fixed
+            if int(count(array)) != buffer.size:
+                raise ArtifactError(
+                    "obs_transfer 'fixed_buffer': writing the device array's memory did not change it"
+                )
+            self._fixed = cupyx.empty_pinned(buffer.shape, np.uint8), device, array
+        host, device, array = self._fixed
         jax.block_until_ready(self._pending)
         host[...] = buffer
         device.set(host, stream=self.sampler.stream)
         self.sampler.stream.synchronize()
-        return view
+        return array
 
     def compiled_text(self, obs: dict, key_data) -> str:
         """Optimized HLO text of the call at obs' batch size, as this process compiles it. For profiling: a device

@@ -19,7 +19,12 @@ HERE = Path(__file__).resolve().parent
 float32, int64, uint8 = np.float32, np.int64, np.uint8
 
 
-class ndarray(np.ndarray):  # CuPy's name
+class ndarray(np.ndarray):  # CuPy's name; ndarray(shape, dtype, memptr) views memory as CuPy's does
+    def __new__(cls, shape, dtype=np.float64, memptr=None):
+        if memptr is None:
+            return np.ndarray.__new__(cls, shape, dtype)
+        return _array_on(shape, dtype, memptr)
+
     @property
     def data(self):
         return types.SimpleNamespace(ptr=self.ctypes.data)
@@ -87,7 +92,21 @@ class Stream:
         pass
 
 
-cuda = types.SimpleNamespace(Stream=Stream, Device=lambda: types.SimpleNamespace(synchronize=lambda: None))
+def _unowned(ptr: int, size: int, owner):  # device memory that another library allocated
+    return np.ctypeslib.as_array((ctypes.c_uint8 * size).from_address(ptr))
+
+
+def _array_on(shape, dtype, memory) -> ndarray:  # cupy.ndarray(shape, dtype, memptr)
+    n = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    return memory[:n].view(dtype).reshape(shape).view(ndarray)
+
+
+cuda = types.SimpleNamespace(
+    Stream=Stream,
+    Device=lambda: types.SimpleNamespace(synchronize=lambda: None),
+    UnownedMemory=_unowned,
+    MemoryPointer=lambda memory, offset: memory[offset:],
+)
 
 
 _LIBRARIES: dict[str, ctypes.CDLL] = {}
