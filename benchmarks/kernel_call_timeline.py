@@ -82,9 +82,10 @@ def timeline(exported: ExportedPolicy, obs: dict, inputs: str, calls: int) -> di
             if inputs in ("numpy", "fixed_buffer"):
                 films, x_t = exported.prelude(obs, key, wait=False)
             else:
-                buffer = {"device_same": same, "device_premade": premade[i % max(len(premade), 1)]}.get(
-                    inputs, buffer
-                )
+                if inputs == "device_same":
+                    buffer = same
+                elif inputs == "device_premade":
+                    buffer = premade[i % len(premade)]
                 films, x_t = compiled(weights, buffer)
             t1 = time.perf_counter()
             step.film_arena[...] = cp.from_dlpack(films)
