@@ -337,7 +337,7 @@ def main(argv):
         raise app.UsageError("--policy is required")
     if not Path(f.policy).is_dir():
         raise FileNotFoundError(f"--policy: {f.policy} is not a directory (an exported policy, see dp_jax.export)")
-    policy = ExportedPolicy(f.policy)
+    policy = ExportedPolicy(f.policy, backend=f.backend)
     hz = f.control_hz or policy.manifest.get("control_hz")
     if not hz:
         raise ValueError("--control_hz: the policy's manifest has no control rate; give one")
@@ -373,6 +373,10 @@ def define_flags():
     from absl import flags
 
     flags.DEFINE_string("policy", None, "Exported policy directory (python -m dp_jax.export).")
+    flags.DEFINE_enum(
+        "backend", "xla", ["xla", "unet_kernels"],
+        "dp_jax.runtime backend: xla, or unet_kernels (NVIDIA GPU + CuPy, policies exported with --unet_kernels).",
+    )  # fmt: skip
     flags.DEFINE_enum("transport", "auto", ["auto", "rclpy", "dds"], "auto: rclpy if it imports, else dds.")
     flags.DEFINE_integer("domain_id", int(os.environ.get("ROS_DOMAIN_ID", "0")), "ROS 2 / DDS domain.")
     flags.DEFINE_list("camera_topics", ["/camera/image_raw"], "sensor_msgs/Image topics; the first is the clock.")

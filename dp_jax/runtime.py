@@ -11,23 +11,23 @@ its denoising loop on the hand-written CUDA kernels of `dp_jax.unet_kernels` (Cu
 prelude.jaxexport computes the observation features, every step's FiLM and x_T (`ExportedPolicy.prelude`), one
 CUDA graph runs the DDIM loop (`ExportedPolicy.sampler`, a `unet_kernels.CudaSampler`); each can be timed alone.
 
-``ExportedPolicy(path, pack="vectors")`` passes the weights' vectors (biases, norm scales: 183 of the two-view
-policy's 276 weight arrays) as one flat buffer per dtype that the call slices, so a call takes ~100 arrays instead of
-282; ``pack="all"`` passes every weight that way (7 arrays), at the cost of copying the sliced weights out at every
-call. An experiment: whether the GPU call's fixed host time grows with its argument count (benchmarks/NOTES.md,
-session 39).
+Weights: with ``pack="all"`` (the default on a GPU) every weight travels in one flat buffer per dtype that the call
+slices (7 arrays a call instead of 282 for the two-view policy); ``pack="vectors"`` packs only the vectors (biases,
+norm scales: 183 of its 276 weight arrays); ``pack="none"`` (the default elsewhere) passes each array on its own. On
+an H100 "all" took 0.2-1.1 ms off the int8 two-view DDIM-16 call on both backends and both camera sizes (and on an
+H200 0.1-1.3 ms; benchmarks/NOTES.md, session 44): PjRt's GPU client spends ~1.4 us an argument. On a CPU the slices
+may be copied out at every call, and the call's host time is a small part of it, so nothing is packed there.
 
-By default (``obs_transfer="buffer"``) a call's observations and key go to the device as one uint8 buffer (one
-host-to-device copy instead of one per array; the call bit-casts them back). On an H100 that took 0.2-0.8 ms off the
-two-view policy's DDIM-16 call in 5 of 6 settings (8.10 against 8.90 ms with int8 kernels; benchmarks/NOTES.md,
-session 41). ``obs_transfer="arrays"`` sends each array on its own, which suits observations already on the device.
-``obs_transfer="pinned_buffer"`` (an experiment) puts the buffer in pinned host memory and has the call copy it to
-the device itself, as its first operation; on an H100 it was 0.1-1.1 ms slower than "buffer" in all four settings
-timed (benchmarks/NOTES.md, session 42). ``obs_transfer="fixed_buffer"`` (backend "unet_kernels", which has CuPy) writes
-the buffer, through pinned host memory, into the memory of one device array made at the first call, which every
-prelude call then reads: on an H100 the prelude's dispatch returned after 0.95 ms given one device array every call
-against 1.47-1.57 ms given a new one (benchmarks/kernel_call_timeline.py, NOTES.md session 44). The same actions
-every way.
+Observations: by default (``obs_transfer="buffer"``) a call's observations and key go to the device as one uint8
+buffer (one host-to-device copy instead of one per array; the call bit-casts them back): on an H100 0.2-0.8 ms
+faster than one copy per array in 5 of 6 settings (benchmarks/NOTES.md, session 41). ``obs_transfer="arrays"``
+sends each array on its own, which suits observations already on the device. ``obs_transfer="pinned_buffer"`` (an
+experiment) puts the buffer in pinned host memory for the call to copy as its first operation: 0.1-1.1 ms slower
+than "buffer" on an H100 (session 42). ``obs_transfer="fixed_buffer"``, backend "unet_kernels"'s default (it has
+CuPy), writes the buffer through pinned host memory into one device array made at the first call, which every
+prelude call then reads: PjRt's call took ~0.4-0.6 ms longer to return given a device buffer it had just made than
+given one made long before (benchmarks/kernel_call_timeline.py), and on an H100 the whole call was 0.2-0.5 ms faster
+this way (session 44). The same actions every way.
 
 The call also writes its actions straight into pinned host memory where the device has it (``out_shardings``
 with ``memory_kind="pinned_host"``), so no copy is set up after the GPU finishes: on an H100 the DDIM-16 call took
@@ -72,15 +72,20 @@ class ExportedPolicy:
         path: str | Path,
         backend: str = "xla",
         target_blocks: int = 264,
-        pack: str = "none",
-        obs_transfer: str = "buffer",
+        pack: str | None = None,
+        obs_transfer: str | None = None,
         host_output: bool = True,
     ):
         """backend: "xla" (the exported function) or "unet_kernels" (see the module docstring; target_blocks: the
-        kernels' grid size per launch). pack: "none", "vectors" or "all"; obs_transfer: "buffer" (the
-        observations and key in one transfer), "arrays" (one per array), "pinned_buffer" or "fixed_buffer"
-        (backend "unet_kernels"); host_output: the call
-        writes the actions into pinned host memory where the device has it (see the module docstring)."""
+        kernels' grid size per launch). pack: "none", "vectors" or "all" (None: "all" on a GPU, else "none");
+        obs_transfer: "buffer" (the observations and key in one transfer), "arrays" (one per array),
+        "pinned_buffer" or "fixed_buffer" (backend "unet_kernels" only; None: "fixed_buffer" there, else
+        "buffer"); host_output: the call writes the actions into pinned host memory where the device has it (see
+        the module docstring)."""
+        if pack is None:
+            pack = "all" if jax.default_backend() == "gpu" else "none"
+        if obs_transfer is None:
+            obs_transfer = "fixed_buffer" if backend == "unet_kernels" else "buffer"
         if backend not in ("xla", "unet_kernels"):
             raise ArtifactError(f"backend {backend!r}: expected 'xla' or 'unet_kernels'")
         if pack not in PACKS:
