@@ -3,7 +3,7 @@ same card (#5, #6), every launch's output checked against the float64 NumPy plan
 
   python benchmarks/unet_cuda.py [--targets=132,264,528] [--stages=3] [--warps=8,1] [--formats=bf16,int8]
       [--out=unet_cuda.json] [--xla_impls=im2col,shift_add] [--commit=SHA] [--check_only]
-      [--skips=1,2,4,7] [--min_blocks=2,3,4] [--sources=a.cu,b.cu]
+      [--skips=1,2,4,7] [--min_blocks=2,3,4] [--sources=a.cu,b.cu] [--merge_residuals=0,1]
 
 runs on a GPU machine with CuPy and CUDA's headers (the lent machine's image has both; benchmarks/gpu/unet_cuda.sh).
 """
@@ -173,10 +173,12 @@ def main(argv):
             targets,
             map(int, FLAGS.warps),
             map(int, FLAGS.min_blocks),
+            [bool(int(m)) for m in FLAGS.merge_residuals],
         )
-        for source, stages, target, warps, min_blocks in settings:
+        for source, stages, target, warps, min_blocks, merge in settings:
             step = CudaStep(plan, np_params, step_films, np.asarray(sample[0]), target, stages=stages,
-                            max_warps=warps, min_blocks=min_blocks, cu_path=source)  # fmt: skip
+                            max_warps=warps, min_blocks=min_blocks, cu_path=source,
+                            merge_residuals=merge)  # fmt: skip
             err, errs, launch_us = check_step(cp, stream, step, plan, reference)
             ms = time_graph(cp, stream, step)
             alone_us = time_launches(cp, stream, step)
@@ -196,13 +198,15 @@ def main(argv):
                 "rel_err": err,
                 **pdl,
                 "worst_layer_rel_err": max(errs.items(), key=lambda kv: kv[1]),
+                "merge_residuals": merge,
                 "launches": [
-                    {"out": l.out, "grid": list(g[1]), "k_slice": g[3], "weight_mb": g[4] / 1e6, "us_eager": us,
-                     "us_alone": alone, "rel_err": errs[l.out]}
-                    for l, g, us, alone in zip(plan, step.grids, launch_us, alone_us)
+                    {"out": "+".join(plan[i].out for i in group), "grid": list(g[1]), "k_slice": g[3],
+                     "weight_mb": g[4] / 1e6, "us_eager": us, "us_alone": alone,
+                     "rel_err": max(errs[plan[i].out] for i in group)}
+                    for group, g, us, alone in zip(step.groups, step.grids, launch_us, alone_us)
                 ],
             })  # fmt: skip
-            print(f"{fmt} CUDA{'' if source is None else ' (' + source + ')'}, {stages} stages, {target} blocks a launch, {warps}-warp blocks, min {min_blocks} an SM: {ms:.4f} ms/step, rel err {err:.2e}, worst layer "
+            print(f"{fmt} CUDA{'' if source is None else ' (' + source + ')'}, {stages} stages, {target} blocks a launch, {warps}-warp blocks, min {min_blocks} an SM, {len(step.grids)} launches: {ms:.4f} ms/step, rel err {err:.2e}, worst layer "
                   f"{row['cuda'][-1]['worst_layer_rel_err']}; launches alone {sum(alone_us):.0f} us; {pdl}", flush=True)  # fmt: skip
             del step
         best = min(row["cuda"], key=lambda r: min(r["ms_per_step"], r.get("pdl_ms_per_step", np.inf)))
@@ -233,7 +237,7 @@ def skip_parts(cp, stream, plan, params, films, sample, best: dict) -> list[dict
     for skip in map(int, FLAGS.skips):
         step = CudaStep(plan, params, films, np.asarray(sample[0]), best["target_blocks"], stages=best["stages"],
                         max_warps=best["max_warps"], min_blocks=best["min_blocks"], skip=skip,
-                        cu_path=best["source"])  # fmt: skip
+                        cu_path=best["source"], merge_residuals=best["merge_residuals"])  # fmt: skip
         us = time_launches(cp, stream, step)
         rows.append({"skip": skip, "pdl_ms_per_step": time_graph(cp, stream, step, pdl=True), "us_alone": us})
         del step
@@ -291,6 +295,7 @@ if __name__ == "__main__":  # the flags live here: tests import this module besi
     flags.DEFINE_list("sources", [], "unet_kernels.cu versions to time in turn (A/B in one process); default: "
                       "dp_jax's. --check_only uses the first, --skips the fastest row's.")  # fmt: skip
     flags.DEFINE_list("min_blocks", ["2"], "8-warp blocks an SM the kernels' registers must allow (MIN_BLOCKS).")
+    flags.DEFINE_list("merge_residuals", ["1"], "CudaStep(merge_residuals=): 1 and/or 0 (one row each).")
     flags.DEFINE_list("xla_impls", ["im2col", "shift_add"], "XLA U-Net conv_impls to time beside the kernels.")
     flags.DEFINE_list("formats", ["bf16", "int8"], "Convolution kernel formats: bf16, int8.")
     flags.DEFINE_string("out", None, "JSON output path (written after each format).")

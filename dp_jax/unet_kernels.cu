@@ -117,9 +117,13 @@ __device__ void conv_body(const long long* __restrict__ desc) {
   __shared__ float red[2][32];
 
   const long long* __restrict__ d = desc;
-  const Weight* w = ptr<const Weight>(d, D_W);
-  const int cin = val(d, D_CIN), cin_pad = val(d, D_CIN_PAD), cout = val(d, D_COUT);
-  const int k = val(d, D_K), t_in = val(d, D_TIN), t_out = val(d, D_TOUT), k_slice = val(d, D_KSLICE);
+  // Column tiles from D_NX0 on belong to a second convolution of the same input, a residual block's 1x1 one
+  // (unet_kernels.residual_groups): its own weights, bias, scale and output, one tap at offset 0.
+  const bool second = blockIdx.x >= val(d, D_NX0);
+  const int bx = second ? blockIdx.x - val(d, D_NX0) : blockIdx.x;  // the column tile within its convolution
+  const Weight* w = ptr<const Weight>(d, second ? D_W2 : D_W);
+  const int cin = val(d, D_CIN), cin_pad = val(d, D_CIN_PAD), cout = val(d, second ? D_COUT2 : D_COUT);
+  const int k = second ? 1 : val(d, D_K), t_in = val(d, D_TIN), t_out = val(d, D_TOUT), k_slice = val(d, D_KSLICE);
   // Shared row pitch of the input slice: int8's ldmatrix rows 16 bytes over a multiple of 128 (8 rows in different
   // banks); bf16's wmma.load rows 32-byte aligned.
   const int ald = k_slice + (INT8 ? 8 : 16);
@@ -128,13 +132,13 @@ __device__ void conv_body(const long long* __restrict__ desc) {
   __nv_bfloat16* Bs = reinterpret_cast<__nv_bfloat16*>(Ps + 4 * k_slice);  // bf16: the stages; int8: room for the
   // partial sums, then the stages
   unsigned char* Qs = reinterpret_cast<unsigned char*>(Bs) + NW * 2048;
-  const int n0 = blockIdx.x * NTILE, gc0 = blockIdx.y * k_slice, chunks = k_slice / 16;
+  const int n0 = bx * NTILE, gc0 = blockIdx.y * k_slice, chunks = k_slice / 16;
 
   // The weights are stored tile by tile (unet_kernels.pack_tiles; int8: pack_fragments, the same tiles with each
-  // lane's B fragments side by side): the k * 16 * NTILE tile of column tile blockIdx.x and input chunk c starts
-  // at element (blockIdx.x * cin_pad / 16 + c) * k * 16 * NTILE, so a stage is one contiguous read and a block
-  // streams one contiguous range.
-  const Weight* w_block = w + (static_cast<size_t>(blockIdx.x) * (cin_pad / 16) + gc0 / 16) * k * 16 * NTILE;
+  // lane's B fragments side by side): the k * 16 * NTILE tile of column tile bx and input chunk c starts at
+  // element (bx * cin_pad / 16 + c) * k * 16 * NTILE, so a stage is one contiguous read and a block streams one
+  // contiguous range.
+  const Weight* w_block = w + (static_cast<size_t>(bx) * (cin_pad / 16) + gc0 / 16) * k * 16 * NTILE;
   auto load_stage = [&](int chunk, int buf) {
     constexpr int PER = 16 / sizeof(Weight), PIECES = NTILE / PER;  // 16-byte pieces per tile row
     const int total = k * 16 * PIECES;
@@ -253,7 +257,10 @@ __device__ void conv_body(const long long* __restrict__ desc) {
   const int in_stride = val(d, D_IN_STRIDE);
   int offset[MAXK], phase[MAXK];
 #pragma unroll
-  for (int j = 0; j < MAXK; ++j) offset[j] = j < k ? val(d, D_OFFSETS + j) : 0, phase[j] = j < k ? val(d, D_PHASES + j) : 0;
+  for (int j = 0; j < MAXK; ++j) {
+    const bool tap = j < k && !second;  // the second convolution's one tap: offset 0, phase 0
+    offset[j] = tap ? val(d, D_OFFSETS + j) : 0, phase[j] = tap ? val(d, D_PHASES + j) : 0;
+  }
   wmma::fragment<wmma::accumulator, 16, 16, 16, float> acc[2];  // bf16: phase 0 and 1
   float acc8[2][2][4] = {};  // int8: phase, 8-column half, mma.m16n8k16's accumulator registers
   wmma::fill_fragment(acc[0], 0.f);
@@ -310,7 +317,7 @@ __device__ void conv_body(const long long* __restrict__ desc) {
   cp_wait<0>();
   __syncthreads();  // every warp is done with the tiles: their space holds the partial sums now
   float* part = reinterpret_cast<float*>(Bs) + warp * 512;  // per phase, a row-major 16 x 16 tile
-  const int n_phases = val(d, D_NPHASES), out_stride = val(d, D_OUT_STRIDE);
+  const int n_phases = second ? 1 : val(d, D_NPHASES), out_stride = second ? 1 : val(d, D_OUT_STRIDE);
   if constexpr (INT8) {
     const int g = lane / 4, c = 2 * (lane % 4);
 #pragma unroll
@@ -326,9 +333,9 @@ __device__ void conv_body(const long long* __restrict__ desc) {
     wmma::store_matrix_sync(part + 256, acc[1], 16, wmma::mem_row_major);
   }
   __syncwarp();
-  float* out = ptr<float>(d, D_OUT);
-  const float* bias = ptr<const float>(d, D_BIAS);
-  const float* scale = ptr<const float>(d, D_SCALE);
+  float* out = ptr<float>(d, second ? D_OUT2 : D_OUT);
+  const float* bias = ptr<const float>(d, second ? D_BIAS2 : D_BIAS);
+  const float* scale = ptr<const float>(d, second ? D_SCALE2 : D_SCALE);
   for (int i = lane; i < n_phases * 256; i += 32) {
     const int p = i / 256, m = (i % 256) / 16, col = n0 + warp * 16 + i % 16, row = out_stride * m + p;
     if (!(SKIP & 4) && row < t_out && col < cout)

@@ -211,7 +211,7 @@ def run_plan(plan: list[Launch], params: dict, films: dict, sample: np.ndarray) 
 # taps at most; MIN_BLOCKS: the default 8-warp blocks an SM that the kernels' registers must allow; SRC_LEN:
 # description entries per source (x, gamma, beta, film, add, channels).
 PADR, AROWS, STAGES, MAXK, MIN_BLOCKS = 2, 34, 3, 5, 2
-DESC_LEN, SRC_LEN = 40, 6
+DESC_LEN, SRC_LEN = 48, 6
 FIELDS = [
     "W",
     "BIAS",
@@ -232,6 +232,8 @@ FIELDS = [
 ]
 D = {name: 2 * SRC_LEN + i for i, name in enumerate(FIELDS)}  # the D_* indices of unet_kernels.cu
 D["PHASES"], D["NPHASES"], D["SCALE"] = D["OFFSETS"] + MAXK, D["OFFSETS"] + 2 * MAXK, D["OFFSETS"] + 2 * MAXK + 1
+# A second convolution of the same input in the same launch (residual_groups): its column tiles start at NX0.
+D.update({name: D["SCALE"] + 1 + i for i, name in enumerate(["NX0", "W2", "BIAS2", "SCALE2", "OUT2", "COUT2"])})
 assert max(D.values()) < DESC_LEN
 
 
@@ -275,6 +277,25 @@ def k_slice_for(launch: Launch, target_blocks: int, max_warps: int = 8) -> int:
     n_tiles = round_up(launch.c_out, 16) // (16 * warps_for(launch.c_out, max_warps))
     options = [k for k in range(16, 513, 16) if all(w % k == 0 for w in widths)]
     return min(options, key=lambda k: abs(np.log(n_tiles * sum(widths) / k / target_blocks)))
+
+
+def residual_groups(plan: list[Launch]) -> list[tuple[int, ...]]:
+    """The plan's launches grouped as CudaStep(merge_residuals=True) runs them: each residual block's 1x1
+    residual convolution joins its block's first convolution, whose input it reads (the built input is the block's
+    x_in), so one launch computes both; every other launch alone. Plan indices, in launch order."""
+    first = {}  # block name -> (index of its first convolution, the buffer its input is stored in)
+    for i, launch in enumerate(plan):
+        if launch.param.endswith("/block0/Conv1d_0"):
+            plain = len(launch.sources) == 1 and launch.sources[0] == Source(launch.sources[0].buffer, launch.c_in)
+            first[launch.param.rsplit("/", 2)[0]] = i, launch.sources[0].buffer if plain else launch.save
+    joined = {}  # first convolution's index -> its residual convolution's
+    for i, launch in enumerate(plan):
+        block = launch.param.removesuffix("/residual_conv")
+        if block != launch.param and block in first:
+            j, x_in = first[block]
+            if launch.sources == (Source(x_in, launch.c_in),) and plan[j].c_out == launch.c_out:
+                joined[j] = i
+    return [(i, joined[i]) if i in joined else (i,) for i in range(len(plan)) if i not in joined.values()]
 
 
 def pack_tiles(kernel: np.ndarray, n_tile: int) -> np.ndarray:
@@ -323,6 +344,10 @@ class CudaStep:
     min_blocks: 8-warp blocks an SM that the kernels' registers must allow (unet_kernels.cu's MIN_BLOCKS).
     cu_path: another version of unet_kernels.cu to build (benchmarks' A/B timings in one process), or None.
     skip: profiling only (wrong outputs): the SKIP bits of unet_kernels.cu, parts of every launch left out.
+    merge_residuals: each residual 1x1 convolution computed by its block's first launch (residual_groups), so a
+    step of the two-view U-Net has 30 convolution launches instead of 35.
+    ``groups`` lists each launch's plan indices; ``grids`` each launch's (kind, grid, shared bytes, k_slice, weight
+    bytes).
     """
 
     def __init__(
@@ -338,6 +363,7 @@ class CudaStep:
         min_blocks: int = MIN_BLOCKS,
         skip: int = 0,
         cu_path: str | None = None,
+        merge_residuals: bool = True,
     ):
         import cupy as cp
         import ml_dtypes
@@ -374,7 +400,7 @@ class CudaStep:
             column = self.film_columns[name]
             self.film_arena[:, column : column + width] = cp.asarray(films[name], cp.float32)
         self.ddim = None if ddim is None else f32(ddim)
-        self.weights, self.grids, self.norms = [], [], {}  # per launch: (kernel, bias, scale); its grid and size
+        self.weights, launch_grids, self.norms = [], [], {}  # per plan launch: (kernel, bias, scale); its grid
         for launch in plan:
             p = lookup(params, launch.param)
             kernel = np.asarray(p["kernel"])
@@ -392,13 +418,26 @@ class CudaStep:
             self.weights.append((cp.asarray(tiles), f32(p["bias"]), f32(p["kernel_scale"]) if int8 else None))
             k_slice = k_slice_for(launch, target_blocks, max_warps)
             grid = (padded.shape[2] // (16 * nw), padded.shape[1] // k_slice)
-            self.grids.append(
+            launch_grids.append(
                 ((nw, int8), grid, smem_bytes(nw, k_slice, int8, stages), k_slice, kernel.size * tiles.itemsize)
             )
             for src in launch.sources:
                 if src.norm:
                     norm = lookup(params, src.norm)
                     self.norms[src.norm] = (f32(norm["scale"]), f32(norm["bias"]))
+        groups = residual_groups(plan) if merge_residuals else [(i,) for i in range(len(plan))]
+        self.groups = []
+        for group in groups:  # a residual convolution joins only a launch of its own kernel (warps, format)
+            if all(launch_grids[r][0] == launch_grids[group[0]][0] for r in group[1:]):
+                self.groups.append(group)
+            else:
+                self.groups += [(r,) for r in group]
+        self.grids = []
+        for group in self.groups:
+            kind, (gx, gy), smem, k_slice, nbytes = launch_grids[group[0]]
+            gx += sum(launch_grids[r][1][0] for r in group[1:])  # the second convolution's column tiles
+            self.grids.append((kind, (gx, gy), smem, k_slice, nbytes + sum(launch_grids[r][4] for r in group[1:])))
+        self._first_tiles = [launch_grids[g[0]][1][0] for g in self.groups]
         steps = range(len(self.film_arena))
         self.desc = cp.asarray(np.stack([self._descriptions(step) for step in steps]))  # (S, launches, DESC_LEN)
         for kern in self.kernels.values():
@@ -408,7 +447,8 @@ class CudaStep:
         """(launches, DESC_LEN) int64: the description rows of denoising step ``step`` (its row of FiLMs)."""
         ptr = lambda a: 0 if a is None else a.data.ptr
         rows = []
-        for launch, (w, bias, scale), (_, _, _, k_slice, _) in zip(self.plan, self.weights, self.grids):
+        for group, (_, _, _, k_slice, _), nx0 in zip(self.groups, self.grids, self._first_tiles):
+            launch, (w, bias, scale) = self.plan[group[0]], self.weights[group[0]]
             chunks, k = w.shape[1:3]  # pack_tiles and pack_fragments: (C_out / N_t, C_in / 16, k, ...)
             d = np.zeros(DESC_LEN, np.int64)
             for i, s in enumerate(launch.sources):
@@ -430,6 +470,11 @@ class CudaStep:
             d[D["OFFSETS"] : D["OFFSETS"] + k] = launch.offsets
             d[D["PHASES"] : D["PHASES"] + k] = launch.phases
             d[D["NPHASES"]] = max(launch.phases) + 1
+            d[D["NX0"]] = nx0
+            for r in group[1:]:  # the residual convolution (at most one), from column tile nx0 on
+                (w2, bias2, scale2), second = self.weights[r], self.plan[r]
+                d[D["W2"]], d[D["BIAS2"]], d[D["SCALE2"]] = ptr(w2), ptr(bias2), ptr(scale2)
+                d[D["OUT2"]], d[D["COUT2"]] = ptr(self.buffers[second.out]), second.c_out
             rows.append(d)
         return np.stack(rows)
 
@@ -516,16 +561,17 @@ class CudaSampler:
     kernel_scale); film_widths: {block: 2 C} in the column order of the films given to __call__; ddim: (S, 5)
     ddim_coefficients; sample_shape: (Tp, Da); target_blocks: grid size to aim each launch at (k_slice_for);
     pdl: programmatic dependent launches between the graph's kernels (on an H200 they took back ~45 of the ~55
-    us a step that dependent launches cost; benchmarks/NOTES.md, session 35).
+    us a step that dependent launches cost; benchmarks/NOTES.md, session 35); merge_residuals: as CudaStep's.
     """
 
     def __init__(self, plan, params, film_widths: dict, ddim: np.ndarray, sample_shape, target_blocks: int = 264,
-                 pdl: bool = True):  # fmt: skip
+                 pdl: bool = True, merge_residuals: bool = True):  # fmt: skip
         import cupy as cp
 
         self.cp = cp
         films = {name: np.zeros((len(ddim), width), np.float32) for name, width in film_widths.items()}
-        self.step = CudaStep(plan, params, films, np.zeros(sample_shape, np.float32), target_blocks, ddim=ddim)
+        self.step = CudaStep(plan, params, films, np.zeros(sample_shape, np.float32), target_blocks, ddim=ddim,
+                             merge_residuals=merge_residuals)  # fmt: skip
         self.stream = cp.cuda.Stream(non_blocking=True)
         with self.stream:
             self.stream.begin_capture()

@@ -57,6 +57,19 @@ def test_k_slices_divide_every_source():
             assert all(unet_kernels.round_up(s.channels, 16) % k == 0 for s in launch.sources)
 
 
+def test_residual_groups_join_each_residual_conv_to_its_blocks_first_conv():
+    """The two-view U-Net's 5 residual 1x1 convolutions (the blocks whose channels change) each join the launch of
+    their block's first convolution, which builds the same input: 35 convolutions in 30 launches, in plan order."""
+    plan = unet_kernels.unet_plan((512, 1024, 2048), 10)
+    groups = unet_kernels.residual_groups(plan)
+    assert len(plan) == 35 and len(groups) == 30
+    pairs = [tuple(plan[i].param for i in g) for g in groups if len(g) == 2]
+    blocks = ["down0_res0", "down1_res0", "down2_res0", "up0_res0", "up1_res0"]
+    assert pairs == [(f"{b}/block0/Conv1d_0", f"{b}/residual_conv") for b in blocks]
+    assert [g[0] for g in groups] == sorted(g[0] for g in groups)
+    assert sorted(i for g in groups for i in g) == list(range(35))
+
+
 def test_packed_tiles_put_each_blocks_chunk_in_one_contiguous_range():
     """Element (j, c, n) of a (k, C_in, C_out) kernel lands at flat index
     ((n // N_t * C_in / 16 + c // 16) * k + j) * 16 * N_t + (c % 16) * N_t + n % N_t, as unet_kernels.cu reads it."""

@@ -53,16 +53,21 @@ def _unet(down_dims, n_steps: int):
     return params, {k: np.asarray(v) for k, v in films.items()}, np.asarray(sample[0])
 
 
-@pytest.mark.parametrize("max_warps", unet_kernels.WARPS)
-def test_bf16_step_split_k_matches_the_plan(max_warps):
+@pytest.mark.parametrize("max_warps, merge", [(1, False), (8, True)])
+def test_bf16_step_split_k_matches_the_plan(max_warps, merge):
     """(128, 256) channels: the 128+ channel launches in 8-warp blocks, or in 1-warp blocks (16 channels a block,
-    XLA's batch-1 GEMM shape); input channels split over up to 8 blocks, two GroupNorm groups a slice."""
+    XLA's batch-1 GEMM shape); input channels split over up to 8 blocks, two GroupNorm groups a slice; the three
+    residual 1x1 convolutions in their blocks' first launches (merge) or in launches of their own."""
     params, films, sample = _unet((128, 256), 1)
     plan = unet_kernels.unet_plan((128, 256), 10)
     step = unet_kernels.CudaStep(
-        plan, jax.tree.map(np.asarray, params), films, sample, target_blocks=64 // max_warps, max_warps=max_warps
-    )
+        plan, jax.tree.map(np.asarray, params), films, sample, target_blocks=64 // max_warps, max_warps=max_warps,
+        merge_residuals=merge,
+    )  # fmt: skip
     assert {g[0][0] for g in step.grids} == {1, max_warps} and max(g[1][1] for g in step.grids) == 8
+    residuals = [i for i, l in enumerate(plan) if l.param.endswith("residual_conv")]
+    assert len(residuals) == 3 and len(step.grids) == len(plan) - 3 * merge
+    assert sorted(i for g in step.groups for i in g) == list(range(len(plan)))
     step.run()
     rounded = jax.tree.map(
         lambda v: np.asarray(v.astype(jnp.bfloat16).astype(jnp.float32)) if v.ndim == 3 else v, params
@@ -85,6 +90,7 @@ def test_int8_ddim_steps_match_the_plan_with_dequantized_kernels():
     plan = unet_kernels.unet_plan((32, 128), 10)
     step = unet_kernels.CudaStep(plan, quantized, films, sample, target_blocks=4, ddim=coef)
     assert {kind for kind, *_ in step.grids} == {(1, True), (8, True)}
+    assert [len(g) for g in step.groups].count(2) == 3  # each residual convolution with its block's first
     exact = jax.tree.map(np.asarray, unet_cuda.dequantized(quantized))
     x = sample.astype(np.float64)
     for i, c in enumerate(coef):

@@ -4,8 +4,8 @@
 #     weight packs none and all (session 44's first call, the command-buffer log and the rows without command
 #     buffers, is `git show b34d454:benchmarks/gpu/kernel_call.sh`).
 #   part 2 (~6 min): infer_latency.py, int8, both camera sizes, 300 calls a row, xla against unet_kernels with the
-#     observations as one buffer or the fixed buffer, weight packs none and all, merged into deploy_latency.json
-#     ($OUT/deploy_latency.json replaces benchmarks/results/'s).
+#     observations as one buffer or the fixed buffer (OBS), weight packs none and all (PACKS), merged into
+#     deploy_latency.json ($OUT/deploy_latency.json replaces benchmarks/results/'s).
 # Usage: bash benchmarks/gpu/kernel_call.sh 1|2 SHA
 PART=$1; SHA=$2
 [[ $PART =~ ^[12]$ && $SHA =~ ^[0-9a-f]{7,40}$ ]] || { echo "usage: kernel_call.sh 1|2 SHA (got '$PART' '$SHA')"; exit 2; }
@@ -18,8 +18,8 @@ if [ "$PART" = 1 ]; then
     --packs=none,all --commit=$SHA --out=$OUT/kernel_call_timeline.json 2>&1 | quiet
 else
   timeout 400 python benchmarks/infer_latency.py --samplers=ddim16 --dtypes=bfloat16 --sizes=96x96,240x320 \
-    --calls=300 --throughput_batch=0 --quantize=int8 --backends=xla,unet_kernels --obs_transfers=buffer,fixed_buffer \
-    --packs=none,all --commit=$SHA --out=$OUT/lat_kernels.json \
+    --calls=300 --throughput_batch=0 --quantize=int8 --backends=xla,unet_kernels --obs_transfers=${OBS:-buffer,fixed_buffer} \
+    --packs=${PACKS:-none,all} --commit=$SHA --out=$OUT/lat_kernels.json \
     --merge_into=benchmarks/results/deploy_latency.json:$OUT/deploy_latency.json 2>&1 | grep "p50 \|Error" | cut -c1-260
 fi
 echo "done at $SECONDS s"
