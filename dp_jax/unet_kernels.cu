@@ -8,7 +8,8 @@
 // tap by tap with the streamed (k, 16, 16 * NW) weight tiles: warp w owns 16 output channels (bf16 weights through
 // WMMA on a bf16 slice; int8 weights, stored biased by 128, through mma.m16n8k16 on an f16 slice, each lane reading
 // its own B fragments from the staged tile and widening them to f16 in registers). Partial sums go to the output
-// with atomicAdd (the output is zeroed before the step); the first split adds the bias.
+// with atomicAdd (the output is zeroed before the step); the first split adds the bias. A launch may carry a
+// second convolution of the same input (a residual block's 1x1 residual one): its column tiles follow the first's.
 //
 // The layer's description is a row of int64 (the D_* indices) so that the host needs no struct layout.
 #include <cuda_bf16.h>
