@@ -345,7 +345,8 @@ class CudaStep:
     cu_path: another version of unet_kernels.cu to build (benchmarks' A/B timings in one process), or None.
     skip: profiling only (wrong outputs): the SKIP bits of unet_kernels.cu, parts of every launch left out.
     merge_residuals: each residual 1x1 convolution computed by its block's first launch (residual_groups), so a
-    step of the two-view U-Net has 30 convolution launches instead of 35.
+    step of the two-view U-Net has 30 convolution launches instead of 35. Built in session 44 and not yet timed on a
+    card (predicted ~4 us a step per launch saved), so off by default (benchmarks/GPU.md, next runs, item 0).
     ``groups`` lists each launch's plan indices; ``grids`` each launch's (kind, grid, shared bytes, k_slice, weight
     bytes).
     """
@@ -363,7 +364,7 @@ class CudaStep:
         min_blocks: int = MIN_BLOCKS,
         skip: int = 0,
         cu_path: str | None = None,
-        merge_residuals: bool = True,
+        merge_residuals: bool = False,
     ):
         import cupy as cp
         import ml_dtypes
@@ -565,7 +566,7 @@ class CudaSampler:
     """
 
     def __init__(self, plan, params, film_widths: dict, ddim: np.ndarray, sample_shape, target_blocks: int = 264,
-                 pdl: bool = True, merge_residuals: bool = True):  # fmt: skip
+                 pdl: bool = True, merge_residuals: bool = False):  # fmt: skip
         import cupy as cp
 
         self.cp = cp

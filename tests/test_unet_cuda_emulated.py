@@ -88,7 +88,7 @@ def test_int8_ddim_steps_match_the_plan_with_dequantized_kernels():
     quantized = jax.tree.map(np.asarray, int8_conv_kernels(params))
     coef = np.array([[1.3, 0.6, 0.9, 0.4, 1.0], [1.1, 0.4, 1.0, 0.0, 0.0]], np.float32)
     plan = unet_kernels.unet_plan((32, 128), 10)
-    step = unet_kernels.CudaStep(plan, quantized, films, sample, target_blocks=4, ddim=coef)
+    step = unet_kernels.CudaStep(plan, quantized, films, sample, target_blocks=4, ddim=coef, merge_residuals=True)
     assert {kind for kind, *_ in step.grids} == {(1, True), (8, True)}
     assert [len(g) for g in step.groups].count(2) == 3  # each residual convolution with its block's first
     exact = jax.tree.map(np.asarray, unet_cuda.dequantized(quantized))

@@ -5,8 +5,8 @@
 # (session 35's probe; PROBE=0 skips it). Env: FORMATS (bf16,int8), STAGES (3), WARPS (8; 8,1 for both block shapes),
 # XLA_IMPLS (im2col,shift_add), QUANTIZE (none,int8), SKIPS (SKIP masks to time the fastest row with, e.g. 1,2,4,7),
 # MIN_BLOCKS (2; 8-warp blocks an SM the registers must allow, e.g. 2,3,4), SOURCES (unet_kernels.cu versions to
-# time in turn, e.g. a carried .ab/base.cu and dp_jax/unet_kernels.cu), MERGE (1; 0,1 times the residual 1x1
-# convolutions in launches of their own and merged into their blocks' first launches),
+# time in turn, e.g. a carried .ab/base.cu and dp_jax/unet_kernels.cu), MERGE (0,1: the residual 1x1 convolutions
+# in launches of their own, and merged into their blocks' first launches; 0 or 1 for one),
 # LATENCY (0 skips the infer_latency part).
 # A format that fails is checked again under compute-sanitizer (--check_only, JAX on the CPU).
 # Carry: .whl_min. PROBE=0 skips the probe. Usage: bash benchmarks/gpu/unet_cuda.sh SHA [TARGETS]   (TARGETS: blocks per launch, default 132,264,528)
@@ -16,7 +16,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
   && export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 || exit
 nvidia-smi --query-gpu=name,clocks.max.sm,clocks.max.mem --format=csv,noheader
 timeout 300 python benchmarks/unet_cuda.py --targets=${2:-132,264,528} --formats=${FORMATS:-bf16,int8} \
-  --stages=${STAGES:-3} --warps=${WARPS:-8} --min_blocks=${MIN_BLOCKS:-2} --merge_residuals=${MERGE:-1} --sources=${SOURCES:-} --xla_impls=${XLA_IMPLS:-im2col,shift_add} --skips=${SKIPS:-} --commit=$SHA --out=$OUT/unet_cuda.json 2>&1 \
+  --stages=${STAGES:-3} --warps=${WARPS:-8} --min_blocks=${MIN_BLOCKS:-2} --merge_residuals=${MERGE:-0,1} --sources=${SOURCES:-} --xla_impls=${XLA_IMPLS:-im2col,shift_add} --skips=${SKIPS:-} --commit=$SHA --out=$OUT/unet_cuda.json 2>&1 \
   | grep -v "^ *$" | tail -150
 if ! grep -q '"cuda"' $OUT/unet_cuda.json 2>/dev/null || grep -q '"error"' $OUT/unet_cuda.json; then
   echo "=== a format failed: its check under compute-sanitizer (memcheck) at $SECONDS s"
