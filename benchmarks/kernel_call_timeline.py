@@ -16,11 +16,14 @@ prelude on the GPU), the sampler's CUDA graph launched, x_0 back to the host. Pe
 ``--inputs`` picks how the prelude gets its observation buffer: ``numpy`` (the runtime's default: a host buffer
 that PjRt copies to a new device buffer each call), ``fixed_buffer`` (the runtime's ``obs_transfer="fixed_buffer"``:
 the same JAX array every call, its memory written in place by CuPy), ``device_premade`` (a new device buffer each
-call, all of them made before the first: none is freed or new when its call starts), ``device_fresh`` (copied to a new device buffer before the call
-starts: the copy's cost leaves the figures, the new address stays) and ``device_same`` (one device buffer made once:
+call, all of them made before the first: none is freed or new when its call starts), ``device_fresh`` (copied to a
+new device buffer before the call starts: the copy's cost leaves the figures, the new address stays) and
+``device_same`` (one device buffer made once:
 the same address every call). ``--packs`` times each with the runtime's weight packs (``ExportedPolicy(pack=)``:
-282 or 7 weight arrays a call). XLA re-records a command buffer's commands when a buffer they use moves
-(CommandBufferThunk); run with ``TF_CPP_VMODULE=command_buffer_thunk=3`` to see whether and how long it does.
+282 or 7 weight arrays a call), and ``--batch_views=0,1`` exports the policy twice, its kernel prelude running the two
+views' ResNets one after the other or as one vmapped ResNet (``write_artifact(prelude_batch_views=)``). XLA
+re-records a command buffer's commands when a buffer they use moves (CommandBufferThunk); run with
+``TF_CPP_VMODULE=command_buffer_thunk=3`` to see whether and how long it does.
 Per pack and runtime obs_transfer ("buffer", "fixed_buffer") the rows also have ``prelude_alone`` (the prelude
 waited on) and ``runtime_call`` (``ExportedPolicy.__call__``); ``tiny_call`` is a jitted ``x + 1`` on a device
 scalar: the host's floor for one XLA call.
@@ -50,6 +53,11 @@ _QUANTIZE = flags.DEFINE_enum("quantize", "int8", ["none", "int8"], "The U-Net's
 _INPUTS = flags.DEFINE_list("inputs", list(INPUTS), f"How the prelude gets its observations: {', '.join(INPUTS)}.")
 _PACKS = flags.DEFINE_list(
     "packs", ["none"], "Runtime weight packs (dp_jax.runtime.PACKS) to time each input with."
+)
+_BATCH_VIEWS = flags.DEFINE_list(
+    "batch_views",
+    ["0"],
+    "Artifacts: 0 and/or 1 (write_artifact(prelude_batch_views=): one ResNet call, both views).",
 )
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
 _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
@@ -127,38 +135,39 @@ def main(argv):
     obs = random_obs(obs_spec, 1, n_obs, np.random.default_rng(1))
     result = {**train.provenance(_COMMIT.value), "quantize": _QUANTIZE.value, "calls": _CALLS.value, "rows": []}
     with tempfile.TemporaryDirectory() as tmp:
-        out = write_artifact(
-            policy, params, "square", obs_spec, Path(tmp) / "policy", "ddim", 16, ("cuda",), unet_kernels=True,
-            quantize=None if _QUANTIZE.value == "none" else _QUANTIZE.value,
-        )  # fmt: skip
         one = jax.device_put(np.float32(0))
         tiny = jax.jit(lambda x: x + 1)
         result["tiny_call_p50_ms"] = p50_ms(lambda: tiny(one).block_until_ready(), _CALLS.value)
         print(f"tiny call {result['tiny_call_p50_ms']:.3f} ms", flush=True)
         key = np.array([2, 0], np.uint32)
-        for pack in _PACKS.value:
-            policies = {
-                t: ExportedPolicy(out, "unet_kernels", pack=pack, obs_transfer=t)
-                for t in ("buffer", "fixed_buffer")
-            }
-            for transfer, exported in policies.items():
-                row = {"pack": pack, "obs_transfer": transfer}
-                row["prelude_alone"] = p50_ms(lambda e=exported: e.prelude(obs, key), _CALLS.value)
-                row["runtime_call"] = p50_ms(lambda e=exported: e(obs, key), _CALLS.value)
-                result["rows"].append(row)
-                print(f"pack {pack:4s} {transfer:12s} prelude alone {row['prelude_alone']:.3f} ms, runtime call "
-                      f"{row['runtime_call']:.3f} ms", flush=True)  # fmt: skip
-            for inputs in _INPUTS.value:
-                exported = policies["fixed_buffer" if inputs == "fixed_buffer" else "buffer"]
-                row = {"pack": pack, "inputs": inputs, **timeline(exported, obs, inputs, _CALLS.value)}
-                result["rows"].append(row)
-                print(
-                    f"pack {pack:4s} {inputs:14s} "
-                    + ", ".join(f"{k} {v:.3f}" for k, v in row.items() if k not in ("inputs", "pack")),
-                    flush=True,
-                )
-                if _OUT.value:
-                    train.write_json_atomic(Path(_OUT.value), result)
+        for batch_views in map(bool, map(int, _BATCH_VIEWS.value)):
+            out = write_artifact(
+                policy, params, "square", obs_spec, Path(tmp) / f"policy{int(batch_views)}", "ddim", 16, ("cuda",),
+                unet_kernels=True, quantize=None if _QUANTIZE.value == "none" else _QUANTIZE.value,
+                prelude_batch_views=batch_views,
+            )  # fmt: skip
+            for pack in _PACKS.value:
+                policies = {
+                    t: ExportedPolicy(out, "unet_kernels", pack=pack, obs_transfer=t)
+                    for t in ("buffer", "fixed_buffer")
+                }
+                setting = {"batch_views": batch_views, "pack": pack}
+                for transfer, exported in policies.items():
+                    row = {**setting, "obs_transfer": transfer}
+                    row["prelude_alone"] = p50_ms(lambda e=exported: e.prelude(obs, key), _CALLS.value)
+                    row["runtime_call"] = p50_ms(lambda e=exported: e(obs, key), _CALLS.value)
+                    result["rows"].append(row)
+                    print(f"views batched {batch_views:d} pack {pack:4s} {transfer:12s} prelude alone "
+                          f"{row['prelude_alone']:.3f} ms, runtime call {row['runtime_call']:.3f} ms",
+                          flush=True)  # fmt: skip
+                for inputs in _INPUTS.value:
+                    exported = policies["fixed_buffer" if inputs == "fixed_buffer" else "buffer"]
+                    row = {**setting, "inputs": inputs, **timeline(exported, obs, inputs, _CALLS.value)}
+                    result["rows"].append(row)
+                    phases = ", ".join(f"{k} {v:.3f}" for k, v in row.items() if k not in ("inputs", *setting))
+                    print(f"views batched {batch_views:d} pack {pack:4s} {inputs:14s} {phases}", flush=True)
+                    if _OUT.value:
+                        train.write_json_atomic(Path(_OUT.value), result)
 
 
 if __name__ == "__main__":

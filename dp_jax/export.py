@@ -55,6 +55,7 @@ def export_policy(
     quantize=None,
     unet_kernels=False,
     encoder_conv_impl="im2col",
+    prelude_batch_views=False,
 ):
     """Exports a training run's checkpoint (default: the latest) into out_dir (encoder_conv_impl: see
     write_artifact). Returns out_dir."""
@@ -73,10 +74,32 @@ def film_widths(unet) -> dict[str, int]:
     return dict(sorted((name, 2 * dim) for name, dim in unet.residual_blocks()))
 
 
-def make_prelude(policy, steps: int):
+def encode_views_batched(policy, params, obs: dict) -> jax.Array:
+    """PolicyNet.encode's condition with the camera views' ResNet-18s run as one: the views' weights stacked and
+    the encoder vmapped over them, so that XLA runs each layer once for all views (batched matrix products: the
+    exported two-view prelude compiles to 102 encoder kernels instead of 196 for an H100, counted without a
+    device). obs: normalized {key: (B, To, ...)}, every view of one shape. The same numbers up to rounding."""
+    from dp_jax.models.vision import ResNet18Encoder
+
+    net = policy.net
+    keys = net.image_keys
+    if len({obs[k].shape for k in keys}) != 1:
+        raise ValueError(f"batched views: the views {', '.join(keys)} differ in shape")
+    b, t = obs[keys[0]].shape[:2]
+    encoder = ResNet18Encoder(dtype=net.dtype, norm_impl=net.encoder_norm_impl, conv_impl=net.encoder_conv_impl)
+    stacked = jax.tree.map(lambda *views: jnp.stack(views), *[params[f"encoders_{k}"] for k in keys])
+    images = jnp.stack([obs[k].reshape(b * t, *obs[k].shape[2:]) for k in keys])
+    features = jax.vmap(lambda p, x: encoder.apply({"params": p}, x))(stacked, images)  # (views, B * To, F)
+    parts = [f.reshape(b, t, -1) for f in features] + [obs[k].astype(net.dtype) for k in net.lowdim_keys]
+    cond = jnp.concatenate(parts, axis=-1)
+    return cond.reshape(b, -1) if net.flat_condition else cond
+
+
+def make_prelude(policy, steps: int, batch_views: bool = False):
     """(params, raw obs {key: (1, To, ...)}, key_data (2,) uint32) -> ((S, F) float32 FiLMs of the S DDIM steps in
     sampling order, blocks side by side as film_widths lists them; (Tp, Da) float32 x_T): the part of
-    ``policy.predict_action(params, obs, key, "ddim", steps)`` before its denoising loop, with the same numbers."""
+    ``policy.predict_action(params, obs, key, "ddim", steps)`` before its denoising loop, with the same numbers
+    (batch_views: the views' encoders as one, `encode_views_batched`; the same up to rounding)."""
     from dp_jax.diffusion import inference_timesteps
     from dp_jax.policy import PolicyNet
 
@@ -86,7 +109,10 @@ def make_prelude(policy, steps: int):
 
     def prelude(params, obs, key_data):
         o = policy.normalize_obs({k: obs[k] for k in policy.obs_keys})
-        cond = policy.net.apply({"params": params}, o, method=PolicyNet.encode)
+        if batch_views:
+            cond = encode_views_batched(policy, params, o)
+        else:
+            cond = policy.net.apply({"params": params}, o, method=PolicyNet.encode)
         films = unet.films(params["denoiser"], timesteps, jnp.tile(cond, (steps, 1)))
         key = jax.random.wrap_key_data(key_data)
         x_t = jax.random.normal(jax.random.split(key)[0], (1, policy.horizon, policy.action_dim), jnp.float32)
@@ -138,6 +164,7 @@ def write_artifact(
     quantize=None,
     unet_kernels=False,
     encoder_conv_impl="im2col",
+    prelude_batch_views=False,
 ):
     """Writes the artifact of (policy, params) into out_dir (atomically: a temporary directory renamed when
     complete). obs_spec: {name: (per-frame shape, dtype name)} in policy.obs_keys order; source: where the
@@ -147,7 +174,8 @@ def write_artifact(
     convolutions (`dp_jax.models.vision.CONV_IMPLS`, the same parameters; None: as the policy trained). The default
     "im2col" leaves XLA no convolution op, so on a GPU the encoders run as one command buffer instead of ~150
     launches: an H100's batch-1 DDIM-1 call of the two-view policy took 3.57 ms against 6.01 (benchmarks/NOTES.md,
-    session 40). Returns out_dir."""
+    session 40). prelude_batch_views: the kernel prelude runs the camera views' encoders as one
+    (`encode_views_batched`; an experiment, not yet timed on a card). Returns out_dir."""
     if encoder_conv_impl is not None:
         if encoder_conv_impl not in ENCODER_CONV_IMPLS:
             raise ValueError(
@@ -188,7 +216,8 @@ def write_artifact(
     exported = jax.export.export(jax.jit(infer), platforms=tuple(platforms))(weight_specs, *obs_specs, key_spec)
     files = {"policy.jaxexport": exported.serialize()}
     if unet_kernels:
-        prelude = make_prelude(policy, steps)
+        prelude = make_prelude(policy, steps, prelude_batch_views)
+        kernels["prelude_batch_views"] = bool(prelude_batch_views)
 
         def kernel_prelude(flat_weights, *obs_and_key):
             *obs, key_data = obs_and_key

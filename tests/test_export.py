@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -275,3 +276,32 @@ def test_int8_export_refuses_a_transformer_denoiser(tmp_path):
     with pytest.raises(ValueError, match="not a U-Net"):
         write_artifact(policy, {}, "pusht", {"obs": ((20,), "float32")}, tmp_path / "p", quantize="int8")
     assert not (tmp_path / "p").exists()
+
+
+def test_kernel_prelude_with_batched_views_gives_the_per_view_condition_and_films():
+    """encode_views_batched runs two views' ResNets as one vmapped ResNet over their stacked weights: the same
+    condition as PolicyNet.encode (one ResNet call a view), and so the same prelude FiLMs and x_T, in float32."""
+    from dp_jax import normalizer
+    from dp_jax.export import encode_views_batched, make_prelude
+    from dp_jax.policy import DiffusionPolicy, PolicyNet
+
+    config = pusht.get_config("smoke_image")
+    config.policy.image_keys, config.policy.crop_shape = ("left", "right"), (32, 32)
+    stats = {k: normalizer.fit_limits(np.array([[0.0, 0.0], [512.0, 512.0]])) for k in ("agent_pos", "action")}
+    policy = DiffusionPolicy.from_config(config, stats, action_dim=2)
+    rng = np.random.default_rng(5)
+    obs = {k: jnp.asarray(rng.integers(0, 256, (1, 2, 40, 40, 3)), jnp.uint8) for k in ("left", "right")}
+    obs["agent_pos"] = jnp.asarray(rng.uniform(0, 512, (1, 2, 2)), jnp.float32)
+    params = policy.init(jax.random.PRNGKey(0), obs)
+    o = policy.normalize_obs(obs)
+    want = policy.net.apply({"params": params}, o, method=PolicyNet.encode)
+    got = encode_views_batched(policy, params, o)
+    assert got.shape == want.shape == (1, 2 * (2 * 64 + 2))
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    assert float(jnp.abs(want[:, :64] - want[:, 64:128]).max()) > 1e-2  # the views' own weights and images
+    key = np.array([3, 1], np.uint32)
+    (films, x_t), (films_b, x_t_b) = (make_prelude(policy, 4, b)(params, obs, key) for b in (False, True))
+    np.testing.assert_allclose(films_b, films, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(x_t_b, x_t)
+    with pytest.raises(ValueError, match="the views left, right differ in shape"):
+        encode_views_batched(policy, params, {**o, "right": o["right"][:, :, :16]})
