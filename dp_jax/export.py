@@ -55,7 +55,6 @@ def export_policy(
     quantize=None,
     unet_kernels=False,
     encoder_conv_impl="im2col",
-    prelude_batch_views=False,
 ):
     """Exports a training run's checkpoint (default: the latest) into out_dir (encoder_conv_impl: see
     write_artifact). Returns out_dir."""
