@@ -2,7 +2,7 @@ r"""Kernels XLA emits for an H100, counted on a machine without a GPU (deviceles
 
   python3 -m venv /tmp/cudavenv && /tmp/cudavenv/bin/pip install -e ".[cuda]" h5py   # tested: jax[cuda12]==0.10.2
   /tmp/cudavenv/bin/python benchmarks/gpu_kernel_count.py --dataset_dir=.carry --variants=keypoint,image,two_view \
-      [--nodenoise] [--policy_call] [--out=benchmarks/results/gpu_kernel_counts.json]
+      [--nodenoise] [--policy_call] [--kernel_prelude] [--out=benchmarks/results/gpu_kernel_counts.json]
 
 The CUDA plugin goes in its own virtual environment: no GPU or driver is needed to compile, but in the dev
 environment it would make every JAX process probe for a GPU. At small batch a step's time on the GPU follows its
@@ -12,9 +12,10 @@ for an H100 described by TARGET_CONFIG and counts the kernels in the optimized H
 (cuBLAS, cuDNN) and copy outside fused computations, loop bodies counted once. Two last rows count one denoising
 step of the two-view image U-Net at batch 1 (every FiLM precomputed, as the exported policy runs it), with bf16
 and with int8 conv kernels (--nodenoise skips both); --policy_call adds the policy's whole batch-1 call as
-`dp_jax.export` exports it (encoders, FiLMs, the sampler loop's body once). Without a device there is no
-autotuning, so GEMM tilings (split-K or not) are XLA's defaults: one denoising step counted 131 kernels here and ~133
-in an H100 trace.
+`dp_jax.export` exports it (encoders, FiLMs, the sampler loop's body once); --kernel_prelude adds the CUDA-kernel
+backend's prelude with the views' ResNets one after the other and batched (`write_artifact(prelude_batch_views=)`).
+Without a device there is no autotuning, so GEMM tilings (split-K or not) are XLA's defaults: one denoising step
+counted 131 kernels here and ~133 in an H100 trace.
 
 Each row also carries a model of the step's time on an H100 (trace_summary.kernel_model): every launch takes the
 longest of its bytes at the copy bandwidth, its dot FLOPs at the bf16 matrix rate and a fixed cost per launch
@@ -46,6 +47,7 @@ from two_view_policy import two_view_policy
 
 from configs import square
 from dp_jax import datasets, train, training
+from dp_jax.export import make_prelude
 from dp_jax.models.unet1d import ConditionalUnet1D, int8_conv_kernels
 from dp_jax.policy import DiffusionPolicy
 
@@ -54,6 +56,11 @@ _DENOISE = flags.DEFINE_bool(
 )
 _POLICY_CALL = flags.DEFINE_bool(
     "policy_call", False, "Also count the whole batch-1 call of the two-view bf16 DDIM-16 policy."
+)
+_KERNEL_PRELUDE = flags.DEFINE_bool(
+    "kernel_prelude",
+    False,
+    "Also count the two-view policy's CUDA-kernel prelude, views one at a time and batched.",
 )
 
 # An H100 SXM as XLA's GPU compiler sees it (stream_executor GpuTargetConfig, text format).
@@ -152,6 +159,22 @@ def policy_call_hlo(mesh) -> str:
     return call.lower(*on_mesh((params, obs, key), mesh)).compile().as_text()
 
 
+def kernel_prelude_hlo(mesh, batch_views: bool) -> str:
+    """The two-view 96x96 bf16 DDIM-16 policy's kernel prelude (encoders, every step's FiLM, x_T) as
+    ``dp_jax.export`` writes it with ``unet_kernels``: the views' ResNets one after the other or as one vmapped
+    ResNet (``prelude_batch_views``)."""
+    p = two_view_policy_config()
+    policy, obs_spec, n_obs = two_view_policy(
+        (96, 96), "bfloat16", p.unet.conv_impl, p.unet.norm_impl, None, "im2col"
+    )
+    obs = {k: jax.ShapeDtypeStruct((1, n_obs, *s), d) for k, (s, d) in obs_spec.items()}
+    params = jax.eval_shape(policy.init, jax.random.PRNGKey(0), obs)
+    params = jax.tree.map(lambda p: jax.ShapeDtypeStruct(p.shape, jnp.bfloat16), params)  # as exported
+    prelude = make_prelude(policy, 16, batch_views)
+    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    return jax.jit(prelude).lower(*on_mesh((params, obs, key), mesh)).compile().as_text()
+
+
 def row(what: str, dtype: str, hlo: str) -> dict:
     return {"what": what, "dtype": dtype, **kernel_model(hlo)}
 
@@ -176,6 +199,11 @@ def main(argv):
     if _POLICY_CALL.value:
         rows.append(row("policy call two_view b=1", "bfloat16", policy_call_hlo(mesh)))
         print_row(rows[-1])
+    if _KERNEL_PRELUDE.value:
+        for batch_views in (False, True):
+            rows.append(row(f"kernel prelude b=1{' batched' if batch_views else ''}", "bfloat16",
+                            kernel_prelude_hlo(mesh, batch_views)))  # fmt: skip
+            print_row(rows[-1])
     if _DENOISE.value:
         rows.append(row("denoise step two_view b=1", "bfloat16", denoise_step_hlo(mesh)))
         print_row(rows[-1])

@@ -76,8 +76,9 @@ def film_widths(unet) -> dict[str, int]:
 def encode_views_batched(policy, params, obs: dict) -> jax.Array:
     """PolicyNet.encode's condition with the camera views' ResNet-18s run as one: the views' weights stacked and
     the encoder vmapped over them, so that XLA runs each layer once for all views (batched matrix products: the
-    exported two-view prelude compiles to 102 encoder kernels instead of 196 for an H100, counted without a
-    device). obs: normalized {key: (B, To, ...)}, every view of one shape. The same numbers up to rounding."""
+    two-view kernel prelude compiles to 136 kernels instead of 206 for an H100, counted without a device;
+    benchmarks/gpu_kernel_count.py --kernel_prelude). obs: normalized {key: (B, To, ...)}, every view of one shape.
+    The same numbers up to rounding."""
     from dp_jax.models.vision import ResNet18Encoder
 
     net = policy.net
