@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax
 import numpy as np
 from absl import flags
-from two_view_policy import make_policy, random_obs
+from two_view_policy import make_policy, p50_ms, random_obs
 
 from dp_jax import cli, train
 from dp_jax.export import write_artifact
@@ -51,18 +51,6 @@ _OBS_TRANSFER = flags.DEFINE_enum(
 _TOP = flags.DEFINE_integer("top", 40, "Host events kept per setting, the longest first.")
 _OUT = flags.DEFINE_string("out", None, "JSON output path.")
 _COMMIT = flags.DEFINE_string("commit", "unknown", "Git commit of the code that ran.")
-
-
-def p50_ms(fn, calls: int) -> float:
-    """Median wall-clock ms of fn() over `calls` calls, after 5 warm-up calls."""
-    for _ in range(5):
-        fn()
-    ms = np.empty(calls)
-    for i in range(calls):
-        t0 = time.perf_counter()
-        fn()
-        ms[i] = (time.perf_counter() - t0) * 1e3
-    return float(np.median(ms))
 
 
 def phases(exported: ExportedPolicy, obs: dict, key: np.ndarray, calls: int) -> dict:

@@ -1,5 +1,5 @@
 r"""Where the wall time of one batch-1 call on the runtime's "unet_kernels" backend goes (#5): host phases and CUDA
-events on the sampler's stream, for three ways of handing the prelude its observations.
+events on the sampler's stream, for five ways of handing the prelude its observations.
 
   python benchmarks/kernel_call_timeline.py [--calls=200] [--quantize=int8] [--inputs=numpy,fixed_buffer,...]
       [--packs=none,all] [--out=timeline.json] [--commit=SHA]
@@ -18,8 +18,7 @@ that PjRt copies to a new device buffer each call), ``fixed_buffer`` (the runtim
 the same JAX array every call, its memory written in place by CuPy), ``device_premade`` (a new device buffer each
 call, all of them made before the first: none is freed or new when its call starts), ``device_fresh`` (copied to a
 new device buffer before the call starts: the copy's cost leaves the figures, the new address stays) and
-``device_same`` (one device buffer made once:
-the same address every call). ``--packs`` times each with the runtime's weight packs (``ExportedPolicy(pack=)``:
+``device_same`` (one device buffer made once: the same address every call). ``--packs`` times each with the runtime's weight packs (``ExportedPolicy(pack=)``:
 282 or 7 weight arrays a call), and ``--batch_views=0,1`` exports the policy twice, its kernel prelude running the two
 views' ResNets one after the other or as one vmapped ResNet (``write_artifact(prelude_batch_views=)``). XLA
 re-records a command buffer's commands when a buffer they use moves (CommandBufferThunk); run with
@@ -41,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax
 import numpy as np
 from absl import flags
-from two_view_policy import make_policy, random_obs
+from two_view_policy import make_policy, p50_ms, random_obs
 
 from dp_jax import cli, train
 from dp_jax.export import write_artifact
@@ -113,17 +112,6 @@ def timeline(exported: ExportedPolicy, obs: dict, inputs: str, calls: int) -> di
         call(i)
     p50 = np.median([call(i) for i in range(calls)], axis=0)
     return dict(zip(("dispatch", "launched", "call", "inputs_ready", "graph"), map(float, p50)))
-
-
-def p50_ms(fn, calls: int) -> float:
-    for _ in range(5):
-        fn()
-    ms = []
-    for _ in range(calls):
-        t0 = time.perf_counter()
-        fn()
-        ms.append((time.perf_counter() - t0) * 1e3)
-    return float(np.median(ms))
 
 
 def main(argv):

@@ -1,9 +1,12 @@
 """The two-view image CNN policy that the inference figures (#5, #6) are about, with no weights yet: the robomimic
 image CNN of configs/square.py:image (two ResNet-18 views, eef pose + gripper, the 512/1024/2048 U-Net, 10-dim
 actions), and fresh weights and observations for it. Shared by infer_latency.py and call_timeline.py (which time
-it) and gpu_kernel_count.py (which counts its kernels); it defines no flags, so each can import it."""
+it) and gpu_kernel_count.py (which counts its kernels), and p50_ms, the timelines' timer; it defines no flags, so
+each can import it."""
 
 from __future__ import annotations
+
+import time
 
 import jax
 import numpy as np
@@ -64,3 +67,15 @@ def random_obs(obs_spec: dict, batch: int, n_obs_steps: int, rng) -> dict:
         ).astype(d)
         for k, (s, d) in obs_spec.items()
     }
+
+
+def p50_ms(fn, calls: int) -> float:
+    """Median wall-clock ms of fn() over `calls` calls, after 5 warm-up calls."""
+    for _ in range(5):
+        fn()
+    ms = np.empty(calls)
+    for i in range(calls):
+        t0 = time.perf_counter()
+        fn()
+        ms[i] = (time.perf_counter() - t0) * 1e3
+    return float(np.median(ms))

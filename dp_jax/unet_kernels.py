@@ -440,7 +440,6 @@ class CudaStep:
             kind, (gx, gy), smem, k_slice, nbytes = launch_grids[group[0]]
             gx += sum(launch_grids[r][1][0] for r in group[1:])  # the second convolution's column tiles
             self.grids.append((kind, (gx, gy), smem, k_slice, nbytes + sum(launch_grids[r][4] for r in group[1:])))
-        self._first_tiles = [launch_grids[g[0]][1][0] for g in self.groups]
         steps = range(len(self.film_arena))
         self.desc = cp.asarray(np.stack([self._descriptions(step) for step in steps]))  # (S, launches, DESC_LEN)
         for kern in self.kernels.values():
@@ -450,9 +449,9 @@ class CudaStep:
         """(launches, DESC_LEN) int64: the description rows of denoising step ``step`` (its row of FiLMs)."""
         ptr = lambda a: 0 if a is None else a.data.ptr
         rows = []
-        for group, (_, _, _, k_slice, _), nx0 in zip(self.groups, self.grids, self._first_tiles):
+        for group, (_, _, _, k_slice, _) in zip(self.groups, self.grids):
             launch, (w, bias, scale) = self.plan[group[0]], self.weights[group[0]]
-            chunks, k = w.shape[1:3]  # pack_tiles and pack_fragments: (C_out / N_t, C_in / 16, k, ...)
+            nx0, chunks, k = w.shape[:3]  # pack_tiles and pack_fragments: (C_out / N_t, C_in / 16, k, ...)
             d = np.zeros(DESC_LEN, np.int64)
             for i, s in enumerate(launch.sources):
                 gamma, beta = self.norms[s.norm] if s.norm else (None, None)

@@ -1,7 +1,8 @@
-"""A CPU stand-in for the part of CuPy (and cupyx) that dp_jax.unet_kernels and dp_jax.runtime use, so that its kernels (dp_jax/unet_kernels.cu,
-built with g++ against emulation.h) and its host code run in tests: arrays are NumPy arrays whose ``.data.ptr`` is
-their address; a RawKernel is the kernel compiled into a shared library and called through ctypes; a stream runs
-each launch at once, or records it while capturing, and the captured graph replays the launches."""
+"""A CPU stand-in for the part of CuPy (and cupyx) that dp_jax.unet_kernels and dp_jax.runtime use, so that the
+kernels (dp_jax/unet_kernels.cu, built with g++ against emulation.h) and their host code run in tests: arrays are
+NumPy arrays whose ``.data.ptr`` is their address; a RawKernel is the kernel compiled into a shared library and
+called through ctypes; a stream runs each launch at once, or records it while capturing, and the captured graph
+replays the launches."""
 
 from __future__ import annotations
 
@@ -38,11 +39,7 @@ def asarray(a, dtype=None) -> ndarray:
 
 
 def zeros(shape, dtype=np.float64) -> ndarray:
-    """Aligned to 256 bytes, as CuPy's allocations are (JAX views only aligned memory through DLPack)."""
-    n = int(np.prod(shape)) * np.dtype(dtype).itemsize
-    raw = np.zeros(n + 256, np.uint8)
-    start = -raw.ctypes.data % 256
-    return raw[start : start + n].view(dtype).reshape(shape).view(ndarray)
+    return np.zeros(shape, dtype).view(ndarray)
 
 
 def asnumpy(a, stream=None) -> np.ndarray:
