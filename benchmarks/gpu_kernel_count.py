@@ -47,9 +47,10 @@ from two_view_policy import two_view_policy
 
 from configs import square
 from dp_jax import datasets, train, training
-from dp_jax.export import make_prelude
+from dp_jax.export import make_prelude, prelude_weights
 from dp_jax.models.unet1d import ConditionalUnet1D, int8_conv_kernels
 from dp_jax.policy import DiffusionPolicy
+from dp_jax.runtime import packed_weights
 
 _DENOISE = flags.DEFINE_bool(
     "denoise", True, "Also count one batch-1 denoising step of the two-view U-Net (bf16 and int8 kernels)."
@@ -159,10 +160,12 @@ def policy_call_hlo(mesh) -> str:
     return call.lower(*on_mesh((params, obs, key), mesh)).compile().as_text()
 
 
-def kernel_prelude_hlo(mesh, batch_views: bool) -> str:
+def kernel_prelude_hlo(mesh, batch_views: bool, pack: str = "none") -> str:
     """The two-view 96x96 bf16 DDIM-16 policy's kernel prelude (encoders, every step's FiLM, x_T) as
-    ``dp_jax.export`` writes it with ``unet_kernels``: the views' ResNets one after the other or as one vmapped
-    ResNet (``prelude_batch_views``)."""
+    ``dp_jax.export`` writes it with ``unet_kernels``, its weights as ``dp_jax.runtime`` passes them: the views'
+    ResNets one after the other, the weights one array each (pack "none") or one flat buffer per dtype that the call
+    slices (pack "all", the GPU default); or as one vmapped ResNet (``prelude_batch_views``) on the weights
+    `export.prelude_weights` made once (pack not used)."""
     p = two_view_policy_config()
     policy, obs_spec, n_obs = two_view_policy(
         (96, 96), "bfloat16", p.unet.conv_impl, p.unet.norm_impl, None, "im2col"
@@ -170,9 +173,18 @@ def kernel_prelude_hlo(mesh, batch_views: bool) -> str:
     obs = {k: jax.ShapeDtypeStruct((1, n_obs, *s), d) for k, (s, d) in obs_spec.items()}
     params = jax.eval_shape(policy.init, jax.random.PRNGKey(0), obs)
     params = jax.tree.map(lambda p: jax.ShapeDtypeStruct(p.shape, jnp.bfloat16), params)  # as exported
-    prelude = make_prelude(policy, 16, batch_views)
     key = jax.ShapeDtypeStruct((2,), jnp.uint32)
-    return jax.jit(prelude).lower(*on_mesh((params, obs, key), mesh)).compile().as_text()
+    if batch_views:
+        weights = jax.eval_shape(lambda p: prelude_weights(policy, p), params)
+        prelude = make_prelude(policy, 16, params)
+    elif pack == "none":
+        weights, prelude = params, make_prelude(policy, 16)
+    else:
+        leaves, treedef = jax.tree.flatten(params)
+        prelude = lambda flat, obs, key: make_prelude(policy, 16)(jax.tree.unflatten(treedef, flat), obs, key)
+        prelude, others, flats = packed_weights(prelude, leaves, pack)
+        weights = (others, flats)
+    return jax.jit(prelude).lower(*on_mesh((weights, obs, key), mesh)).compile().as_text()
 
 
 def row(what: str, dtype: str, hlo: str) -> dict:
@@ -200,9 +212,9 @@ def main(argv):
         rows.append(row("policy call two_view b=1", "bfloat16", policy_call_hlo(mesh)))
         print_row(rows[-1])
     if _KERNEL_PRELUDE.value:
-        for batch_views in (False, True):
-            rows.append(row(f"kernel prelude b=1{' batched' if batch_views else ''}", "bfloat16",
-                            kernel_prelude_hlo(mesh, batch_views)))  # fmt: skip
+        for batch_views, pack in ((False, "none"), (False, "all"), (True, "none")):
+            what = "kernel prelude b=1 batched" if batch_views else f"kernel prelude b=1 pack {pack}"
+            rows.append(row(what, "bfloat16", kernel_prelude_hlo(mesh, batch_views, pack)))
             print_row(rows[-1])
     if _DENOISE.value:
         rows.append(row("denoise step two_view b=1", "bfloat16", denoise_step_hlo(mesh)))

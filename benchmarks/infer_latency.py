@@ -4,7 +4,8 @@ r"""Batch-1 inference latency of the exported two-view image CNN policy, as a ro
       [--unrolls=1,16] [--quantize=none,int8] [--norm_impls=flax,dot_sums] [--encoder_conv_impls=im2col,xla] \
       [--packs=none,vectors,all] [--obs_transfers=arrays,buffer,pinned_buffer] \
       [--host_outputs=pinned,device] [--throughput_batch=256] [--out=latency.json] \
-      [--commit=SHA]
+      [--backends=xla,unet_kernels] [--kernel_obs_transfers=fixed_buffer] [--prelude_batch_views=0,1] \
+      [--merge_residuals=0,1] [--commit=SHA]
 
 The policy is the robomimic image CNN of configs/square.py:image (two ResNet-18 views with GroupNorm and
 SpatialSoftmax, eef pose + gripper, the 512/1024/2048 U-Net, 10-dim actions) with freshly initialised weights:
@@ -15,7 +16,11 @@ and float32 state in, the (1, Ta, 10) action chunk back on the host. ``--quantiz
 convolution kernels as int8 (``dp_jax.models.unet1d.int8_conv_kernels``). ``--throughput_batch`` also times one call
 at that batch (actions/s, the evaluation setting). ``--backends=xla,unet_kernels`` also exports the DDIM settings
 with ``unet_kernels`` and times `dp_jax.runtime`'s kernel backend on the same artifact, its actions beside the XLA
-function's (max_abs_diff_vs_xla). ``--packs=none,vectors,all`` times each backend with each of the runtime's
+function's (max_abs_diff_vs_xla); ``--kernel_obs_transfers`` gives those rows observation transfers of their own,
+``--prelude_batch_views=0,1`` exports the kernel prelude with the views' ResNets one after the other and as one
+(``write_artifact(prelude_batch_views=)``; the xla rows come from the first artifact, the function being the same)
+and ``--merge_residuals=0,1`` loads the kernel backend both ways (``ExportedPolicy(merge_residuals=)``).
+``--packs=none,vectors,all`` times each backend with each of the runtime's
 weight packings (``ExportedPolicy(pack=)``: fewer arguments a call), ``--obs_transfers=arrays,buffer,pinned_buffer``
 with the observations sent one array at a time, as one buffer or as one buffer in pinned host memory
 (``ExportedPolicy(obs_transfer=)``), ``--host_outputs=pinned,device`` with the actions written to pinned host memory
@@ -75,6 +80,15 @@ _OBS_TRANSFERS = flags.DEFINE_list(
 )
 _HOST_OUTPUTS = flags.DEFINE_list(
     "host_outputs", ["pinned"], "Where the call writes its actions: pinned (host memory, the default), device."
+)
+_KERNEL_OBS_TRANSFERS = flags.DEFINE_list(
+    "kernel_obs_transfers", None, "The unet_kernels rows' observation transfers (default: --obs_transfers)."
+)
+_BATCH_VIEWS = flags.DEFINE_list(
+    "prelude_batch_views", ["0"], "unet_kernels artifacts: write_artifact(prelude_batch_views=) 0 and/or 1."
+)
+_MERGE_RESIDUALS = flags.DEFINE_list(
+    "merge_residuals", ["0"], "unet_kernels rows with ExportedPolicy(merge_residuals=) 0 and/or 1."
 )
 _THROUGHPUT_BATCH = flags.DEFINE_integer("throughput_batch", 256, "Batch of the throughput call; 0 skips it.")
 _TRACE = flags.DEFINE_bool("trace", False, "Profile 3 batch-1 calls per setting; list the top kernels.")
@@ -150,6 +164,8 @@ def summarize(rows: list[dict], platform: str) -> tuple[dict, dict]:
             best[f"{prefix}_{name}_ddim16_obs_transfer"] = r["obs_transfer"]
             best[f"{prefix}_{name}_ddim16_pack"] = r["pack"]
             best[f"{prefix}_{name}_ddim16_host_output"] = r["host_output"]
+            best[f"{prefix}_{name}_ddim16_prelude_batch_views"] = r.get("prelude_batch_views")  # kernel rows'
+            best[f"{prefix}_{name}_ddim16_merge_residuals"] = r.get("merge_residuals")
     result = {
         **train.provenance(_COMMIT.value),
         "platform": platform,
@@ -180,6 +196,66 @@ def write_results(rows: list[dict], platform: str) -> dict:
     return best
 
 
+def runtime_settings(kernels: bool, with_xla: bool) -> list[tuple]:
+    """(backend, pack, obs transfer, host output, merge_residuals) of each row an artifact gets: the xla rows
+    (with_xla) and, where it was exported with unet_kernels, the kernel backend's."""
+    settings = []
+    if with_xla:
+        xla_obs = [t for t in _OBS_TRANSFERS.value if t != "fixed_buffer"]  # the kernels' only
+        settings += [("xla", *s, False) for s in itertools.product(_PACKS.value, xla_obs, _HOST_OUTPUTS.value)]
+    if kernels:
+        merges = [bool(int(m)) for m in _MERGE_RESIDUALS.value]
+        kernel_obs = _KERNEL_OBS_TRANSFERS.value or _OBS_TRANSFERS.value
+        product = itertools.product(_PACKS.value, kernel_obs, _HOST_OUTPUTS.value, merges)
+        settings += [("unet_kernels", *s) for s in product]
+    return settings
+
+
+def time_setting(out: Path, setting: tuple, check: list, obs_spec: dict, n_obs: int, rng) -> tuple[dict, list]:
+    """(the row's runtime fields and timings, the actions for check's (obs, key) pairs) of artifact out loaded
+    with one of runtime_settings' settings."""
+    backend, pack, transfer, host_output, merge = setting
+    exported = ExportedPolicy(
+        out, backend, pack=pack, obs_transfer=transfer, host_output=host_output == "pinned", merge_residuals=merge
+    )
+    actions = [exported(o, k) for o, k in check]
+    ms = time_calls(exported, random_obs(obs_spec, 1, n_obs, rng), _CALLS.value)
+    row = {
+        "backend": backend,
+        "pack": pack,
+        "obs_transfer": transfer,
+        "host_output": host_output,
+        "merge_residuals": merge if backend == "unet_kernels" else None,
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "mean_ms": float(ms.mean()),
+        "calls": _CALLS.value,
+    }
+    if backend == "unet_kernels":
+        row.update(kernel_phases(exported, random_obs(obs_spec, 1, n_obs, rng), _CALLS.value))
+    trace_and_throughput(row, exported, obs_spec, n_obs, rng, backend)
+    return row, actions
+
+
+def print_row(row: dict) -> None:
+    b = row.get("throughput_batch")
+    kernels = row["backend"] == "unet_kernels"
+    print(
+        f"{row['image_size'][0]}x{row['image_size'][1]} {row['compute_dtype']:8s} {row['sampler']}{row['steps']:<3d} "
+        f"unroll {row['unroll']:2d} {row['quantize']:4s} {row['conv_impl']:9s} {row['norm_impl']:8s} "
+        f"resnet {row['encoder_conv_impl']:6s} {row['backend']:12s} pack {row['pack']:7s} "
+        f"obs {row['obs_transfer']:6s} out {row['host_output']:6s}"
+        + (f" batch_views {row['prelude_batch_views']:d} merge {row['merge_residuals']:d}" if kernels else "")
+        + f": p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
+        + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else "")
+        + (f", max |kernels - xla| {row['max_abs_diff_vs_xla']:.3g} (actions spread "
+           f"{row['xla_action_spread']:.3g})" if "max_abs_diff_vs_xla" in row else "")
+        + (f"; prelude p50 {row['prelude_p50_ms']:.2f} ms, sampler graph p50 "
+           f"{row['sampler_p50_ms']:.2f} ms" if "prelude_p50_ms" in row else ""),
+        flush=True,
+    )  # fmt: skip
+
+
 def main(argv):
     del argv
     platform = {"gpu": "cuda"}.get(jax.default_backend(), jax.default_backend())  # jax.export names
@@ -196,74 +272,34 @@ def main(argv):
             ):
                 sampler, steps = setting[:4], int(setting[4:])
                 kernels = "unet_kernels" in _BACKENDS.value and sampler == "ddim"
-                with tempfile.TemporaryDirectory() as tmp:
-                    out = write_artifact(
-                        policy, params, "square", obs_spec, Path(tmp) / "policy", sampler, steps, (platform,),
-                        unroll=unroll, quantize=None if quantize == "none" else quantize, unet_kernels=kernels,
-                        encoder_conv_impl=encoder_conv_impl,
-                    )  # fmt: skip
-                    check = [(random_obs(obs_spec, 1, n_obs, rng), np.array([4, i], np.uint32)) for i in range(4)]
-                    xla_actions = None
-                    backends = [b for b in _BACKENDS.value if b == "xla" or kernels]
-                    settings = itertools.product(backends, _PACKS.value, _OBS_TRANSFERS.value, _HOST_OUTPUTS.value)
-                    for backend, pack, transfer, host_output in settings:
-                        if transfer == "fixed_buffer" and backend != "unet_kernels":
-                            continue  # the kernel backend's only (it copies with CuPy)
-                        exported = ExportedPolicy(
-                            out,
-                            backend,
-                            pack=pack,
-                            obs_transfer=transfer,
-                            host_output=host_output == "pinned",
-                        )
-                        actions = [exported(o, k) for o, k in check] if kernels else None  # to compare backends
-                        ms = time_calls(exported, random_obs(obs_spec, 1, n_obs, rng), _CALLS.value)
-                        row = {
-                            "backend": backend,
-                            "pack": pack,
-                            "obs_transfer": transfer,
-                            "host_output": host_output,
-                            "image_size": list(size),
-                            "crop": list(CROPS[size]),
-                            "views": 2,
-                            "compute_dtype": dtype,
-                            "conv_impl": conv_impl,
-                            "norm_impl": norm_impl,
-                            "encoder_conv_impl": encoder_conv_impl,
-                            "sampler": sampler,
-                            "steps": steps,
-                            "unroll": unroll,
-                            "quantize": quantize,
-                            "n_params": int(n_params),
-                            "p50_ms": float(np.percentile(ms, 50)),
-                            "p99_ms": float(np.percentile(ms, 99)),
-                            "mean_ms": float(ms.mean()),
-                            "calls": _CALLS.value,
-                        }
-                        if backend == "unet_kernels":
-                            row.update(kernel_phases(exported, random_obs(obs_spec, 1, n_obs, rng), _CALLS.value))
-                        if backend == "xla" and xla_actions is None:  # every XLA setting gives the same actions
-                            xla_actions = actions
-                        elif xla_actions is not None:  # the same artifact's actions: kernels against its function
-                            diff = max(np.abs(a - b).max() for a, b in zip(actions, xla_actions))
-                            spread = max(np.abs(b - b.mean()).max() for b in xla_actions)
-                            row.update(max_abs_diff_vs_xla=float(diff), xla_action_spread=float(spread))
-                        trace_and_throughput(row, exported, obs_spec, n_obs, rng, backend)
-                        rows.append(row)
-                        write_results(rows, platform)  # a run cut short keeps its rows
-                        b = row.get("throughput_batch")
-                        print(
-                            f"{size_str} {dtype:8s} {setting:8s} unroll {unroll:2d} {quantize:4s} {conv_impl:9s} "
-                            f"{norm_impl:8s} resnet {encoder_conv_impl:6s} {backend:12s} pack {pack:7s} "
-                            f"obs {transfer:6s} out {host_output:6s}: "
-                            f"p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
-                            + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else "")
-                            + (f", max |kernels - xla| {row['max_abs_diff_vs_xla']:.3g} (actions spread "
-                               f"{row['xla_action_spread']:.3g})" if "max_abs_diff_vs_xla" in row else "")
-                            + (f"; prelude p50 {row['prelude_p50_ms']:.2f} ms, sampler graph p50 "
-                               f"{row['sampler_p50_ms']:.2f} ms" if "prelude_p50_ms" in row else ""),
-                            flush=True,
+                check = [(random_obs(obs_spec, 1, n_obs, rng), np.array([4, i], np.uint32)) for i in range(4)]
+                xla_actions = None  # the XLA function's, the same for every artifact of these weights
+                for batch_views in [bool(int(v)) for v in (_BATCH_VIEWS.value if kernels else ["0"])]:
+                    with tempfile.TemporaryDirectory() as tmp:
+                        out = write_artifact(
+                            policy, params, "square", obs_spec, Path(tmp) / "policy", sampler, steps, (platform,),
+                            unroll=unroll, quantize=None if quantize == "none" else quantize, unet_kernels=kernels,
+                            encoder_conv_impl=encoder_conv_impl, prelude_batch_views=batch_views,
                         )  # fmt: skip
+                        with_xla = xla_actions is None and "xla" in _BACKENDS.value
+                        for runtime in runtime_settings(kernels, with_xla):
+                            row, actions = time_setting(out, runtime, check, obs_spec, n_obs, rng)
+                            if row["backend"] == "xla":
+                                xla_actions = xla_actions or actions
+                            elif xla_actions is not None:  # the same observations' actions: kernels against XLA's
+                                diff = max(np.abs(a - b).max() for a, b in zip(actions, xla_actions))
+                                spread = max(np.abs(b - b.mean()).max() for b in xla_actions)
+                                row.update(max_abs_diff_vs_xla=float(diff), xla_action_spread=float(spread))
+                            row.update(
+                                prelude_batch_views=batch_views if row["backend"] == "unet_kernels" else None,
+                                image_size=list(size), crop=list(CROPS[size]), views=2, compute_dtype=dtype,
+                                conv_impl=conv_impl, norm_impl=norm_impl, encoder_conv_impl=encoder_conv_impl,
+                                sampler=sampler, steps=steps, unroll=unroll, quantize=quantize,
+                                n_params=int(n_params),
+                            )  # fmt: skip
+                            rows.append(row)
+                            write_results(rows, platform)  # a run cut short keeps its rows
+                            print_row(row)
 
     best = write_results(rows, platform)
     print(json.dumps(best, indent=2))

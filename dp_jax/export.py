@@ -73,10 +73,11 @@ def film_widths(unet) -> dict[str, int]:
     return dict(sorted((name, 2 * dim) for name, dim in unet.residual_blocks()))
 
 
-def encode_views_batched(policy, params, obs: dict) -> jax.Array:
-    """PolicyNet.encode's condition with the camera views' ResNet-18s run as one: the views' weights stacked and
-    the encoder vmapped over them, so that XLA runs each layer once for all views (batched matrix products: the
-    two-view kernel prelude compiles to 136 kernels instead of 206 for an H100, counted without a device;
+def encode_views_batched(policy, encoders, obs: dict) -> jax.Array:
+    """PolicyNet.encode's condition with the camera views' ResNet-18s run as one: encoders, the views' encoder
+    parameters stacked on a leading axis (policy.net.image_keys' order; prelude_weights), and the encoder vmapped
+    over them, so that XLA runs each layer once for all views (batched matrix products: the two-view kernel prelude
+    compiles to 137 kernels instead of 238 for an H100 as the runtime passes its weights, counted without a device;
     benchmarks/gpu_kernel_count.py --kernel_prelude). obs: normalized {key: (B, To, ...)}, every view of one shape.
     The same numbers up to rounding."""
     from dp_jax.models.vision import ResNet18Encoder
@@ -87,19 +88,53 @@ def encode_views_batched(policy, params, obs: dict) -> jax.Array:
         raise ValueError(f"batched views: the views {', '.join(keys)} differ in shape")
     b, t = obs[keys[0]].shape[:2]
     encoder = ResNet18Encoder(dtype=net.dtype, norm_impl=net.encoder_norm_impl, conv_impl=net.encoder_conv_impl)
-    stacked = jax.tree.map(lambda *views: jnp.stack(views), *[params[f"encoders_{k}"] for k in keys])
     images = jnp.stack([obs[k].reshape(b * t, *obs[k].shape[2:]) for k in keys])
-    features = jax.vmap(lambda p, x: encoder.apply({"params": p}, x))(stacked, images)  # (views, B * To, F)
+    features = jax.vmap(lambda p, x: encoder.apply({"params": p}, x))(encoders, images)  # (views, B * To, F)
     parts = [f.reshape(b, t, -1) for f in features] + [obs[k].astype(net.dtype) for k in net.lowdim_keys]
     cond = jnp.concatenate(parts, axis=-1)
     return cond.reshape(b, -1) if net.flat_condition else cond
 
 
-def make_prelude(policy, steps: int, batch_views: bool = False):
+def prelude_weights(policy, params) -> list[jax.Array]:
+    """The weights the batched kernel prelude reads, in the shapes it reads them: every kernel (the views' encoder
+    kernels stacked on a leading axis, all residual blocks' cond_encoder kernels side by side as one (dsed + C, F)
+    matrix, the step MLP's kernels), then everything else (biases, norm scales) as one float32 vector. Computed once
+    when the runtime loads the policy (prelude_weights.jaxexport), so that no call stacks, concatenates or slices a
+    matrix: with the runtime's packed weights each call copied every matrix it read out of its flat buffer (238
+    kernels a call instead of 206, counted without a device; benchmarks/NOTES.md, session 45)."""
+    leaves = jax.tree_util.tree_leaves_with_path(_prelude_tree(policy, params))
+    vector = jnp.concatenate([w.astype(jnp.float32).reshape(-1) for path, w in leaves if not _is_matrix(path)])
+    return [w for path, w in leaves if _is_matrix(path)] + [vector]
+
+
+def _is_matrix(path) -> bool:
+    """Whether a leaf of _prelude_tree is a layer's kernel (a matrix product's operand) rather than a vector."""
+    return path[-1].key == "kernel"
+
+
+def _prelude_tree(policy, params) -> dict:
+    """{"encoders": the views' encoder params stacked, "film": {"kernel", "bias"} of every block side by side in
+    film_widths' order, "step": the denoiser's step MLP}."""
+    denoiser = params["denoiser"]
+    names = list(film_widths(policy.net.denoiser))
+    return {
+        "encoders": jax.tree.map(
+            lambda *v: jnp.stack(v), *[params[f"encoders_{k}"] for k in policy.net.image_keys]
+        ),
+        "film": {
+            p: jnp.concatenate([denoiser[n]["cond_encoder"][p] for n in names], -1) for p in ("kernel", "bias")
+        },
+        "step": {n: denoiser[n] for n in ("step_dense0", "step_dense1")},
+    }
+
+
+def make_prelude(policy, steps: int, batched_params=None):
     """(params, raw obs {key: (1, To, ...)}, key_data (2,) uint32) -> ((S, F) float32 FiLMs of the S DDIM steps in
     sampling order, blocks side by side as film_widths lists them; (Tp, Da) float32 x_T): the part of
-    ``policy.predict_action(params, obs, key, "ddim", steps)`` before its denoising loop, with the same numbers
-    (batch_views: the views' encoders as one, `encode_views_batched`; the same up to rounding)."""
+    ``policy.predict_action(params, obs, key, "ddim", steps)`` before its denoising loop, with the same numbers.
+    batched_params: None, or the params (or their jax.ShapeDtypeStructs) for a prelude that takes their
+    prelude_weights list instead of params, runs the views' encoders as one (`encode_views_batched`) and gets the
+    FiLMs from one matrix product; the same numbers up to rounding."""
     from dp_jax.diffusion import inference_timesteps
     from dp_jax.policy import PolicyNet
 
@@ -107,18 +142,42 @@ def make_prelude(policy, steps: int, batch_views: bool = False):
     timesteps = jnp.asarray(inference_timesteps(policy.schedule.num_train_steps, steps))
     names = list(film_widths(unet))
 
+    def x_t(key_data):
+        key = jax.random.split(jax.random.wrap_key_data(key_data))[0]
+        return jax.random.normal(key, (1, policy.horizon, policy.action_dim), jnp.float32)[0]
+
     def prelude(params, obs, key_data):
         o = policy.normalize_obs({k: obs[k] for k in policy.obs_keys})
-        if batch_views:
-            cond = encode_views_batched(policy, params, o)
-        else:
-            cond = policy.net.apply({"params": params}, o, method=PolicyNet.encode)
-        films = unet.films(params["denoiser"], timesteps, jnp.tile(cond, (steps, 1)))
-        key = jax.random.wrap_key_data(key_data)
-        x_t = jax.random.normal(jax.random.split(key)[0], (1, policy.horizon, policy.action_dim), jnp.float32)
-        return jnp.concatenate([films[n].astype(jnp.float32) for n in names], axis=1), x_t[0]
+        cond = jnp.tile(policy.net.apply({"params": params}, o, method=PolicyNet.encode), (steps, 1))
+        films = unet.films(params["denoiser"], timesteps, cond)
+        return jnp.concatenate([films[n].astype(jnp.float32) for n in names], axis=1), x_t(key_data)
 
-    return prelude
+    layout = None if batched_params is None else jax.eval_shape(lambda p: _prelude_tree(policy, p), batched_params)
+
+    def batched_prelude(weights, obs, key_data):
+        tree = _unpack_prelude_weights(layout, weights)
+        o = policy.normalize_obs({k: obs[k] for k in policy.obs_keys})
+        cond = jnp.tile(encode_views_batched(policy, tree["encoders"], o), (steps, 1))
+        film = tree["film"]
+        films = unet.concatenated_films(tree["step"], film["kernel"], film["bias"], timesteps, cond)
+        return films.astype(jnp.float32), x_t(key_data)
+
+    return prelude if batched_params is None else batched_prelude
+
+
+def _unpack_prelude_weights(layout, weights: list) -> dict:
+    """prelude_weights' list back as _prelude_tree's dict (layout: its jax.ShapeDtypeStructs): the matrices as
+    given, the rest sliced from the vector."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(layout)
+    matrices, vector, start, out = iter(weights[:-1]), weights[-1], 0, []
+    for path, leaf in leaves:
+        if _is_matrix(path):
+            out.append(next(matrices))
+        else:
+            size = int(np.prod(leaf.shape))
+            out.append(vector[start : start + size].reshape(leaf.shape).astype(leaf.dtype))
+            start += size
+    return jax.tree.unflatten(treedef, out)
 
 
 def unet_kernel_manifest(policy, sampler: str, steps: int) -> dict:
@@ -175,7 +234,8 @@ def write_artifact(
     "im2col" leaves XLA no convolution op, so on a GPU the encoders run as one command buffer instead of ~150
     launches: an H100's batch-1 DDIM-1 call of the two-view policy took 3.57 ms against 6.01 (benchmarks/NOTES.md,
     session 40). prelude_batch_views: the kernel prelude runs the camera views' encoders as one
-    (`encode_views_batched`; an experiment, not yet timed on a card). Returns out_dir."""
+    (`encode_views_batched`) on weights stacked once at load (prelude_weights.jaxexport, `prelude_weights`); an
+    experiment, not yet timed on a card. Returns out_dir."""
     if encoder_conv_impl is not None:
         if encoder_conv_impl not in ENCODER_CONV_IMPLS:
             raise ValueError(
@@ -216,16 +276,26 @@ def write_artifact(
     exported = jax.export.export(jax.jit(infer), platforms=tuple(platforms))(weight_specs, *obs_specs, key_spec)
     files = {"policy.jaxexport": exported.serialize()}
     if unet_kernels:
-        prelude = make_prelude(policy, steps, prelude_batch_views)
+        one = [jax.ShapeDtypeStruct((1, *s.shape[1:]), s.dtype) for s in obs_specs]
+        prelude, prelude_specs = make_prelude(policy, steps), weight_specs
+        as_params = lambda flat: jax.tree.unflatten(treedef, flat)
+        if prelude_batch_views:  # the prelude takes prelude_weights' list, made from the weights once, at load
+            prepare = jax.jit(lambda flat: prelude_weights(policy, jax.tree.unflatten(treedef, flat)))
+            files["prelude_weights.jaxexport"] = jax.export.export(prepare, platforms=tuple(platforms))(
+                weight_specs
+            ).serialize()
+            prelude = make_prelude(policy, steps, jax.tree.unflatten(treedef, weight_specs))
+            prelude_specs, as_params = jax.eval_shape(prepare, weight_specs), lambda weights: weights
+            kernels["prelude_weights"] = "prelude_weights.jaxexport"
+            kernels["call"] = kernels["call"].replace("prelude(weights,", "prelude(prelude_weights(weights),")
         kernels["prelude_batch_views"] = bool(prelude_batch_views)
 
-        def kernel_prelude(flat_weights, *obs_and_key):
+        def kernel_prelude(weights, *obs_and_key):
             *obs, key_data = obs_and_key
-            return prelude(jax.tree.unflatten(treedef, flat_weights), dict(zip(obs_keys, obs)), key_data)
+            return prelude(as_params(weights), dict(zip(obs_keys, obs)), key_data)
 
-        one = [jax.ShapeDtypeStruct((1, *s.shape[1:]), s.dtype) for s in obs_specs]
         files["prelude.jaxexport"] = jax.export.export(jax.jit(kernel_prelude), platforms=tuple(platforms))(
-            weight_specs, *one, key_spec
+            prelude_specs, *one, key_spec
         ).serialize()
 
     out_dir = Path(out_dir)

@@ -10,6 +10,8 @@ StableHLO of the whole inference: normalization, encoders, the sampler loop, unn
 its denoising loop on the hand-written CUDA kernels of `dp_jax.unet_kernels` (CuPy, the ``cuda-kernels`` extra):
 prelude.jaxexport computes the observation features, every step's FiLM and x_T (`ExportedPolicy.prelude`), one
 CUDA graph runs the DDIM loop (`ExportedPolicy.sampler`, a `unet_kernels.CudaSampler`); each can be timed alone.
+An artifact exported with ``prelude_batch_views`` also holds prelude_weights.jaxexport, run once at load to make
+the prelude's own weights (the views' encoder kernels stacked, the FiLM kernels side by side, the vectors as one).
 
 Weights: with ``pack="all"`` (the default on a GPU) every weight travels in one flat buffer per dtype that the call
 slices (7 arrays a call instead of 282 for the two-view policy); ``pack="vectors"`` packs only the vectors (biases,
@@ -75,13 +77,15 @@ class ExportedPolicy:
         pack: str | None = None,
         obs_transfer: str | None = None,
         host_output: bool = True,
+        merge_residuals: bool = False,
     ):
         """backend: "xla" (the exported function) or "unet_kernels" (see the module docstring; target_blocks: the
         kernels' grid size per launch). pack: "none", "vectors" or "all" (None: "all" on a GPU, else "none");
         obs_transfer: "buffer" (the observations and key in one transfer), "arrays" (one per array),
         "pinned_buffer" or "fixed_buffer" (backend "unet_kernels" only; None: "fixed_buffer" there, else
         "buffer"); host_output: the call writes the actions into pinned host memory where the device has it (see
-        the module docstring)."""
+        the module docstring); merge_residuals: backend "unet_kernels" computes each residual block's 1x1
+        convolution in the launch of the block's first convolution (`unet_kernels.CudaStep`; not yet timed)."""
         if pack is None:
             pack = "all" if jax.default_backend() == "gpu" else "none"
         if obs_transfer is None:
@@ -111,17 +115,18 @@ class ExportedPolicy:
         self._fn = jax.export.deserialize(bytearray((self.path / self.manifest["function"]).read_bytes()))
         # Compiled once per batch size (Exported.call outside jit re-lowers on every call: ~5 ms of host time).
         self._executables: dict = {}  # (function, output sharding, input shapes) -> compiled function, its weights
-        self._placements: list = []  # (weight formats, the weights placed in them)
+        self._placements: list = []  # (the weights given, their formats, the weights placed in them)
         self.pack, self.obs_transfer, self.host_output = pack, obs_transfer, host_output
         with np.load(self.path / self.manifest["weights"]) as w:  # in the dtypes the function takes (bf16 kernels)
             avals = self._fn.in_avals[: len(w.files)]  # the weights come first
             self._weights = [jax.device_put(w[f"w{i}"].astype(aval.dtype)) for i, aval in enumerate(avals)]
         self.obs_spec = self.manifest["observations"]
         self.n_obs_steps = self.manifest["n_obs_steps"]
+        self._prelude = self._prelude_weights = None  # backend "unet_kernels"'s (_init_kernels)
         if backend == "unet_kernels":
-            self._init_kernels(target_blocks)
+            self._init_kernels(target_blocks, merge_residuals)
 
-    def _init_kernels(self, target_blocks: int) -> None:
+    def _init_kernels(self, target_blocks: int, merge_residuals: bool) -> None:
         """The prelude and the CUDA sampler, its U-Net weights from weights.npz as stored (float32 or int8)."""
         from dp_jax import unet_kernels
 
@@ -129,6 +134,9 @@ class ExportedPolicy:
         if not spec:
             raise ArtifactError(f"{self.path}: exported without --unet_kernels; backend='unet_kernels' needs it")
         self._prelude = jax.export.deserialize(bytearray((self.path / spec["prelude"]).read_bytes())).call
+        if spec.get("prelude_weights"):  # the prelude's own weights, made here once from the artifact's
+            prepare = jax.export.deserialize(bytearray((self.path / spec["prelude_weights"]).read_bytes()))
+            self._prelude_weights = list(jax.jit(prepare.call)(self._weights))
         denoiser: dict = {}
         with np.load(self.path / self.manifest["weights"]) as w:
             for i, path in enumerate(self.manifest["weight_paths"]):
@@ -142,7 +150,7 @@ class ExportedPolicy:
         plan = unet_kernels.unet_plan(tuple(spec["down_dims"]), action, unet_kernels.ROWS, spec["kernel_size"])
         self.sampler = unet_kernels.CudaSampler(
             plan, denoiser, spec["film_widths"], np.asarray(spec["ddim_coefficients"], np.float32),
-            (self.manifest["horizon"], action), target_blocks,
+            (self.manifest["horizon"], action), target_blocks, merge_residuals=merge_residuals,
         )  # fmt: skip
         self._action_offset = np.asarray(spec["action_offset"], np.float32)
         self._action_scale = np.asarray(spec["action_scale"], np.float32)
@@ -192,29 +200,34 @@ class ExportedPolicy:
         does not transpose them every time (42 kernels a call of the two-view policy; benchmarks/NOTES.md,
         session 38); on a CPU every layout stays the default. Each layout set is placed on the device once. With
         a pack the weight arguments are (the other weights, {dtype: flat buffer}) (see packed_weights). to_host:
-        the result goes to pinned host memory if host_output and the device has it."""
+        the result goes to pinned host memory if host_output and the device has it. A prelude with weights of its
+        own (prelude_weights.jaxexport) takes them unpacked: its matrices whole, its vectors already one array."""
         out_sharding = self._pinned if to_host and self.host_output else None
         key = (fn, out_sharding, *(np.shape(a) for a in args[1:]))
         if key not in self._executables:
+            own = self._prelude_weights is not None and fn is self._prelude  # weights of the prelude's own
             pinned_input = self.obs_transfer == "pinned_buffer"
             if self.obs_transfer != "arrays":
                 device = self._pinned.with_memory_kind("device") if pinned_input else None
                 fn = observations_from_buffer(fn, self._input_avals(args[1].size), device)
             input_shardings = [self._pinned] if pinned_input else [None] * (len(args) - 1)
-            weights, flats = self._weights, None
-            if self.pack != "none":
+            source = self._prelude_weights if own else self._weights
+            weights, flats = source, None
+            if source is self._weights and self.pack != "none":
                 fn, weights, flats = packed_weights(fn, weights, self.pack)
             auto = [Format(Layout.AUTO)] * len(weights)
             in_formats, weight_args = (
                 (auto, weights) if flats is None else ((auto, {d: None for d in flats}), (weights, flats))
             )
             jitted = jax.jit(fn, in_shardings=(in_formats, *input_shardings), out_shardings=out_sharding)
-            compiled = jitted.lower(weight_args, *args[1:]).compile()
+            # Lowered from shapes alone: the layouts are XLA's to pick (prepared weights come with layouts of their own)
+            abstract = jax.tree.map(lambda w: jax.ShapeDtypeStruct(w.shape, w.dtype), weight_args)
+            compiled = jitted.lower(abstract, *args[1:]).compile()
             formats = compiled.input_formats[0][0] if flats is None else compiled.input_formats[0][0][0]
-            placed = next((w for f, w in self._placements if f == formats), None)
+            placed = next((p for w, f, p in self._placements if w is source and f == formats), None)
             if placed is None:
                 placed = [jax.device_put(w, f) for w, f in zip(weights, formats)]
-                self._placements.append((formats, placed))
+                self._placements.append((source, formats, placed))
             self._executables[key] = compiled, (placed if flats is None else (placed, flats))
         return self._executables[key]
 
@@ -307,6 +320,7 @@ def packed_weights(fn, weights: list, pack: str) -> tuple:
     one dimension; "all": every one) come concatenated per dtype in flats {dtype name: (n,) array} and are sliced
     back out inside the call; others are the rest, in order.
 
+    weights may be jax.ShapeDtypeStructs, to lower the call without data; flats then are too.
     Returns (packed, others, flats on the device)."""
     others, groups = [], {}  # groups: dtype name -> indices of its packed weights
     for i, w in enumerate(weights):
@@ -317,7 +331,10 @@ def packed_weights(fn, weights: list, pack: str) -> tuple:
     flats, where = {}, {}  # where: weight index -> (dtype name, start, stop, shape)
     for dtype, indices in groups.items():
         starts = np.cumsum([0] + [weights[i].size for i in indices])
-        flats[dtype] = jax.device_put(np.concatenate([np.asarray(weights[i]).reshape(-1) for i in indices]))
+        if isinstance(weights[indices[0]], jax.ShapeDtypeStruct):
+            flats[dtype] = jax.ShapeDtypeStruct((int(starts[-1]),), weights[indices[0]].dtype)
+        else:
+            flats[dtype] = jax.device_put(np.concatenate([np.asarray(weights[i]).reshape(-1) for i in indices]))
         where.update(
             {i: (dtype, int(starts[j]), int(starts[j + 1]), weights[i].shape) for j, i in enumerate(indices)}
         )

@@ -90,3 +90,24 @@ def smoke_unet_policy():
         return policy, params, rng
 
     return make
+
+
+@pytest.fixture(scope="session")
+def two_view_smoke_policy():
+    """(policy, params, obs) of the Push-T smoke image config with two 40x40 views ("left", "right"; 32x32 crops)
+    and a (1, To) batch of observations."""
+    import jax
+    import jax.numpy as jnp
+
+    from configs import pusht
+    from dp_jax import normalizer
+    from dp_jax.policy import DiffusionPolicy
+
+    config = pusht.get_config("smoke_image")
+    config.policy.image_keys, config.policy.crop_shape = ("left", "right"), (32, 32)
+    stats = {k: normalizer.fit_limits(np.array([[0.0, 0.0], [512.0, 512.0]])) for k in ("agent_pos", "action")}
+    policy = DiffusionPolicy.from_config(config, stats, action_dim=2)
+    rng = np.random.default_rng(5)
+    obs = {k: jnp.asarray(rng.integers(0, 256, (1, 2, 40, 40, 3)), jnp.uint8) for k in ("left", "right")}
+    obs["agent_pos"] = jnp.asarray(rng.uniform(0, 512, (1, 2, 2)), jnp.float32)
+    return policy, policy.init(jax.random.PRNGKey(0), obs), obs

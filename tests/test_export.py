@@ -278,30 +278,38 @@ def test_int8_export_refuses_a_transformer_denoiser(tmp_path):
     assert not (tmp_path / "p").exists()
 
 
-def test_kernel_prelude_with_batched_views_gives_the_per_view_condition_and_films():
+def test_kernel_prelude_with_batched_views_gives_the_per_view_condition_and_films(two_view_smoke_policy):
     """encode_views_batched runs two views' ResNets as one vmapped ResNet over their stacked weights: the same
-    condition as PolicyNet.encode (one ResNet call a view), and so the same prelude FiLMs and x_T, in float32."""
-    from dp_jax import normalizer
-    from dp_jax.export import encode_views_batched, make_prelude
-    from dp_jax.policy import DiffusionPolicy, PolicyNet
+    condition as PolicyNet.encode (one ResNet call a view). The batched prelude, on prelude_weights' matrices (the
+    views' kernels stacked, the blocks' FiLM kernels side by side) and one vector of the rest, gives the same FiLMs
+    and x_T as the prelude on the params, in float32."""
+    from dp_jax.export import encode_views_batched, make_prelude, prelude_weights
+    from dp_jax.policy import PolicyNet
 
-    config = pusht.get_config("smoke_image")
-    config.policy.image_keys, config.policy.crop_shape = ("left", "right"), (32, 32)
-    stats = {k: normalizer.fit_limits(np.array([[0.0, 0.0], [512.0, 512.0]])) for k in ("agent_pos", "action")}
-    policy = DiffusionPolicy.from_config(config, stats, action_dim=2)
-    rng = np.random.default_rng(5)
-    obs = {k: jnp.asarray(rng.integers(0, 256, (1, 2, 40, 40, 3)), jnp.uint8) for k in ("left", "right")}
-    obs["agent_pos"] = jnp.asarray(rng.uniform(0, 512, (1, 2, 2)), jnp.float32)
-    params = policy.init(jax.random.PRNGKey(0), obs)
+    policy, params, obs = two_view_smoke_policy
     o = policy.normalize_obs(obs)
     want = policy.net.apply({"params": params}, o, method=PolicyNet.encode)
-    got = encode_views_batched(policy, params, o)
+    stacked = jax.tree.map(lambda a, b: jnp.stack([a, b]), params["encoders_left"], params["encoders_right"])
+    got = encode_views_batched(policy, stacked, o)
     assert got.shape == want.shape == (1, 2 * (2 * 64 + 2))
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
     assert float(jnp.abs(want[:, :64] - want[:, 64:128]).max()) > 1e-2  # the views' own weights and images
+
+    weights = prelude_weights(policy, params)
+    encoder_kernels = [w for w in jax.tree.leaves(params["encoders_left"]) if w.ndim >= 2]
+    assert len(weights) == len(encoder_kernels) + 1 + 2 + 1  # the views' stacked, the FiLMs', the step MLP's; vector
+    assert [w.shape for w in weights[: len(encoder_kernels)]] == [(2, *w.shape) for w in encoder_kernels]
+    film_width = sum(2 * c for _, c in policy.net.denoiser.residual_blocks())
+    assert weights[len(encoder_kernels)].shape[1] == film_width
+    d = params["denoiser"]
+    n_vector = 2 * sum(w.size for w in jax.tree.leaves(params["encoders_left"]) if w.ndim < 2) + film_width + sum(
+        d[n]["bias"].size for n in ("step_dense0", "step_dense1")
+    )
+    assert weights[-1].shape == (n_vector,) and weights[-1].dtype == jnp.float32  # every vector it reads, no other
     key = np.array([3, 1], np.uint32)
-    (films, x_t), (films_b, x_t_b) = (make_prelude(policy, 4, b)(params, obs, key) for b in (False, True))
+    films, x_t = make_prelude(policy, 4)(params, obs, key)
+    films_b, x_t_b = make_prelude(policy, 4, params)(weights, obs, key)
     np.testing.assert_allclose(films_b, films, rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(x_t_b, x_t)
     with pytest.raises(ValueError, match="the views left, right differ in shape"):
-        encode_views_batched(policy, params, {**o, "right": o["right"][:, :, :16]})
+        encode_views_batched(policy, stacked, {**o, "right": o["right"][:, :, :16]})

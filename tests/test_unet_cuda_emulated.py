@@ -7,6 +7,7 @@ What this cannot show: the GPU's own WMMA fragment layouts (and whether the card
 layouts as emulated from PTX's documentation), alignment faults, NVRTC and the PDL launch path; the
 GPU probe (benchmarks/unet_cuda.py) checks those on the card."""
 
+import json
 import sys
 from pathlib import Path
 
@@ -105,7 +106,8 @@ def test_int8_ddim_steps_match_the_plan_with_dequantized_kernels():
 
 def test_runtime_kernel_backend_gives_the_exported_functions_actions(tmp_path, smoke_unet_policy):
     """An artifact exported with unet_kernels: its DDIM loop on the (emulated) kernels against its XLA function;
-    the observations copied into one fixed device buffer (obs_transfer "fixed_buffer") give the same actions."""
+    the observations copied into one fixed device buffer (obs_transfer "fixed_buffer") give the same actions, and
+    so (up to rounding) do the residual 1x1 convolutions computed in their blocks' first launches (merge_residuals)."""
     from dp_jax.export import write_artifact
     from dp_jax.runtime import ArtifactError, ExportedPolicy
 
@@ -115,6 +117,8 @@ def test_runtime_kernel_backend_gives_the_exported_functions_actions(tmp_path, s
 
     kernels, xla = ExportedPolicy(out, backend="unet_kernels", target_blocks=4), ExportedPolicy(out)
     fixed = ExportedPolicy(out, backend="unet_kernels", target_blocks=4, obs_transfer="fixed_buffer")
+    merged = ExportedPolicy(out, backend="unet_kernels", target_blocks=4, merge_residuals=True)
+    assert len(merged.sampler.step.launches()) < len(kernels.sampler.step.launches())
     for seed in range(2):
         obs = {"obs": rng.uniform(0, 512, (1, 2, 20)).astype(np.float32)}
         key_data = np.array([0, seed], np.uint32)
@@ -123,6 +127,7 @@ def test_runtime_kernel_backend_gives_the_exported_functions_actions(tmp_path, s
         np.testing.assert_allclose(got, want, atol=2.0)  # pixels of the 512-pixel workspace; bf16 products
         assert np.abs(want - want.mean()).max() > 20  # the actions differ from one another by more than that
         np.testing.assert_array_equal(fixed(obs, key_data), got)
+        np.testing.assert_allclose(merged(obs, key_data), got, atol=0.05)
     films, x_t = kernels.prelude(obs, key_data)  # the two phases a profile times alone
     assert films.shape[0] == 3 and x_t.shape == (16, 2)  # a row of FiLMs per DDIM step; x_T
     with pytest.raises(ArtifactError, match="prelude: backend 'xla' has none"):
@@ -132,3 +137,30 @@ def test_runtime_kernel_backend_gives_the_exported_functions_actions(tmp_path, s
     bare = write_artifact(policy, params, "pusht", {"obs": ((20,), "float32")}, tmp_path / "q", platforms=("cpu",))
     with pytest.raises(ArtifactError, match="exported without --unet_kernels"):
         ExportedPolicy(bare, backend="unet_kernels")
+
+
+def test_runtime_batched_prelude_gives_the_per_view_preludes_films(tmp_path, two_view_smoke_policy):
+    """An artifact exported with prelude_batch_views: the runtime makes the prelude's weights once
+    (prelude_weights.jaxexport) and its prelude gives the FiLMs and x_T of the per-view prelude's artifact."""
+    from dp_jax.export import write_artifact
+    from dp_jax.runtime import ExportedPolicy
+
+    policy, params, obs = two_view_smoke_policy
+    spec = {"left": ((40, 40, 3), "uint8"), "right": ((40, 40, 3), "uint8"), "agent_pos": ((2,), "float32")}
+    outs = [
+        write_artifact(policy, params, "pusht", spec, tmp_path / f"p{b}", "ddim", 3, platforms=("cpu",),
+                       unet_kernels=True, prelude_batch_views=b)  # fmt: skip
+        for b in (False, True)
+    ]
+    manifests = [json.loads((out / "manifest.json").read_text()) for out in outs]
+    assert "prelude_weights.jaxexport" in manifests[1]["sha256"] and not manifests[0]["unet_kernels"].get(
+        "prelude_weights"
+    )
+    obs = {k: np.asarray(v) for k, v in obs.items()}
+    key_data = np.array([2, 7], np.uint32)
+    (films, x_t), (films_b, x_t_b) = (
+        ExportedPolicy(out, backend="unet_kernels", target_blocks=4).prelude(obs, key_data) for out in outs
+    )
+    assert films.shape == (3, sum(2 * c for _, c in policy.net.denoiser.residual_blocks()))
+    np.testing.assert_allclose(films_b, films, rtol=1e-4, atol=1e-4)
+    np.testing.assert_array_equal(x_t_b, x_t)

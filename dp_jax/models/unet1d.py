@@ -425,14 +425,26 @@ class ConditionalUnet1D(nn.Module):
         global_cond: (B, C).
         Returns {block name: (B, 2 * channels)} in ``dtype``, equal to what ``__call__`` computes.
         """
+        x = self._film_input(params, timestep, global_cond)
+        return {
+            name: self._dense(2 * dim, params[name]["cond_encoder"], x) for name, dim in self.residual_blocks()
+        }
+
+    def concatenated_films(self, params, kernel: jax.Array, bias: jax.Array, timestep, global_cond) -> jax.Array:
+        """films' blocks side by side, (B, F), from their cond_encoder kernels and biases concatenated beforehand
+        in the order wanted (kernel (dsed + C, F), bias (F,)): one matrix product, the same numbers. params: this
+        module's (its step MLP is read)."""
+        x = self._film_input(params, timestep, global_cond)
+        return self._dense(kernel.shape[-1], {"kernel": kernel, "bias": bias}, x)
+
+    def _dense(self, features: int, layer_params, x: jax.Array) -> jax.Array:
+        """A Dense layer of this module's dtype applied with the given params (parent=None: free-standing)."""
+        return nn.Dense(features, dtype=self.dtype, parent=None).apply({"params": layer_params}, x)
+
+    def _film_input(self, params, timestep, global_cond: jax.Array) -> jax.Array:
+        """mish(concat(step MLP(sinusoidal(t)), global_cond)): (B, dsed + C), what every cond_encoder reads."""
         timestep = jnp.broadcast_to(jnp.asarray(timestep), global_cond.shape[:1])
-
-        def dense(features, layer_params, x):  # parent=None: a free-standing layer, not a submodule of this one
-            return nn.Dense(features, dtype=self.dtype, parent=None).apply({"params": layer_params}, x)
-
-        cond = self._condition(lambda f, name, x: dense(f, params[name], x), timestep, global_cond)
-        cond = mish(cond)
-        return {name: dense(2 * dim, params[name]["cond_encoder"], cond) for name, dim in self.residual_blocks()}
+        return mish(self._condition(lambda f, name, x: self._dense(f, params[name], x), timestep, global_cond))
 
     def _condition(self, dense, timestep: jax.Array, global_cond: jax.Array) -> jax.Array:
         """concat(step MLP(sinusoidal(t)), global_cond): (B, dsed + C). dense(features, name, x) applies the named
