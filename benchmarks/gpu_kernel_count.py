@@ -50,7 +50,7 @@ from dp_jax import datasets, train, training
 from dp_jax.export import make_prelude, prelude_weights
 from dp_jax.models.unet1d import ConditionalUnet1D, int8_conv_kernels
 from dp_jax.policy import DiffusionPolicy
-from dp_jax.runtime import packed_weights
+from dp_jax.runtime import packed_weights, sampler_inputs
 
 _DENOISE = flags.DEFINE_bool(
     "denoise", True, "Also count one batch-1 denoising step of the two-view U-Net (bf16 and int8 kernels)."
@@ -184,6 +184,7 @@ def kernel_prelude_hlo(mesh, batch_views: bool, pack: str = "none") -> str:
         prelude = lambda flat, obs, key: make_prelude(policy, 16)(jax.tree.unflatten(treedef, flat), obs, key)
         prelude, others, flats = packed_weights(prelude, leaves, pack)
         weights = (others, flats)
+    prelude = sampler_inputs(prelude)  # as the runtime calls it
     return jax.jit(prelude).lower(*on_mesh((weights, obs, key), mesh)).compile().as_text()
 
 

@@ -115,9 +115,9 @@ def time_calls(fn, obs: dict, calls: int) -> np.ndarray:
 def kernel_phases(exported: ExportedPolicy, obs: dict, calls: int) -> dict:
     """Where a "unet_kernels" call's time goes: p50 ms of its prelude (the XLA part: encoders, FiLMs, x_T, until
     computed) and of its sampler graph alone (the CUDA graph, its input copies and x_0 back to the host)."""
-    films, x_t = exported.prelude(obs, np.array([5, 0], np.uint32))
+    inputs = exported.prelude(obs, np.array([5, 0], np.uint32))
     prelude_ms = time_calls(exported.prelude, obs, calls)
-    sampler_ms = time_calls(lambda *_: exported.sampler(films, x_t), obs, calls)
+    sampler_ms = time_calls(lambda *_: exported.sampler(inputs), obs, calls)
     return {"prelude_p50_ms": float(np.median(prelude_ms)), "sampler_p50_ms": float(np.median(sampler_ms))}
 
 

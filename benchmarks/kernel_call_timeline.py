@@ -6,12 +6,12 @@ events on the sampler's stream, for five ways of handing the prelude its observa
 
 The policy is infer_latency.py's two-view 96x96 CNN (fresh weights, bf16, im2col), exported for DDIM 16 with
 ``--unet_kernels``. A call is the runtime's: the prelude (an XLA call: encoders, every step's FiLM, x_T) dispatched
-without waiting, its outputs copied into the sampler's arena on the sampler's stream (the copies wait for the
+without waiting, its output copied into the sampler's inputs on the sampler's stream (the copy waits for the
 prelude on the GPU), the sampler's CUDA graph launched, x_0 back to the host. Per call (p50 ms over --calls):
 
 - host: ``dispatch`` (the prelude call returns), ``launched`` (the graph is launched), ``call`` (x_0 on the host);
 - GPU, from an event recorded on the idle sampler stream as the call starts: ``inputs_ready`` (the prelude is done
-  and its outputs copied) and ``graph`` (the sampler graph alone, inputs_ready to its end).
+  and its output copied) and ``graph`` (the sampler graph alone, inputs_ready to its end).
 
 ``--inputs`` picks how the prelude gets its observation buffer: ``numpy`` (the runtime's default: a host buffer
 that PjRt copies to a new device buffer each call), ``fixed_buffer`` (the runtime's ``obs_transfer="fixed_buffer"``:
@@ -87,16 +87,15 @@ def timeline(exported: ExportedPolicy, obs: dict, inputs: str, calls: int) -> di
         with sampler.stream:
             events[0].record(sampler.stream)
             if inputs in ("numpy", "fixed_buffer"):
-                films, x_t = exported.prelude(obs, key, wait=False)
+                outputs = exported.prelude(obs, key, wait=False)
             else:
                 if inputs == "device_same":
                     buffer = same
                 elif inputs == "device_premade":
                     buffer = premade[i % len(premade)]
-                films, x_t = compiled(weights, buffer)
+                outputs = compiled(weights, buffer)
             t1 = time.perf_counter()
-            step.film_arena[...] = cp.from_dlpack(films)
-            step.buffers["sample"][...] = cp.from_dlpack(x_t)
+            step.inputs[...] = cp.from_dlpack(outputs)
             events[1].record(sampler.stream)
             sampler.graph.launch(sampler.stream)
             events[2].record(sampler.stream)

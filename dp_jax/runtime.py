@@ -133,7 +133,9 @@ class ExportedPolicy:
         spec = self.manifest.get("unet_kernels")
         if not spec:
             raise ArtifactError(f"{self.path}: exported without --unet_kernels; backend='unet_kernels' needs it")
-        self._prelude = jax.export.deserialize(bytearray((self.path / spec["prelude"]).read_bytes())).call
+        self._prelude = sampler_inputs(
+            jax.export.deserialize(bytearray((self.path / spec["prelude"]).read_bytes())).call
+        )
         if spec.get("prelude_weights"):  # the prelude's own weights, made here once from the artifact's
             prepare = jax.export.deserialize(bytearray((self.path / spec["prelude_weights"]).read_bytes()))
             self._prelude_weights = list(jax.jit(prepare.call)(self._weights))
@@ -155,7 +157,7 @@ class ExportedPolicy:
         self._action_offset = np.asarray(spec["action_offset"], np.float32)
         self._action_scale = np.asarray(spec["action_scale"], np.float32)
         self._fixed = None  # obs_transfer "fixed_buffer": (pinned host buffer, the device array, as CuPy and JAX)
-        self._pending = ()  # the outputs of a prelude called without waiting, until they are read
+        self._pending = ()  # the output of a prelude called without waiting, until it is read
 
     def check(self, obs: dict) -> None:
         """Raises ArtifactError naming the first observation that does not fit the manifest."""
@@ -249,16 +251,17 @@ class ExportedPolicy:
         """
         if self.backend == "xla":
             return np.asarray(self._run(self._fn.call, self._arguments(obs, key_data), to_host=True))
-        x0 = self.sampler(*self.prelude(obs, key_data, wait=False))
-        self._pending = ()  # the sampler's copies of them are done
+        x0 = self.sampler(self.prelude(obs, key_data, wait=False))
+        self._pending = ()  # the sampler has copied it
         start = self.n_obs_steps - 1
         actions = (x0[start : start + self.manifest["n_action_steps"]] - self._action_offset) / self._action_scale
         return actions[None].astype(np.float32)
 
-    def prelude(self, obs: dict, key_data, wait: bool = True) -> tuple[jax.Array, jax.Array]:
-        """Backend "unet_kernels": the prelude's (films (S, F) float32, x_T (Tp, Da) float32) on the device for a
-        batch-1 observation (what ``sampler`` takes), computed (wait) or as soon as dispatched: the sampler's
-        DLPack copies then wait for them on the GPU, so the host goes on to launch the sampler meanwhile."""
+    def prelude(self, obs: dict, key_data, wait: bool = True) -> jax.Array:
+        """Backend "unet_kernels": the prelude's outputs for a batch-1 observation as the one (S * F + Tp * Da,)
+        float32 device array ``sampler`` takes (every step's FiLMs (S, F), then x_T (Tp, Da)), computed (wait) or as
+        soon as dispatched: the sampler's DLPack copy then waits for it on the GPU, so the host goes on to launch
+        the sampler meanwhile."""
         if self.backend != "unet_kernels":
             raise ArtifactError(f"prelude: backend {self.backend!r} has none (it is the 'unet_kernels' backend's)")
         args = self._arguments(obs, key_data)
@@ -267,11 +270,11 @@ class ExportedPolicy:
             raise ArtifactError(f"batch {batch}: backend 'unet_kernels' runs batch 1 only")
         if self.obs_transfer == "fixed_buffer":
             args[1] = self._fixed_buffer(args[1])
-        films, x_t = self._run(self._prelude, args)
+        inputs = self._run(self._prelude, args)
         if wait:
-            return films.block_until_ready(), x_t.block_until_ready()
-        self._pending = films, x_t  # until the sampler has read them (__call__) or the next prelude waits
-        return films, x_t
+            return inputs.block_until_ready()
+        self._pending = inputs  # until the sampler has read it (__call__) or the next prelude waits
+        return inputs
 
     def _fixed_buffer(self, buffer: np.ndarray) -> jax.Array:
         """obs_transfer "fixed_buffer": buffer (n,) uint8 written into the one device array that every call reads
@@ -305,6 +308,17 @@ class ExportedPolicy:
         """Optimized HLO text of the call at obs' batch size, as this process compiles it. For profiling: a device
         trace names XLA's kernels after its instructions (benchmarks/trace_summary.top_kernels)."""
         return self._compiled(self._fn.call, self._arguments(obs, key_data), to_host=True)[0].as_text()
+
+
+def sampler_inputs(prelude):
+    """prelude(weights, *inputs) -> (films (S, F), x_T (Tp, Da)) as a function of one output, the (S * F + Tp * Da,)
+    array unet_kernels.CudaSampler takes: one DLPack import and one copy a call instead of two."""
+
+    def packed(weights, *inputs):
+        films, x_t = prelude(weights, *inputs)
+        return jax.numpy.concatenate([films.reshape(-1), x_t.reshape(-1)])
+
+    return packed
 
 
 def pinned_host_memory() -> jax.sharding.Sharding | None:

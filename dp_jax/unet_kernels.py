@@ -392,12 +392,15 @@ class CudaStep:
         self.buffers = {
             n: self.arena[o : o + ROWS * c].reshape(ROWS, c) for (n, c), o in zip(sizes.items(), offsets)
         }
-        self.buffers["sample"] = cp.zeros((ROWS, sample.shape[1]), cp.float32)
-        self.buffers["sample"][: sample.shape[0]] = cp.asarray(sample, cp.float32)
         f32 = lambda a: cp.asarray(np.asarray(a, np.float32))
         self.film_names = list(films)
         widths = [np.shape(films[n])[-1] for n in self.film_names]
-        self.film_arena = cp.zeros((len(films[self.film_names[0]]), sum(widths)), cp.float32)
+        n_steps, n_films = len(films[self.film_names[0]]), sum(widths)
+        # What a sampler's call refills, in one buffer (one copy): every step's FiLMs, then the sample
+        self.inputs = cp.zeros(n_steps * n_films + ROWS * sample.shape[1], cp.float32)
+        self.film_arena = self.inputs[: n_steps * n_films].reshape(n_steps, n_films)
+        self.buffers["sample"] = self.inputs[n_steps * n_films :].reshape(ROWS, sample.shape[1])
+        self.buffers["sample"][: sample.shape[0]] = cp.asarray(sample, cp.float32)
         self.film_columns = dict(zip(self.film_names, np.cumsum([0, *widths[:-1]]).tolist()))
         for name, width in zip(self.film_names, widths):
             column = self.film_columns[name]
@@ -581,17 +584,17 @@ class CudaSampler:
                 self.step.run(pdl=pdl, step=i)
             self.graph = self.stream.end_capture()
 
-    def __call__(self, films, x_t) -> np.ndarray:
-        """films: (S, F) float32, every step's FiLMs (blocks side by side in film_widths' order); x_t: (Tp, Da)
-        float32 x_T. Either may be a NumPy array or a device array that CuPy takes through DLPack (a JAX array on
-        this GPU, computed or not: CuPy hands DLPack its stream, and the copy waits there for JAX's computation,
-        the host does not). Returns x_0, (Tp, Da) float32 on the host."""
+    def __call__(self, inputs) -> np.ndarray:
+        """inputs: (S * F + Tp * Da,) float32, every step's FiLMs (S, F; blocks side by side in film_widths' order)
+        then x_T (Tp, Da), as `dp_jax.runtime`'s prelude returns them (one array: one DLPack import and one copy a
+        call). A NumPy array or a device array that CuPy takes through DLPack (a JAX array on this GPU, computed or
+        not: CuPy hands DLPack its stream, and the copy waits there for JAX's computation, the host does not).
+        Returns x_0, (Tp, Da) float32 on the host."""
         cp, step = self.cp, self.step
         with self.stream:
-            step.film_arena[...] = cp.asarray(films) if isinstance(films, np.ndarray) else cp.from_dlpack(films)
-            sample = step.buffers["sample"]
-            sample[...] = cp.asarray(x_t) if isinstance(x_t, np.ndarray) else cp.from_dlpack(x_t)
+            step.inputs[...] = cp.asarray(inputs) if isinstance(inputs, np.ndarray) else cp.from_dlpack(inputs)
             self.graph.launch(self.stream)
-            x0 = cp.asnumpy(sample, stream=self.stream)
+            x0 = cp.asnumpy(step.buffers["sample"], stream=self.stream)
             self.stream.synchronize()
         return x0
+

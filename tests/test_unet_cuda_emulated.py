@@ -128,8 +128,10 @@ def test_runtime_kernel_backend_gives_the_exported_functions_actions(tmp_path, s
         assert np.abs(want - want.mean()).max() > 20  # the actions differ from one another by more than that
         np.testing.assert_array_equal(fixed(obs, key_data), got)
         np.testing.assert_allclose(merged(obs, key_data), got, atol=0.05)
-    films, x_t = kernels.prelude(obs, key_data)  # the two phases a profile times alone
-    assert films.shape[0] == 3 and x_t.shape == (16, 2)  # a row of FiLMs per DDIM step; x_T
+    inputs = kernels.prelude(obs, key_data)  # the two phases a profile times alone
+    films = sum(2 * c for _, c in policy.net.denoiser.residual_blocks())
+    assert inputs.shape == (3 * films + 16 * 2,)  # a row of FiLMs per DDIM step, then x_T
+    np.testing.assert_array_equal(kernels.sampler(np.asarray(inputs)), kernels.sampler(inputs))  # host or device
     with pytest.raises(ArtifactError, match="prelude: backend 'xla' has none"):
         xla.prelude(obs, key_data)
     with pytest.raises(ArtifactError, match="batch 2: backend 'unet_kernels' runs batch 1 only"):
@@ -147,9 +149,11 @@ def test_runtime_batched_prelude_gives_the_per_view_preludes_films(tmp_path, two
 
     policy, params, obs = two_view_smoke_policy
     spec = {"left": ((40, 40, 3), "uint8"), "right": ((40, 40, 3), "uint8"), "agent_pos": ((2,), "float32")}
+    kernels = {"unet_kernels": True, "platforms": ("cpu",)}
     outs = [
-        write_artifact(policy, params, "pusht", spec, tmp_path / f"p{b}", "ddim", 3, platforms=("cpu",),
-                       unet_kernels=True, prelude_batch_views=b)  # fmt: skip
+        write_artifact(
+            policy, params, "pusht", spec, tmp_path / f"p{b}", "ddim", 3, prelude_batch_views=b, **kernels
+        )
         for b in (False, True)
     ]
     manifests = [json.loads((out / "manifest.json").read_text()) for out in outs]
@@ -158,9 +162,11 @@ def test_runtime_batched_prelude_gives_the_per_view_preludes_films(tmp_path, two
     )
     obs = {k: np.asarray(v) for k, v in obs.items()}
     key_data = np.array([2, 7], np.uint32)
-    (films, x_t), (films_b, x_t_b) = (
-        ExportedPolicy(out, backend="unet_kernels", target_blocks=4).prelude(obs, key_data) for out in outs
+    inputs, inputs_b = (
+        np.asarray(ExportedPolicy(out, backend="unet_kernels", target_blocks=4).prelude(obs, key_data))
+        for out in outs
     )
-    assert films.shape == (3, sum(2 * c for _, c in policy.net.denoiser.residual_blocks()))
-    np.testing.assert_allclose(films_b, films, rtol=1e-4, atol=1e-4)
-    np.testing.assert_array_equal(x_t_b, x_t)
+    n_films = 3 * sum(2 * c for _, c in policy.net.denoiser.residual_blocks())  # then x_T, (16, 2)
+    assert inputs.shape == inputs_b.shape == (n_films + 16 * 2,)
+    np.testing.assert_allclose(inputs_b[:n_films], inputs[:n_films], rtol=1e-4, atol=1e-4)
+    np.testing.assert_array_equal(inputs_b[n_films:], inputs[n_films:])
