@@ -76,9 +76,9 @@ def film_widths(unet) -> dict[str, int]:
 def encode_views_batched(policy, encoders, obs: dict) -> jax.Array:
     """PolicyNet.encode's condition with the camera views' ResNet-18s run as one: encoders, the views' encoder
     parameters stacked on a leading axis (policy.net.image_keys' order; prelude_weights), and the encoder vmapped
-    over them, so that XLA runs each layer once for all views (batched matrix products: the two-view kernel prelude
-    compiles to 137 kernels instead of 238 for an H100 as the runtime passes its weights, counted without a device;
-    benchmarks/gpu_kernel_count.py --kernel_prelude). obs: normalized {key: (B, To, ...)}, every view of one shape.
+    over them, so that XLA runs each layer once for all views (batched matrix products: on prelude_weights the
+    two-view kernel prelude compiles to 109 kernels instead of 236 for an H100 as the runtime calls it, counted
+    without a device; benchmarks/gpu_kernel_count.py --kernel_prelude). obs: normalized {key: (B, To, ...)}, every view of one shape.
     The same numbers up to rounding."""
     from dp_jax.models.vision import ResNet18Encoder
 
@@ -100,8 +100,8 @@ def prelude_weights(policy, params) -> list[jax.Array]:
     kernels stacked on a leading axis, all residual blocks' cond_encoder kernels side by side as one (dsed + C, F)
     matrix, the step MLP's kernels), then everything else (biases, norm scales) as one float32 vector. Computed once
     when the runtime loads the policy (prelude_weights.jaxexport), so that no call stacks, concatenates or slices a
-    matrix: with the runtime's packed weights each call copied every matrix it read out of its flat buffer (238
-    kernels a call instead of 206, counted without a device; benchmarks/NOTES.md, session 45)."""
+    matrix: with the runtime's packed weights each call copied every matrix it read out of its flat buffer (236
+    kernels a call instead of 204, counted without a device; benchmarks/NOTES.md, session 45)."""
     leaves = jax.tree_util.tree_leaves_with_path(_prelude_tree(policy, params))
     vector = jnp.concatenate([w.astype(jnp.float32).reshape(-1) for path, w in leaves if not _is_matrix(path)])
     return [w for path, w in leaves if _is_matrix(path)] + [vector]
