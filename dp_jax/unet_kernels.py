@@ -597,4 +597,3 @@ class CudaSampler:
             x0 = cp.asnumpy(step.buffers["sample"], stream=self.stream)
             self.stream.synchronize()
         return x0
-

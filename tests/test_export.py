@@ -297,13 +297,16 @@ def test_kernel_prelude_with_batched_views_gives_the_per_view_condition_and_film
 
     weights = prelude_weights(policy, params)
     encoder_kernels = [w for w in jax.tree.leaves(params["encoders_left"]) if w.ndim >= 2]
-    assert len(weights) == len(encoder_kernels) + 1 + 2 + 1  # the views' stacked, the FiLMs', the step MLP's; vector
+    # the views' kernels stacked, the FiLMs' as one, the step MLP's two, then the vector
+    assert len(weights) == len(encoder_kernels) + 1 + 2 + 1
     assert [w.shape for w in weights[: len(encoder_kernels)]] == [(2, *w.shape) for w in encoder_kernels]
     film_width = sum(2 * c for _, c in policy.net.denoiser.residual_blocks())
     assert weights[len(encoder_kernels)].shape[1] == film_width
     d = params["denoiser"]
-    n_vector = 2 * sum(w.size for w in jax.tree.leaves(params["encoders_left"]) if w.ndim < 2) + film_width + sum(
-        d[n]["bias"].size for n in ("step_dense0", "step_dense1")
+    n_vector = (
+        2 * sum(w.size for w in jax.tree.leaves(params["encoders_left"]) if w.ndim < 2)
+        + film_width
+        + sum(d[n]["bias"].size for n in ("step_dense0", "step_dense1"))
     )
     assert weights[-1].shape == (n_vector,) and weights[-1].dtype == jnp.float32  # every vector it reads, no other
     key = np.array([3, 1], np.uint32)
