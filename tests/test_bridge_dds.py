@@ -139,12 +139,13 @@ class SlowPolicy:
 
 def run_episode(policy, tmp_path, robot_flags, stale_ms=300.0, control_hz=10):
     """Bridge here (its threads), simulated Push-T robot in a subprocess, both at control_hz; returns (bridge,
-    robot) summaries."""
+    robot) summaries. The bridge drops actions due within 20 ms of publishing (its default is 10): in a
+    fresh-clone CI run just after the two-worker suite, one 30 Hz delivery took longer than 10 ms (session 45)."""
     from dp_jax.transport.dds import DdsTransport
 
     transport = DdsTransport(DOMAIN)
     cfg = BridgeConfig(["/camera/image_raw"], ["/pusht/block_keypoints", "/joint_states"], [18, 2],
-                       "/joint_states", ["x", "y"], control_hz=control_hz, stale_ms=stale_ms, lead_ms=10)  # fmt: skip
+                       "/joint_states", ["x", "y"], control_hz=control_hz, stale_ms=stale_ms, lead_ms=20)  # fmt: skip
     bridge = Bridge(policy, transport, cfg)
     bridge.warm_up()
     bridge.start()
