@@ -82,7 +82,14 @@ def test_smoke_train_is_killed_resumes_and_evaluates(tmp_path):
     (workdir / f"eval_{final}" / "results.json").unlink()
     mjx_written = (workdir / f"eval_{final}_pusht_mjx" / "results.json").stat().st_mtime_ns
     cmd = _train_cmd(workdir, "--config.train.num_steps=60", "--config.eval.at_end=true", envs)
-    r = _run(cmd, XDG_CACHE_HOME=str(tmp_path / "cache"), JAX_COMPILATION_CACHE_DIR=None)  # not conftest's cache
+    # Not conftest's cache; and every program kept, not only those that took JAX's default 1 s to compile (a fresh
+    # clone's CI once compiled this evaluation faster than that and wrote nothing; session 45)
+    r = _run(
+        cmd,
+        XDG_CACHE_HOME=str(tmp_path / "cache"),
+        JAX_COMPILATION_CACHE_DIR=None,
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     assert any((tmp_path / "cache" / "dp_jax" / "xla").iterdir()), "nothing in the compilation cache"
     assert (
