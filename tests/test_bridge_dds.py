@@ -37,6 +37,19 @@ pytestmark = pytest.mark.realtime
 
 
 @pytest.fixture(scope="module", autouse=True)
+def quiet_machine():
+    """The wall-clock tests start once the machine has settled: 2 s in which no 1 ms sleep overran by 5 ms (60 s at
+    most). Twice in session 45's three fresh-clone CI runs, the full-episode test started right after the two-worker
+    suite and a delivery arrived after its due time, 20 ms lead or 10; it passed in every later run on its own."""
+    start = quiet_since = time.monotonic()
+    while time.monotonic() - quiet_since < 2.0 and time.monotonic() - start < 60.0:
+        t0 = time.monotonic()
+        time.sleep(0.001)
+        if time.monotonic() - t0 > 0.006:
+            quiet_since = time.monotonic()
+
+
+@pytest.fixture(scope="module", autouse=True)
 def loopback_dds():
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("CYCLONEDDS_URI", LOOPBACK)
@@ -166,7 +179,8 @@ def run_episode(policy, tmp_path, robot_flags, stale_ms=300.0, control_hz=10):
 def assert_timely(robot):
     """Every received point arrived before it was due; executed actions are in time order, at their ticks."""
     for chunk in robot["received"]:
-        assert all(t > chunk["arrival_ns"] for t in chunk["times_ns"])
+        late_ms = [(chunk["arrival_ns"] - t) / 1e6 for t in chunk["times_ns"] if t <= chunk["arrival_ns"]]
+        assert not late_ms, f"points arrived {late_ms} ms after they were due (stamp {chunk['stamp_ns']})"
     due = [e["due_ns"] for e in robot["executed"]]
     assert due == sorted(set(due))
     assert all(abs(e["exec_ns"] - e["due_ns"]) <= 50_000_000 for e in robot["executed"])  # within 50 ms
