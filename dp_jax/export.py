@@ -277,8 +277,6 @@ def write_artifact(
     files = {"policy.jaxexport": exported.serialize()}
     if unet_kernels:
         one = [jax.ShapeDtypeStruct((1, *s.shape[1:]), s.dtype) for s in obs_specs]
-        prelude, prelude_specs = make_prelude(policy, steps), weight_specs
-        as_params = lambda flat: jax.tree.unflatten(treedef, flat)
         if prelude_batch_views:  # the prelude takes prelude_weights' list, made from the weights once, at load
             prepare = jax.jit(lambda flat: prelude_weights(policy, jax.tree.unflatten(treedef, flat)))
             files["prelude_weights.jaxexport"] = jax.export.export(prepare, platforms=tuple(platforms))(
@@ -288,6 +286,9 @@ def write_artifact(
             prelude_specs, as_params = jax.eval_shape(prepare, weight_specs), lambda weights: weights
             kernels["prelude_weights"] = "prelude_weights.jaxexport"
             kernels["call"] = kernels["call"].replace("prelude(weights,", "prelude(prelude_weights(weights),")
+        else:
+            prelude, prelude_specs = make_prelude(policy, steps), weight_specs
+            as_params = lambda flat: jax.tree.unflatten(treedef, flat)
         kernels["prelude_batch_views"] = bool(prelude_batch_views)
 
         def kernel_prelude(weights, *obs_and_key):

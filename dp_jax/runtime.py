@@ -215,7 +215,7 @@ class ExportedPolicy:
             input_shardings = [self._pinned] if pinned_input else [None] * (len(args) - 1)
             source = self._prelude_weights if own else self._weights
             weights, flats = source, None
-            if source is self._weights and self.pack != "none":
+            if not own and self.pack != "none":
                 fn, weights, flats = packed_weights(fn, weights, self.pack)
             auto = [Format(Layout.AUTO)] * len(weights)
             in_formats, weight_args = (
