@@ -85,10 +85,14 @@ _KERNEL_OBS_TRANSFERS = flags.DEFINE_list(
     "kernel_obs_transfers", None, "The unet_kernels rows' observation transfers (default: --obs_transfers)."
 )
 _BATCH_VIEWS = flags.DEFINE_list(
-    "prelude_batch_views", ["0"], "unet_kernels artifacts: write_artifact(prelude_batch_views=) 0 and/or 1."
+    "prelude_batch_views",
+    ["1"],
+    "unet_kernels artifacts: write_artifact(prelude_batch_views=) 0 and/or 1 (1: the default).",
 )
 _MERGE_RESIDUALS = flags.DEFINE_list(
-    "merge_residuals", ["0"], "unet_kernels rows with ExportedPolicy(merge_residuals=) 0 and/or 1."
+    "merge_residuals",
+    ["1"],
+    "unet_kernels rows with ExportedPolicy(merge_residuals=) 0 and/or 1 (1: the default).",
 )
 _THROUGHPUT_BATCH = flags.DEFINE_integer("throughput_batch", 256, "Batch of the throughput call; 0 skips it.")
 _TRACE = flags.DEFINE_bool("trace", False, "Profile 3 batch-1 calls per setting; list the top kernels.")

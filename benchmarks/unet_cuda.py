@@ -295,7 +295,9 @@ if __name__ == "__main__":  # the flags live here: tests import this module besi
     flags.DEFINE_list("sources", [], "unet_kernels.cu versions to time in turn (A/B in one process); default: "
                       "dp_jax's. --check_only uses the first, --skips the fastest row's.")  # fmt: skip
     flags.DEFINE_list("min_blocks", ["2"], "8-warp blocks an SM the kernels' registers must allow (MIN_BLOCKS).")
-    flags.DEFINE_list("merge_residuals", ["0"], "CudaStep(merge_residuals=): 0 and/or 1 (one row each).")
+    flags.DEFINE_list(
+        "merge_residuals", ["1"], "CudaStep(merge_residuals=): 0 and/or 1 (one row each; 1: the default)."
+    )
     flags.DEFINE_list("xla_impls", ["im2col", "shift_add"], "XLA U-Net conv_impls to time beside the kernels.")
     flags.DEFINE_list("formats", ["bf16", "int8"], "Convolution kernel formats: bf16, int8.")
     flags.DEFINE_string("out", None, "JSON output path (written after each format).")

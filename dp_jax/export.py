@@ -223,7 +223,7 @@ def write_artifact(
     quantize=None,
     unet_kernels=False,
     encoder_conv_impl="im2col",
-    prelude_batch_views=False,
+    prelude_batch_views=None,
 ):
     """Writes the artifact of (policy, params) into out_dir (atomically: a temporary directory renamed when
     complete). obs_spec: {name: (per-frame shape, dtype name)} in policy.obs_keys order; source: where the
@@ -234,8 +234,10 @@ def write_artifact(
     "im2col" leaves XLA no convolution op, so on a GPU the encoders run as one command buffer instead of ~150
     launches: an H100's batch-1 DDIM-1 call of the two-view policy took 3.57 ms against 6.01 (benchmarks/NOTES.md,
     session 40). prelude_batch_views: the kernel prelude runs the camera views' encoders as one
-    (`encode_views_batched`) on weights stacked once at load (prelude_weights.jaxexport, `prelude_weights`); an
-    experiment, not yet timed on a card. Returns out_dir."""
+    (`encode_views_batched`) on weights stacked once at load (prelude_weights.jaxexport, `prelude_weights`); None
+    (default): where the policy has two or more camera views of one shape. An H100's int8 two-view DDIM-16 call
+    took 4.95 ms against 5.24 at 96x96 and 5.67 against 5.86 at 240x320 (benchmarks/NOTES.md, session 46).
+    Returns out_dir."""
     if encoder_conv_impl is not None:
         if encoder_conv_impl not in ENCODER_CONV_IMPLS:
             raise ValueError(
@@ -244,6 +246,9 @@ def write_artifact(
         policy = dataclasses.replace(policy, net=policy.net.clone(encoder_conv_impl=encoder_conv_impl))
     sampler = sampler or policy.sampler
     steps = steps or policy.num_inference_steps
+    if prelude_batch_views is None:
+        views = policy.net.image_keys
+        prelude_batch_views = len(views) > 1 and len({tuple(obs_spec[k][0]) for k in views}) == 1
     kernels = unet_kernel_manifest(policy, sampler, steps) if unet_kernels else None
     params = policy.quantize_params(params, quantize)
     with_paths, treedef = jax.tree_util.tree_flatten_with_path(params)

@@ -10,8 +10,11 @@ StableHLO of the whole inference: normalization, encoders, the sampler loop, unn
 its denoising loop on the hand-written CUDA kernels of `dp_jax.unet_kernels` (CuPy, the ``cuda-kernels`` extra):
 prelude.jaxexport computes the observation features, every step's FiLM and x_T (`ExportedPolicy.prelude`), one
 CUDA graph runs the DDIM loop (`ExportedPolicy.sampler`, a `unet_kernels.CudaSampler`); each can be timed alone.
-An artifact exported with ``prelude_batch_views`` also holds prelude_weights.jaxexport, run once at load to make
-the prelude's own weights (the views' encoder kernels stacked, the FiLM kernels side by side, the vectors as one).
+An artifact exported with ``prelude_batch_views`` (the default for two or more camera views of one shape) also holds
+prelude_weights.jaxexport, run once at load to make the prelude's own weights (the views' encoder kernels stacked,
+the FiLM kernels side by side, the vectors as one), so the prelude runs the views' ResNets as one. On an H100 the
+int8 two-view DDIM-16 call took 4.86 ms with both against 5.24 without (96x96; 5.52 against 5.86 at 240x320;
+benchmarks/NOTES.md, session 46).
 
 Weights: with ``pack="all"`` (the default on a GPU) every weight travels in one flat buffer per dtype that the call
 slices (7 arrays a call instead of 282 for the two-view policy); ``pack="vectors"`` packs only the vectors (biases,
@@ -77,7 +80,7 @@ class ExportedPolicy:
         pack: str | None = None,
         obs_transfer: str | None = None,
         host_output: bool = True,
-        merge_residuals: bool = False,
+        merge_residuals: bool = True,
     ):
         """backend: "xla" (the exported function) or "unet_kernels" (see the module docstring; target_blocks: the
         kernels' grid size per launch). pack: "none", "vectors" or "all" (None: "all" on a GPU, else "none");
@@ -85,7 +88,7 @@ class ExportedPolicy:
         "pinned_buffer" or "fixed_buffer" (backend "unet_kernels" only; None: "fixed_buffer" there, else
         "buffer"); host_output: the call writes the actions into pinned host memory where the device has it (see
         the module docstring); merge_residuals: backend "unet_kernels" computes each residual block's 1x1
-        convolution in the launch of the block's first convolution (`unet_kernels.CudaStep`; not yet timed)."""
+        convolution in the launch of the block's first convolution (`unet_kernels.CudaStep`)."""
         if pack is None:
             pack = "all" if jax.default_backend() == "gpu" else "none"
         if obs_transfer is None:

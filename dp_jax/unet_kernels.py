@@ -18,9 +18,9 @@ int8 widening do not hide behind that stream (benchmarks/NOTES.md, session 42). 
 biased and widened in registers from `pack_fragments`' layout onto an f16 input slice, every tap's operands loaded
 first: the int8 step takes 0.268 ms with PDL on an H100 against XLA's 0.380 (0.258 against 0.336 on an H200), 4e-4
 from the plan, and the runtime's exported call on this backend beats the XLA one in the same process (6.21 against
-7.30 ms on an H100, 5.56 against 6.51 on an H200). Session 44: ``CudaStep(merge_residuals=True)`` computes each
-residual block's 1x1 residual convolution in the launch of the block's first convolution (30 launches a step for
-35 convolutions); emulated, not yet timed on a card, so off by default.
+7.30 ms on an H100, 5.56 against 6.51 on an H200). Session 44: ``CudaStep(merge_residuals=True)``, the default since session 46,
+computes each residual block's 1x1 residual convolution in the launch of the block's first convolution (30 launches
+a step for 35 convolutions): 0.260 against 0.269 ms a step with PDL on an H100.
 
 `unet_plan` lists the launches for a U-Net config (the same lazy-input bookkeeping the kernels follow), and
 `run_plan` executes that list with NumPy in float64: tests check it against the Flax module, and the kernels
@@ -347,8 +347,8 @@ class CudaStep:
     cu_path: another version of unet_kernels.cu to build (benchmarks' A/B timings in one process), or None.
     skip: profiling only (wrong outputs): the SKIP bits of unet_kernels.cu, parts of every launch left out.
     merge_residuals: each residual 1x1 convolution computed by its block's first launch (residual_groups), so a
-    step of the two-view U-Net has 30 convolution launches instead of 35. Built in session 44 and not yet timed on a
-    card (predicted ~4 us a step per launch saved), so off by default (benchmarks/GPU.md, next runs, item 0).
+    step of the two-view U-Net has 30 convolution launches instead of 35 (default; on an H100 the int8 step took
+    0.260 ms against 0.269 with PDL, 0.331 against 0.344 without; benchmarks/NOTES.md, session 46).
     ``groups`` lists each launch's plan indices; ``grids`` each launch's (kind, grid, shared bytes, k_slice, weight
     bytes).
     """
@@ -366,7 +366,7 @@ class CudaStep:
         min_blocks: int = MIN_BLOCKS,
         skip: int = 0,
         cu_path: str | None = None,
-        merge_residuals: bool = False,
+        merge_residuals: bool = True,
     ):
         import cupy as cp
         import ml_dtypes
@@ -570,7 +570,7 @@ class CudaSampler:
     """
 
     def __init__(self, plan, params, film_widths: dict, ddim: np.ndarray, sample_shape, target_blocks: int = 264,
-                 pdl: bool = True, merge_residuals: bool = False):  # fmt: skip
+                 pdl: bool = True, merge_residuals: bool = True):  # fmt: skip
         import cupy as cp
 
         self.cp = cp

@@ -107,7 +107,8 @@ def test_int8_ddim_steps_match_the_plan_with_dequantized_kernels():
 def test_runtime_kernel_backend_gives_the_exported_functions_actions(tmp_path, smoke_unet_policy):
     """An artifact exported with unet_kernels: its DDIM loop on the (emulated) kernels against its XLA function;
     the observations copied into one fixed device buffer (obs_transfer "fixed_buffer") give the same actions, and
-    so (up to rounding) do the residual 1x1 convolutions computed in their blocks' first launches (merge_residuals)."""
+    so (up to rounding) do the residual 1x1 convolutions in launches of their own instead of in their blocks' first
+    launches (merge_residuals=False against the default)."""
     from dp_jax.export import write_artifact
     from dp_jax.runtime import ArtifactError, ExportedPolicy
 
@@ -117,8 +118,10 @@ def test_runtime_kernel_backend_gives_the_exported_functions_actions(tmp_path, s
 
     kernels, xla = ExportedPolicy(out, backend="unet_kernels", target_blocks=4), ExportedPolicy(out)
     fixed = ExportedPolicy(out, backend="unet_kernels", target_blocks=4, obs_transfer="fixed_buffer")
-    merged = ExportedPolicy(out, backend="unet_kernels", target_blocks=4, merge_residuals=True)
-    assert len(merged.sampler.step.launches()) < len(kernels.sampler.step.launches())
+    separate = ExportedPolicy(out, backend="unet_kernels", target_blocks=4, merge_residuals=False)
+    assert len(kernels.sampler.step.launches()) < len(separate.sampler.step.launches())
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["unet_kernels"]["prelude_batch_views"] is False  # a policy without camera views
     for seed in range(2):
         obs = {"obs": rng.uniform(0, 512, (1, 2, 20)).astype(np.float32)}
         key_data = np.array([0, seed], np.uint32)
@@ -127,7 +130,7 @@ def test_runtime_kernel_backend_gives_the_exported_functions_actions(tmp_path, s
         np.testing.assert_allclose(got, want, atol=2.0)  # pixels of the 512-pixel workspace; bf16 products
         assert np.abs(want - want.mean()).max() > 20  # the actions differ from one another by more than that
         np.testing.assert_array_equal(fixed(obs, key_data), got)
-        np.testing.assert_allclose(merged(obs, key_data), got, atol=0.05)
+        np.testing.assert_allclose(separate(obs, key_data), got, atol=0.05)
     inputs = kernels.prelude(obs, key_data)  # the two phases a profile times alone
     films = sum(2 * c for _, c in policy.net.denoiser.residual_blocks())
     assert inputs.shape == (3 * films + 16 * 2,)  # a row of FiLMs per DDIM step, then x_T
@@ -142,8 +145,9 @@ def test_runtime_kernel_backend_gives_the_exported_functions_actions(tmp_path, s
 
 
 def test_runtime_batched_prelude_gives_the_per_view_preludes_films(tmp_path, two_view_smoke_policy):
-    """An artifact exported with prelude_batch_views: the runtime makes the prelude's weights once
-    (prelude_weights.jaxexport) and its prelude gives the FiLMs and x_T of the per-view prelude's artifact."""
+    """A two-view artifact exported with prelude_batch_views (its default, None, for two views of one shape): the
+    runtime makes the prelude's weights once (prelude_weights.jaxexport) and its prelude gives the FiLMs and x_T of
+    the per-view prelude's artifact (prelude_batch_views=False)."""
     from dp_jax.export import write_artifact
     from dp_jax.runtime import ExportedPolicy
 
@@ -154,12 +158,13 @@ def test_runtime_batched_prelude_gives_the_per_view_preludes_films(tmp_path, two
         write_artifact(
             policy, params, "pusht", spec, tmp_path / f"p{b}", "ddim", 3, prelude_batch_views=b, **kernels
         )
-        for b in (False, True)
+        for b in (False, None)
     ]
     manifests = [json.loads((out / "manifest.json").read_text()) for out in outs]
     assert "prelude_weights.jaxexport" in manifests[1]["sha256"] and not manifests[0]["unet_kernels"].get(
         "prelude_weights"
     )
+    assert [m["unet_kernels"]["prelude_batch_views"] for m in manifests] == [False, True]
     obs = {k: np.asarray(v) for k, v in obs.items()}
     key_data = np.array([2, 7], np.uint32)
     inputs, inputs_b = (
