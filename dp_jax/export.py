@@ -12,8 +12,9 @@ the U-Net's convolution kernels as int8 with one float32 scale per output channe
 the bytes of bfloat16 kernels (`DiffusionPolicy.quantize_params`; `dp_jax.evaluate --quantize=int8` scores a
 checkpoint that way). --unet_kernels (DDIM, U-Net policies) adds what `dp_jax.runtime` needs to run the denoising
 loop on the hand-written CUDA kernels of `dp_jax.unet_kernels` at batch 1: prelude.jaxexport (the observation
-features, every step's FiLM and x_T) and, in the manifest, the U-Net's shape and the DDIM coefficients; the kernels
-read the U-Net's weights from weights.npz.
+features, every step's FiLM and x_T; for two or more camera views of one shape it runs their ResNets as one, on the
+weights that prelude_weights.jaxexport prepares at load) and, in the manifest, the U-Net's shape and the DDIM
+coefficients; the kernels read the U-Net's weights from weights.npz.
 """
 
 from __future__ import annotations

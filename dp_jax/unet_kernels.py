@@ -18,9 +18,9 @@ int8 widening do not hide behind that stream (benchmarks/NOTES.md, session 42). 
 biased and widened in registers from `pack_fragments`' layout onto an f16 input slice, every tap's operands loaded
 first: the int8 step takes 0.268 ms with PDL on an H100 against XLA's 0.380 (0.258 against 0.336 on an H200), 4e-4
 from the plan, and the runtime's exported call on this backend beats the XLA one in the same process (6.21 against
-7.30 ms on an H100, 5.56 against 6.51 on an H200). Session 44: ``CudaStep(merge_residuals=True)``, the default since session 46,
-computes each residual block's 1x1 residual convolution in the launch of the block's first convolution (30 launches
-a step for 35 convolutions): 0.260 against 0.269 ms a step with PDL on an H100.
+7.30 ms on an H100, 5.56 against 6.51 on an H200). Session 44: ``CudaStep(merge_residuals=True)``, the default
+since session 46, computes each residual block's 1x1 residual convolution in the launch of the block's first
+convolution (30 launches a step for 35 convolutions): 0.260 against 0.269 ms a step with PDL on an H100.
 
 `unet_plan` lists the launches for a U-Net config (the same lazy-input bookkeeping the kernels follow), and
 `run_plan` executes that list with NumPy in float64: tests check it against the Flax module, and the kernels
