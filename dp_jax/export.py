@@ -79,8 +79,9 @@ def encode_views_batched(policy, encoders, obs: dict) -> jax.Array:
     parameters stacked on a leading axis (policy.net.image_keys' order; prelude_weights), and the encoder vmapped
     over them, so that XLA runs each layer once for all views (batched matrix products: on prelude_weights the
     two-view kernel prelude compiles to 109 kernels instead of 236 for an H100 as the runtime calls it, counted
-    without a device; benchmarks/gpu_kernel_count.py --kernel_prelude). obs: normalized {key: (B, To, ...)}, every view of one shape.
-    The same numbers up to rounding."""
+    without a device; benchmarks/gpu_kernel_count.py --kernel_prelude; on an H100 the prelude's call took 0.84
+    against 1.30 ms, NOTES.md session 46). obs: normalized {key: (B, To, ...)}, every view of one shape. The same
+    numbers up to rounding."""
     from dp_jax.models.vision import ResNet18Encoder
 
     net = policy.net
