@@ -26,7 +26,9 @@ with the observations sent one array at a time, as one buffer or as one buffer i
 (``ExportedPolicy(obs_transfer=)``), ``--host_outputs=pinned,device`` with the actions written to pinned host memory
 or left on the device (``ExportedPolicy(host_output=)``), and
 ``--encoder_conv_impls=im2col,xla`` with the ResNets exported as matrix products or convolution ops
-(``write_artifact(encoder_conv_impl=)``). ``--trace`` profiles 3 batch-1 calls per setting and lists the GPU
+(``write_artifact(encoder_conv_impl=)``). Each row carries its floor (``count_limits.weight_stream_floor_ms``: the
+sampler's steps each reading every denoiser weight once, in the compute dtype or as int8 kernels, at an H100's copy
+bandwidth) and p50's fraction of it. ``--trace`` profiles 3 batch-1 calls per setting and lists the GPU
 kernels that take the most device time (the row's "trace": device ms per call by stream and by kernel;
 "top_kernels": each beside the shapes and bytes of its HLO instruction and the bandwidth that makes).
 """
@@ -47,6 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax
 import numpy as np
 from absl import flags
+from count_limits import WEIGHT_WIDTHS, denoiser_weight_bytes, weight_stream_floor_ms
 from trace_summary import kinds_line, top_kernels, trace_summary
 from two_view_policy import CROPS, make_policy, random_obs
 
@@ -170,6 +173,8 @@ def summarize(rows: list[dict], platform: str) -> tuple[dict, dict]:
             best[f"{prefix}_{name}_ddim16_host_output"] = r["host_output"]
             best[f"{prefix}_{name}_ddim16_prelude_batch_views"] = r.get("prelude_batch_views")  # kernel rows'
             best[f"{prefix}_{name}_ddim16_merge_residuals"] = r.get("merge_residuals")
+            best[f"{prefix}_{name}_ddim16_floor_ms"] = r["floor_ms"]
+            best[f"{prefix}_{name}_ddim16_fraction_of_floor"] = r["fraction_of_floor"]
     result = {
         **train.provenance(_COMMIT.value),
         "platform": platform,
@@ -271,6 +276,11 @@ def main(argv):
         for dtype, conv_impl, norm_impl, encoder_conv_impl in impls:
             policy, params, obs_spec, n_obs = make_policy(size, dtype, conv_impl, norm_impl, encoder_conv_impl)
             n_params = sum(x.size for x in jax.tree.leaves(params))
+            width = WEIGHT_WIDTHS["bf16" if dtype == "bfloat16" else "fp32"]
+            weight_bytes = {  # what one denoiser call must read, for the floor
+                q: denoiser_weight_bytes(params["denoiser"], width, int8_kernels=q == "int8")
+                for q in _QUANTIZE.value
+            }
             for setting, unroll, quantize in itertools.product(
                 _SAMPLERS.value, map(int, _UNROLLS.value), _QUANTIZE.value
             ):
@@ -294,7 +304,9 @@ def main(argv):
                                 diff = max(np.abs(a - b).max() for a, b in zip(actions, xla_actions))
                                 spread = max(np.abs(b - b.mean()).max() for b in xla_actions)
                                 row.update(max_abs_diff_vs_xla=float(diff), xla_action_spread=float(spread))
+                            floor_ms = weight_stream_floor_ms(weight_bytes[quantize], steps)
                             row.update(
+                                floor_ms=floor_ms, fraction_of_floor=floor_ms / row["p50_ms"],
                                 prelude_batch_views=batch_views if row["backend"] == "unet_kernels" else None,
                                 image_size=list(size), crop=list(CROPS[size]), views=2, compute_dtype=dtype,
                                 conv_impl=conv_impl, norm_impl=norm_impl, encoder_conv_impl=encoder_conv_impl,

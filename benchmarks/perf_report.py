@@ -17,7 +17,8 @@ the same card (the same run); ratios are only taken there. One row per config me
   train_speedup_vs_default / _vs_best   the ratios
   floor_ms, fraction_of_floor  counted floor per step / dp_jax's ms per step (1.0: at the floor)
   mfu                          counted training FLOPs per second / the limits file's bf16 matrix rate
-and the two-view 96x96 DDIM-16 batch-1 latency: dp_jax's fastest p50, the baseline's at default precision and its
+and the two-view 96x96 DDIM-16 batch-1 latency: dp_jax's fastest p50 with its row's weight-stream floor and the
+fraction of it (infer_latency.py's `floor_ms`; None for older files), the baseline's at default precision and its
 fastest mode (e.g. a CUDA graph in bf16), and the two speedups.
 """
 
@@ -83,14 +84,12 @@ def perf_rows(jax_result: dict, torch_result: dict, limits: dict) -> list[dict]:
     return rows
 
 
-def two_view_p50(latency: dict) -> float | None:
-    """The fastest batch-1 p50 (ms) of the two-view 96x96 policy with DDIM 16 steps."""
-    p50 = [
-        r["p50_ms"]
-        for r in latency["rows"]
-        if r["image_size"] == [96, 96] and r["sampler"] == "ddim" and r["steps"] == 16
+def two_view_row(latency: dict) -> dict | None:
+    """The fastest batch-1 row (by p50) of the two-view 96x96 policy with DDIM 16 steps."""
+    rows = [
+        r for r in latency["rows"] if r["image_size"] == [96, 96] and r["sampler"] == "ddim" and r["steps"] == 16
     ]
-    return min(p50) if p50 else None
+    return min(rows, key=lambda r: r["p50_ms"]) if rows else None
 
 
 def baseline_two_view_latency(torch_result: dict) -> dict:
@@ -130,7 +129,9 @@ def report(jax_result: dict, torch_result: dict, latency: dict | None, limits: d
             f"dp_jax ran on {jax_result['device']!r} and the baseline on {torch_result['device']!r}: "
             "ratios need both from the same card (the same run)"
         )
-    p50 = two_view_p50(latency) if latency and latency["device"] == jax_result["device"] else None
+    fastest = two_view_row(latency) if latency and latency["device"] == jax_result["device"] else None
+    p50 = fastest["p50_ms"] if fastest else None
+    floor = fastest.get("floor_ms") if fastest else None  # infer_latency.py rows since session 47
     baseline = baseline_two_view_latency(torch_result)
     default, best = (
         baseline["baseline_infer_p50_ms_two_view_ddim16"],
@@ -145,6 +146,8 @@ def report(jax_result: dict, torch_result: dict, latency: dict | None, limits: d
         "floors": f"counted by benchmarks/count_limits.py ({limits['device']})",
         "rows": perf_rows(jax_result, torch_result, limits),
         "infer_p50_ms_two_view_ddim16": p50,
+        "infer_floor_ms_two_view_ddim16": floor,
+        "infer_fraction_of_floor_two_view_ddim16": floor / p50 if floor else None,
         **baseline,
         "infer_speedup_vs_default": default / p50 if p50 and default else None,
         "infer_speedup_vs_best": best / p50 if p50 and best else None,

@@ -48,7 +48,7 @@ LATENCY = {
     "device": CARD,
     "rows": [
         {"image_size": [96, 96], "sampler": "ddim", "steps": 16, "p50_ms": 7.5},
-        {"image_size": [96, 96], "sampler": "ddim", "steps": 16, "p50_ms": 4.5},
+        {"image_size": [96, 96], "sampler": "ddim", "steps": 16, "p50_ms": 4.5, "floor_ms": 1.5},
         {"image_size": [96, 96], "sampler": "ddim", "steps": 10, "p50_ms": 3.0},
         {"image_size": [240, 320], "sampler": "ddim", "steps": 16, "p50_ms": 4.0},
     ],
@@ -64,7 +64,9 @@ def test_rows_take_the_fastest_dtype_the_default_and_best_baseline_and_the_floor
     assert row["fraction_of_floor"] == pytest.approx(1.0 / 4.0)
     assert row["baseline_gpu_busy_fraction"] == 0.4  # the default-precision row's, not the best mode's
     assert row["mfu"] == pytest.approx(2e12 / 4e-3 / 1e15)
-    assert result["infer_p50_ms_two_view_ddim16"] == 4.5  # the fastest 96x96 DDIM-16 row
+    assert result["infer_p50_ms_two_view_ddim16"] == 4.5  # the fastest 96x96 DDIM-16 row, with its floor
+    assert result["infer_floor_ms_two_view_ddim16"] == 1.5
+    assert result["infer_fraction_of_floor_two_view_ddim16"] == pytest.approx(1.5 / 4.5)
     assert result["baseline_infer_p50_ms_two_view_ddim16"] == 90.0
     assert result["baseline_best_infer_mode"] == "cudagraph_bf16"
     assert result["infer_speedup_vs_default"] == pytest.approx(20.0)
@@ -121,6 +123,7 @@ def test_torch_files_of_one_card_are_joined_and_of_two_cards_refused(tmp_path):
 def test_report_without_a_latency_file_keeps_the_baseline_latency(tmp_path):
     result = perf_report.report(JAX, TORCH, None, LIMITS, "abc")
     assert result["infer_p50_ms_two_view_ddim16"] is None and result["infer_speedup_vs_best"] is None
+    assert result["infer_fraction_of_floor_two_view_ddim16"] is None
     assert result["baseline_infer_p50_ms_two_view_ddim16"] == 90.0
     assert result["baseline_best_infer_p50_ms_two_view_ddim16"] == 36.0
     paths = []
