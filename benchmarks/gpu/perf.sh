@@ -13,7 +13,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 nvidia-smi --query-gpu=name --format=csv,noheader; echo "XLA_FLAGS=$XLA_FLAGS"
 VARIANTS=${VARIANTS:-keypoint,image,two_view,keypoint_transformer}
 declare -A TORCH=([keypoint]=pusht_keypoint_cnn [image]=pusht_image_cnn [two_view]=robomimic_two_view_image_cnn
-  [keypoint_transformer]=pusht_keypoint_transformer)
+  [keypoint_transformer]=pusht_keypoint_transformer [image_transformer]=pusht_image_transformer)
 CONFIGS=$(for v in ${VARIANTS//,/ }; do echo -n "${TORCH[$v]:?unknown variant $v},"; done)
 INFER="--infer_configs=robomimic_two_view_image_cnn --infer_modes=eager_fp32,cudagraph_bf16 --samplers=ddim16"
 [ "${LATENCY:-1}" = 0 ] && INFER="--infer_configs="

@@ -132,6 +132,22 @@ CONFIGS = {
         weight_decay=1e-1,
         warmup_steps=1000,
     ),
+    # Push-T image with the transformer denoiser: ResNet-18 on 96x96 cropped to 84x84 + agent position, 64 + 2
+    # conditioning dims per observation step; AdamW weight decay 1e-3 and attention dropout 0.1 (configs/pusht.py).
+    "pusht_image_transformer": BenchConfig(
+        "pusht_image_transformer",
+        2,
+        {"agent_pos": 2},
+        {"image": (96, 96)},
+        (84, 84),
+        backbone="transformer",
+        batch_size=64,
+        betas=(0.9, 0.95),
+        weight_decay=1e-3,
+        warmup_steps=1000,
+        total_steps=60_000,
+        p_drop_attn=0.1,
+    ),
     # Not a paper config: a small image CNN (full ResNet-18, small U-Net) that runs in seconds on a CPU (tests).
     "smoke_image_cnn": BenchConfig(
         "smoke_image_cnn",

@@ -30,6 +30,7 @@ UNET_IMAGE = 251_511_938  # Da 2, cond 132 (2 x (64 + 2)), down (512, 1024, 2048
 UNET_TWO_VIEW = 255_612_042  # Da 10, cond 274 (2 x (64 + 64 + 9)), down (512, 1024, 2048), k5, step emb 128
 RESNET18 = 11_197_088
 TRANSFORMER_KEYPOINT = 8_965_122  # Da 2, cond 20 per step, To 2, Tp 16, 8 layers, 4 heads, 256 wide
+TRANSFORMER_IMAGE = 8_976_898  # the same with cond 66 per step (64 image features + 2 agent position)
 
 
 @pytest.mark.parametrize(
@@ -53,11 +54,13 @@ def test_resnet18_param_count_matches_dp_jax(image_hw):
 
 def test_transformer_param_count_matches_dp_jax():
     assert count_params(TransformerDenoiser(2, 20, 16, 2)) == TRANSFORMER_KEYPOINT
+    assert count_params(TransformerDenoiser(2, 66, 16, 2)) == TRANSFORMER_IMAGE
 
 
 def test_bench_policies_param_counts():
     counts = {}
-    for name in ("pusht_keypoint_cnn", "pusht_image_cnn", "robomimic_two_view_image_cnn"):
+    names = ("pusht_keypoint_cnn", "pusht_image_cnn", "robomimic_two_view_image_cnn", "pusht_image_transformer")
+    for name in names:
         cfg = bench.CONFIGS[name]
         stats = {k: (torch.ones(d), torch.zeros(d)) for k, d in {**cfg.lowdim, "action": cfg.action_dim}.items()}
         with torch.device("meta"):
@@ -66,6 +69,7 @@ def test_bench_policies_param_counts():
         "pusht_keypoint_cnn": UNET_KEYPOINT,
         "pusht_image_cnn": UNET_IMAGE + RESNET18,
         "robomimic_two_view_image_cnn": UNET_TWO_VIEW + 2 * RESNET18,
+        "pusht_image_transformer": TRANSFORMER_IMAGE + RESNET18,
     }
 
 
