@@ -14,6 +14,7 @@ rest). Runs on the CPU: nothing is executed, only lowered.
 from __future__ import annotations
 
 import datetime
+import functools
 import sys
 from pathlib import Path
 
@@ -85,6 +86,25 @@ def denoiser_weight_bytes(denoiser_params, width: int, int8_kernels: bool = Fals
 def weight_stream_floor_ms(weight_bytes: int, steps: int) -> float:
     """The batch-1 sampler's floor (ms): `steps` denoiser calls of weight_bytes each at the copy bandwidth."""
     return 1e3 * steps * weight_bytes / H100_COPY_BYTES_PER_S
+
+
+def sampler_call_flops(policy: DiffusionPolicy, params, obs, sampler: str, steps: int) -> float:
+    """FLOPs of one `predict_action` call of `steps` denoising steps on obs {key: (B, To, ...)} (arrays or
+    ShapeDtypeStructs): encoders, FiLMs and every step. XLA's cost analysis counts a loop's body once, so the call
+    is counted with 1 and with 2 steps, each unrolled (no loop), and the per-step difference extended to `steps`."""
+
+    def flops(n):
+        call = functools.partial(policy.predict_action, sampler=sampler, num_inference_steps=n, unroll=n)
+        cost = jax.jit(call).lower(params, obs, jax.random.PRNGKey(0)).cost_analysis()
+        return float((cost[0] if isinstance(cost, (list, tuple)) else cost)["flops"])
+
+    one = flops(1)
+    return one + (steps - 1) * (flops(2) - one)
+
+
+def sampler_call_floor_ms(flops: float, weight_bytes: int, steps: int) -> float:
+    """A sampler call's floor (ms): the larger of its FLOPs at the bf16 matrix rate and its weight stream."""
+    return max(1e3 * flops / H100_BF16_FLOPS, weight_stream_floor_ms(weight_bytes, steps))
 
 
 def count(name, config, obs_shapes, action_dim) -> dict:

@@ -28,7 +28,9 @@ or left on the device (``ExportedPolicy(host_output=)``), and
 ``--encoder_conv_impls=im2col,xla`` with the ResNets exported as matrix products or convolution ops
 (``write_artifact(encoder_conv_impl=)``). Each row carries its floor (``count_limits.weight_stream_floor_ms``: the
 sampler's steps each reading every denoiser weight once, in the compute dtype or as int8 kernels, at an H100's copy
-bandwidth) and p50's fraction of it. ``--trace`` profiles 3 batch-1 calls per setting and lists the GPU
+bandwidth) and p50's fraction of it; a throughput row also the floor of its batch's call (the larger of the call's
+FLOPs at the bf16 matrix rate and the weight stream, ``count_limits.sampler_call_floor_ms``) as actions/s, and the
+fraction of it reached. ``--trace`` profiles 3 batch-1 calls per setting and lists the GPU
 kernels that take the most device time (the row's "trace": device ms per call by stream and by kernel;
 "top_kernels": each beside the shapes and bytes of its HLO instruction and the bandwidth that makes).
 """
@@ -49,7 +51,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax
 import numpy as np
 from absl import flags
-from count_limits import WEIGHT_WIDTHS, denoiser_weight_bytes, weight_stream_floor_ms
+from count_limits import (
+    WEIGHT_WIDTHS,
+    denoiser_weight_bytes,
+    sampler_call_floor_ms,
+    sampler_call_flops,
+    weight_stream_floor_ms,
+)
 from trace_summary import kinds_line, top_kernels, trace_summary
 from two_view_policy import CROPS, make_policy, random_obs
 
@@ -255,7 +263,7 @@ def print_row(row: dict) -> None:
         f"resnet {row['encoder_conv_impl']:6s} {row['backend']:12s} pack {row['pack']:7s} "
         f"obs {row['obs_transfer']:6s} out {row['host_output']:6s}"
         + (f" batch_views {row['prelude_batch_views']:d} merge {row['merge_residuals']:d}" if kernels else "")
-        + f": p50 {row['p50_ms']:.2f} ms, p99 {row['p99_ms']:.2f} ms"
+        + f": p50 {row['p50_ms']:.2f} ms ({row['fraction_of_floor']:.2f} of its floor), p99 {row['p99_ms']:.2f} ms"
         + (f", batch {b}: {row['throughput_actions_per_s']:.0f} actions/s" if b else "")
         + (f", max |kernels - xla| {row['max_abs_diff_vs_xla']:.3g} (actions spread "
            f"{row['xla_action_spread']:.3g})" if "max_abs_diff_vs_xla" in row else "")
@@ -281,10 +289,14 @@ def main(argv):
                 q: denoiser_weight_bytes(params["denoiser"], width, int8_kernels=q == "int8")
                 for q in _QUANTIZE.value
             }
+            batch, call_flops = _THROUGHPUT_BATCH.value, {}
+            batch_obs = {k: jax.ShapeDtypeStruct((batch, n_obs, *s), d) for k, (s, d) in obs_spec.items()}
             for setting, unroll, quantize in itertools.product(
                 _SAMPLERS.value, map(int, _UNROLLS.value), _QUANTIZE.value
             ):
                 sampler, steps = setting[:4], int(setting[4:])
+                if batch and setting not in call_flops:  # the throughput call's, for its floor
+                    call_flops[setting] = sampler_call_flops(policy, params, batch_obs, sampler, steps)
                 kernels = "unet_kernels" in _BACKENDS.value and sampler == "ddim"
                 check = [(random_obs(obs_spec, 1, n_obs, rng), np.array([4, i], np.uint32)) for i in range(4)]
                 xla_actions = None  # the XLA function's, the same for every artifact of these weights
@@ -305,6 +317,14 @@ def main(argv):
                                 spread = max(np.abs(b - b.mean()).max() for b in xla_actions)
                                 row.update(max_abs_diff_vs_xla=float(diff), xla_action_spread=float(spread))
                             floor_ms = weight_stream_floor_ms(weight_bytes[quantize], steps)
+                            if "throughput_actions_per_s" in row:  # the larger of FLOPs and weights
+                                flops = call_flops[setting]
+                                call_floor_s = sampler_call_floor_ms(flops, weight_bytes[quantize], steps) / 1e3
+                                floor_rate = batch * policy.n_action_steps / call_floor_s
+                                row.update(
+                                    throughput_floor_actions_per_s=floor_rate,
+                                    throughput_fraction_of_floor=row["throughput_actions_per_s"] / floor_rate,
+                                )
                             row.update(
                                 floor_ms=floor_ms, fraction_of_floor=floor_ms / row["p50_ms"],
                                 prelude_batch_views=batch_views if row["backend"] == "unet_kernels" else None,

@@ -19,7 +19,8 @@ the same card (the same run); ratios are only taken there. One row per config me
   mfu                          counted training FLOPs per second / the limits file's bf16 matrix rate
 and the two-view 96x96 DDIM-16 batch-1 latency: dp_jax's fastest p50 with its row's weight-stream floor and the
 fraction of it (infer_latency.py's `floor_ms`; None for older files), the baseline's at default precision and its
-fastest mode (e.g. a CUDA graph in bf16), and the two speedups.
+fastest mode (e.g. a CUDA graph in bf16), and the two speedups; and the same for the batch-256 DDIM-16
+throughput (actions/s, the evaluation setting), with dp_jax's fraction of its call's floor.
 """
 
 from __future__ import annotations
@@ -111,6 +112,37 @@ def baseline_two_view_latency(torch_result: dict) -> dict:
     }
 
 
+def throughput(latency: dict | None, torch_result: dict) -> dict:
+    """Batch-256 (evaluation) DDIM-16 actions/s of the two-view 96x96 policy: dp_jax's fastest row with its floor,
+    the baseline's at default precision and in its fastest mode, and the two speedups."""
+    ours = [
+        r
+        for r in (latency or {}).get("rows", [])
+        if r.get("throughput_actions_per_s") and r["image_size"] == [96, 96] and r["sampler"] == "ddim"
+        and r["steps"] == 16
+    ]  # fmt: skip
+    theirs = [
+        r
+        for r in torch_result.get("infer_rows", [])
+        if r["config"] == "robomimic_two_view_image_cnn" and r["kind"] == "throughput" and r.get("actions_per_s")
+    ]
+    fastest = max(ours, key=lambda r: r["throughput_actions_per_s"]) if ours else None
+    rate = fastest["throughput_actions_per_s"] if fastest else None
+    default = [r["actions_per_s"] for r in theirs if r["mode"] == DEFAULT_MODE]
+    default = default[0] if default else None
+    best = max((r["actions_per_s"] for r in theirs), default=None)
+    return {
+        "throughput_actions_per_s_two_view_ddim16": rate,
+        "throughput_fraction_of_floor_two_view_ddim16": fastest.get("throughput_fraction_of_floor")
+        if ours
+        else None,
+        "baseline_throughput_actions_per_s_two_view_ddim16": default,
+        "baseline_best_throughput_actions_per_s_two_view_ddim16": best,
+        "throughput_speedup_vs_default": rate / default if rate and default else None,
+        "throughput_speedup_vs_best": rate / best if rate and best else None,
+    }
+
+
 def join_torch(results: list[dict]) -> dict:
     """Several bench.py result files of one card -> one, with every file's training rows."""
     devices = {r["device"] for r in results}
@@ -151,6 +183,7 @@ def report(jax_result: dict, torch_result: dict, latency: dict | None, limits: d
         **baseline,
         "infer_speedup_vs_default": default / p50 if p50 and default else None,
         "infer_speedup_vs_best": best / p50 if p50 and best else None,
+        **throughput(latency if latency and latency["device"] == jax_result["device"] else None, torch_result),
     }
 
 
@@ -205,6 +238,11 @@ def main(argv=None) -> None:
             f"two-view DDIM-16 batch 1: dp_jax p50 {result['infer_p50_ms_two_view_ddim16']:.2f} ms  "
             f"x{result['infer_speedup_vs_default']:.1f} / x{result['infer_speedup_vs_best']:.1f} "
             f"(baseline {result['baseline_best_infer_mode']} {result['baseline_best_infer_p50_ms_two_view_ddim16']:.1f} ms)"
+        )
+    if result["throughput_speedup_vs_best"]:
+        print(
+            f"two-view DDIM-16 batch-256: dp_jax {result['throughput_actions_per_s_two_view_ddim16']:.0f} actions/s  "
+            f"x{result['throughput_speedup_vs_default']:.1f} / x{result['throughput_speedup_vs_best']:.1f}"
         )
     print(f"wrote {out}")
 

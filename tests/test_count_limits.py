@@ -1,4 +1,6 @@
-"""benchmarks/count_limits.py: the weight-stream floor of batch-1 inference against independent byte counts."""
+"""benchmarks/count_limits.py: inference floors (weight bytes, a sampler call's FLOPs) against independent counts."""
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +8,10 @@ import numpy as np
 import pytest
 
 from benchmarks import count_limits
+from configs import pusht
+from dp_jax import normalizer
 from dp_jax.models.unet1d import ConditionalUnet1D, int8_conv_kernels
+from dp_jax.policy import DiffusionPolicy
 
 
 def test_weight_bytes_of_a_hand_made_tree():
@@ -33,3 +38,20 @@ def test_int8_bytes_equal_what_int8_conv_kernels_stores():
     shapes = jax.eval_shape(lambda: params)  # abstract arrays count the same
     assert count_limits.denoiser_weight_bytes(shapes, 2, int8_kernels=True) == expected
     assert count_limits.denoiser_weight_bytes(params, 2) == 2 * sum(np.size(x) for x in jax.tree.leaves(params))
+
+
+def test_sampler_call_flops_count_every_denoising_step():
+    config = pusht.get_config("smoke")
+    stats = {k: normalizer.fit_limits(np.array([[0.0] * d, [1.0] * d])) for k, d in (("obs", 20), ("action", 2))}
+    policy = DiffusionPolicy.from_config(config, stats, 2)
+    obs = {"obs": jax.ShapeDtypeStruct((3, config.n_obs_steps, 20), jnp.float32)}
+    params = jax.eval_shape(policy.init, jax.random.PRNGKey(0), obs)
+
+    def direct(steps, unroll):
+        call = functools.partial(policy.predict_action, sampler="ddim", num_inference_steps=steps, unroll=unroll)
+        return jax.jit(call).lower(params, obs, jax.random.PRNGKey(0)).cost_analysis()["flops"]
+
+    assert count_limits.sampler_call_flops(policy, params, obs, "ddim", 5) == pytest.approx(direct(5, 5), rel=1e-6)
+    assert direct(5, 1) < 0.5 * direct(5, 5)  # a loop's body counted once: what the function works around
+    assert count_limits.sampler_call_floor_ms(7.9e14, 1, 1) == pytest.approx(1000.0)  # 1 s of bf16 matrix work
+    assert count_limits.sampler_call_floor_ms(1.0, 3_000_000_000, 2) == pytest.approx(2.0)  # the weight stream

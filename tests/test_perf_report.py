@@ -37,6 +37,16 @@ TORCH = {
             ("cudagraph_bf16", "throughput", "ddim16", 20.0),
             ("cudagraph_fp32", "latency", "ddim10", 25.0),
         ]
+    ]
+    + [  # batch-256 throughput: actions/s per mode
+        {
+            "config": "robomimic_two_view_image_cnn",
+            "mode": m,
+            "kind": "throughput",
+            "sampler": "ddim16",
+            "actions_per_s": a,
+        }
+        for m, a in [("eager_fp32", 5000.0), ("cudagraph_bf16", 10000.0)]
     ],
 }
 LIMITS = {
@@ -49,6 +59,15 @@ LATENCY = {
     "rows": [
         {"image_size": [96, 96], "sampler": "ddim", "steps": 16, "p50_ms": 7.5},
         {"image_size": [96, 96], "sampler": "ddim", "steps": 16, "p50_ms": 4.5, "floor_ms": 1.5},
+        {
+            "image_size": [96, 96],
+            "sampler": "ddim",
+            "steps": 16,
+            "p50_ms": 6.0,
+            "throughput_actions_per_s": 4e4,
+            "throughput_fraction_of_floor": 0.25,
+        },
+        {"image_size": [96, 96], "sampler": "ddim", "steps": 16, "p50_ms": 6.5, "throughput_actions_per_s": 3e4},
         {"image_size": [96, 96], "sampler": "ddim", "steps": 10, "p50_ms": 3.0},
         {"image_size": [240, 320], "sampler": "ddim", "steps": 16, "p50_ms": 4.0},
     ],
@@ -71,6 +90,11 @@ def test_rows_take_the_fastest_dtype_the_default_and_best_baseline_and_the_floor
     assert result["baseline_best_infer_mode"] == "cudagraph_bf16"
     assert result["infer_speedup_vs_default"] == pytest.approx(20.0)
     assert result["infer_speedup_vs_best"] == pytest.approx(8.0)
+    assert result["throughput_actions_per_s_two_view_ddim16"] == 4e4  # the fastest throughput row, its floor
+    assert result["throughput_fraction_of_floor_two_view_ddim16"] == 0.25
+    assert result["baseline_best_throughput_actions_per_s_two_view_ddim16"] == 10000.0
+    assert result["throughput_speedup_vs_default"] == pytest.approx(8.0)
+    assert result["throughput_speedup_vs_best"] == pytest.approx(4.0)
     assert result["torch_version"] == "2.11.0" and result["commit"] == "abc"
     assert perf_report.card_slug(CARD) == "h100" and perf_report.card_slug("NVIDIA H200") == "h200"
 
@@ -124,6 +148,10 @@ def test_report_without_a_latency_file_keeps_the_baseline_latency(tmp_path):
     result = perf_report.report(JAX, TORCH, None, LIMITS, "abc")
     assert result["infer_p50_ms_two_view_ddim16"] is None and result["infer_speedup_vs_best"] is None
     assert result["infer_fraction_of_floor_two_view_ddim16"] is None
+    assert (
+        result["throughput_actions_per_s_two_view_ddim16"] is None and result["throughput_speedup_vs_best"] is None
+    )
+    assert result["baseline_throughput_actions_per_s_two_view_ddim16"] == 5000.0
     assert result["baseline_infer_p50_ms_two_view_ddim16"] == 90.0
     assert result["baseline_best_infer_p50_ms_two_view_ddim16"] == 36.0
     paths = []
