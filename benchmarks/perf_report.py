@@ -117,7 +117,7 @@ def throughput(latency: dict | None, torch_result: dict) -> dict:
     the baseline's at default precision and in its fastest mode, and the two speedups."""
     ours = [
         r
-        for r in (latency or {}).get("rows", [])
+        for r in (latency["rows"] if latency else [])
         if r.get("throughput_actions_per_s") and r["image_size"] == [96, 96] and r["sampler"] == "ddim"
         and r["steps"] == 16
     ]  # fmt: skip
@@ -133,9 +133,7 @@ def throughput(latency: dict | None, torch_result: dict) -> dict:
     best = max((r["actions_per_s"] for r in theirs), default=None)
     return {
         "throughput_actions_per_s_two_view_ddim16": rate,
-        "throughput_fraction_of_floor_two_view_ddim16": fastest.get("throughput_fraction_of_floor")
-        if ours
-        else None,
+        "throughput_fraction_of_floor_two_view_ddim16": fastest and fastest.get("throughput_fraction_of_floor"),
         "baseline_throughput_actions_per_s_two_view_ddim16": default,
         "baseline_best_throughput_actions_per_s_two_view_ddim16": best,
         "throughput_speedup_vs_default": rate / default if rate and default else None,
@@ -161,7 +159,8 @@ def report(jax_result: dict, torch_result: dict, latency: dict | None, limits: d
             f"dp_jax ran on {jax_result['device']!r} and the baseline on {torch_result['device']!r}: "
             "ratios need both from the same card (the same run)"
         )
-    fastest = two_view_row(latency) if latency and latency["device"] == jax_result["device"] else None
+    latency = latency if latency and latency["device"] == jax_result["device"] else None  # ratios need one card
+    fastest = two_view_row(latency) if latency else None
     p50 = fastest["p50_ms"] if fastest else None
     floor = fastest.get("floor_ms") if fastest else None  # infer_latency.py rows since session 47
     baseline = baseline_two_view_latency(torch_result)
@@ -183,7 +182,7 @@ def report(jax_result: dict, torch_result: dict, latency: dict | None, limits: d
         **baseline,
         "infer_speedup_vs_default": default / p50 if p50 and default else None,
         "infer_speedup_vs_best": best / p50 if p50 and best else None,
-        **throughput(latency if latency and latency["device"] == jax_result["device"] else None, torch_result),
+        **throughput(latency, torch_result),
     }
 
 
