@@ -27,6 +27,7 @@ from absl import app, flags
 
 from configs import pusht
 from dp_jax import normalizer, train
+from dp_jax.models.unet1d import int8_conv_kernels
 from dp_jax.policy import DiffusionPolicy
 
 H100_BF16_FLOPS = 790e12  # measured 8192^3 bf16 matmul on this workplace's H100s
@@ -71,16 +72,25 @@ WEIGHT_WIDTHS = {"fp32": 4, "bf16": 2}  # bytes a weight in each inference preci
 
 def denoiser_weight_bytes(denoiser_params, width: int, int8_kernels: bool = False) -> int:
     """Bytes one batch-1 denoiser call reads if it reads every weight once: each weight at `width` bytes; with
-    int8_kernels, every (k, C_in, C_out) convolution kernel at 1 byte plus its (C_out,) float32 scale, as
-    `dp_jax.models.unet1d.int8_conv_kernels` stores them. denoiser_params: arrays or ShapeDtypeStructs."""
+    int8_kernels, the tree as `dp_jax.models.unet1d.int8_conv_kernels` stores it: its int8 convolution kernels at 1
+    byte and their float32 scales at 4. denoiser_params: arrays or ShapeDtypeStructs."""
+    tree = jax.eval_shape(int8_conv_kernels, denoiser_params) if int8_kernels else denoiser_params
     total = 0
-    for path, leaf in jax.tree_util.tree_flatten_with_path(denoiser_params)[0]:
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
         size = int(np.prod(leaf.shape))
-        if int8_kernels and path[-1].key == "kernel" and len(leaf.shape) == 3:
-            total += size + 4 * leaf.shape[-1]
+        if leaf.dtype == jnp.int8:
+            total += size
+        elif path[-1].key == "kernel_scale":
+            total += 4 * size
         else:
             total += width * size
     return total
+
+
+def lowered_flops(fn, *args) -> float:
+    """XLA's cost analysis of jit(fn) lowered for args: its FLOPs (a loop's body counted once)."""
+    cost = jax.jit(fn).lower(*args).cost_analysis()
+    return float((cost[0] if isinstance(cost, (list, tuple)) else cost)["flops"])
 
 
 def weight_stream_floor_ms(weight_bytes: int, steps: int) -> float:
@@ -95,8 +105,7 @@ def sampler_call_flops(policy: DiffusionPolicy, params, obs, sampler: str, steps
 
     def flops(n):
         call = functools.partial(policy.predict_action, sampler=sampler, num_inference_steps=n, unroll=n)
-        cost = jax.jit(call).lower(params, obs, jax.random.PRNGKey(0)).cost_analysis()
-        return float((cost[0] if isinstance(cost, (list, tuple)) else cost)["flops"])
+        return lowered_flops(call, params, obs, jax.random.PRNGKey(0))
 
     one = flops(1)
     return one + (steps - 1) * (flops(2) - one)
@@ -132,9 +141,7 @@ def count(name, config, obs_shapes, action_dim) -> dict:
     params = jax.eval_shape(policy.init, jax.random.PRNGKey(0), obs(1))
     batch = {**obs(b), "action": jax.ShapeDtypeStruct((b, tp, action_dim), jnp.float32)}
     grad_fn = jax.value_and_grad(policy.loss)
-    cost = jax.jit(grad_fn).lower(params, batch, jax.random.PRNGKey(0)).cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    flops = float(cost["flops"])
+    flops = lowered_flops(grad_fn, params, batch, jax.random.PRNGKey(0))
     n_params = int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
     n_denoiser = int(sum(np.prod(x.shape) for x in jax.tree.leaves(params["denoiser"])))
     optimizer_bytes = 10 * 4 * n_params
