@@ -88,8 +88,13 @@ def denoiser_weight_bytes(denoiser_params, width: int, int8_kernels: bool = Fals
 
 
 def lowered_flops(fn, *args) -> float:
-    """XLA's cost analysis of jit(fn) lowered for args: its FLOPs (a loop's body counted once)."""
-    cost = jax.jit(fn).lower(*args).cost_analysis()
+    """XLA's cost analysis of jit(fn) lowered for args (arrays or ShapeDtypeStructs): its FLOPs (a loop's body
+    counted once). Always lowered for the CPU: the CUDA plugin has no pre-compilation cost analysis (JAX 0.11.2
+    returns None), and its compiled one counted a batch-256 two-view DDIM-16 call at under 11% of its 10.45 TFLOP
+    (H200, session 48)."""
+    cpu = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])
+    specs = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=cpu), args)
+    cost = jax.jit(fn).lower(*specs).cost_analysis()
     return float((cost[0] if isinstance(cost, (list, tuple)) else cost)["flops"])
 
 
