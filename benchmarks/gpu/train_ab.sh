@@ -1,10 +1,12 @@
 #!/bin/bash
 # One device call: bf16 training ms/step (benchmarks/train_throughput.py, 3 timed calls of 50 steps) for VARIANTS,
 # once per XLA flag set named in FLAGSETS (default: default) and once from each patched tree .ab/<name>/ (default
-# flags): the way to A/B a change to the training step in one call, on one card. Each row is ~1-1.5 min (compile
-# included). Carry: .whl .carry/pusht_keypoint.zarr .carry/pusht_image.zarr (and .ab; GPU.md says how to make a tree).
+# flags, or AB_FLAGSET's): the way to A/B a change to the training step in one call, on one card. Each row is
+# ~1-1.5 min (compile included). Carry: .whl .carry/pusht_keypoint.zarr .carry/pusht_image.zarr (and .ab; GPU.md
+# says how to make a tree).
 # WHL=DIR installs the wheels of DIR instead (.whl_min is enough for VARIANTS=two_view, whose data is synthetic).
 # OVERRIDES="name:key=value,key=value ..." adds a row per name at HEAD with those config overrides (--set).
+# AB_FLAGSET=name runs the .ab trees under that flag set instead of the defaults.
 # Usage: [VARIANTS=image,two_view] [FLAGSETS="default cublas cmdbuf cmdbuf_concurrent cmdbuf_regions"] [OVERRIDES=...] [WHL=.whl] bash benchmarks/gpu/train_ab.sh SHA
 SHA=$1; VARIANTS=${VARIANTS:-image,two_view}; ROOT=$PWD
 [[ $SHA =~ ^[0-9a-f]{7,40}$ ]] || { echo "usage: train_ab.sh SHA (got SHA '$SHA')"; exit 2; }
@@ -17,7 +19,7 @@ declare -A SETS=(  # name -> XLA_FLAGS
   [cmdbuf]="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
   # The same graphs with their kernels ordered by data dependencies only, so independent ones (a convolution's
   # weight and input gradients, the FiLMs) may run side by side. Both modes parse in jaxlib 0.10.2 (deviceless);
-  # the default mode, LHS, keeps the schedule's serial order.
+  # the default mode (LHS in XLA's current source) keeps the schedule's serial order.
   [cmdbuf_concurrent]="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_command_buffer_scheduling_mode=CONCURRENT"
   [cmdbuf_regions]="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_command_buffer_scheduling_mode=CONCURRENT_REGIONS --xla_gpu_graph_enable_concurrent_region=true"
 )
@@ -36,6 +38,6 @@ for o in $OVERRIDES; do
   row set_${o%%:*} $ROOT "" ${o#*:}
 done
 for tree in .ab/*/; do
-  [ -f $tree/benchmarks/train_throughput.py ] && row ab_$(basename $tree) $ROOT/$tree ""
+  [ -f $tree/benchmarks/train_throughput.py ] && row ab_$(basename $tree) $ROOT/$tree "${SETS[${AB_FLAGSET:-default}]}"
 done
 echo "done at $SECONDS s"
