@@ -20,7 +20,9 @@ counted 131 kernels here and ~133 in an H100 trace.
 Each row also carries a model of the step's time on an H100 (trace_summary.kernel_model): every launch takes the
 longest of its bytes at the copy bandwidth, its dot FLOPs at the bf16 matrix rate and a fixed cost per launch
 (trace_summary.MODEL), and the step the sum. It ignores caches, overlap and cuDNN's FLOPs, so it ranks where time
-goes rather than predicting it.
+goes rather than predicting it. `critical_path_ms` is the same launches' longest chain of dependencies
+(trace_summary.critical_path): what the step would take under the model if every kernel started as soon as its
+operands were ready, however many ran at once.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ from jax.experimental import topologies
 from jax.experimental.layout import Format, Layout
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
-from trace_summary import MODEL, kernel_model
+from trace_summary import MODEL, critical_path, kernel_model
 from train_throughput import _COMMIT, _DTYPES, _OUT, _SET, _VARIANTS, override, variant_config
 from two_view_policy import two_view_policy
 
@@ -189,14 +191,15 @@ def kernel_prelude_hlo(mesh, batch_views: bool, pack: str = "none") -> str:
 
 
 def row(what: str, dtype: str, hlo: str) -> dict:
-    return {"what": what, "dtype": dtype, **kernel_model(hlo)}
+    return {"what": what, "dtype": dtype, **kernel_model(hlo), **critical_path(hlo)}
 
 
 def print_row(r: dict) -> None:
     top = ", ".join(f"{kind.split(':')[-1]} {ms:.2f}" for kind, ms in list(r["modeled_ms_by_kind"].items())[:3])
     print(
         f"{r['what']:28s} {r['dtype']:9s} {r['kernels']:5d} kernels {r['gb']:6.2f} GB {r['tflop']:6.3f} TFLOP "
-        f"model {r['modeled_ms']:6.2f} ms ({r['launches_at_launch_cost']} at the launch cost; {top})",
+        f"model {r['modeled_ms']:6.2f} ms ({r['launches_at_launch_cost']} at the launch cost; {top}); "
+        f"longest dependency chain {r['critical_path_ms']:.2f} ms",
         flush=True,
     )
 

@@ -160,17 +160,8 @@ def _dot_flops(lines: list[str]) -> int:
     return flops
 
 
-def count_kernels(hlo: str) -> dict:
-    """Launches in optimized HLO text: fusions (by name stem), custom calls (by target) and copies in the entry
-    computation and in while/conditional/call bodies; fused computations are one launch each, loop bodies count
-    once. Also a model of what each launch moves and computes: bytes = every operand read whole (only its slices or
-    gathered rows where the fusion reads it only that way) plus the output written, caches ignored; FLOPs = the
-    dots inside fusions (library calls such as cuDNN convolutions count 0).
-
-    Returns {"kernels": n, "by_kind": {kind: n}, "bytes": total, "flops": total,
-    "launches": [(kind, bytes, flops) of each launch], "by_name": {instruction name: {"bytes", "flops", "type",
-    "operand_types"}} (the name as the instruction's, e.g. "input_reduce_fusion.22")}.
-    """
+def _computations(hlo: str) -> tuple[dict[str, list[str]], str]:
+    """Optimized HLO text -> ({computation name: its instruction lines}, the entry computation's name)."""
     bodies, entry, name = {}, None, None
     for line in hlo.splitlines():
         header = re.match(r"(ENTRY )?%?([\w.\-]+) .*\{$", line)
@@ -182,6 +173,33 @@ def count_kernels(hlo: str) -> dict:
             name = None
         elif name is not None:
             bodies[name].append(line)
+    return bodies, entry
+
+
+def _cublas_flops(line: str, out_type: str, lhs_type: str) -> int:
+    """FLOPs of a cuBLAS GEMM custom call (2 per MAC) from its gemm_backend_config: 2 x the result's elements (the
+    first element of its (result, workspace) tuple) x the lhs's contracted size; 0 without a config."""
+    contracting = re.search(r'"lhs_contracting_dimensions":\[([^\]]*)\]', line)
+    shapes = [re.search(r"\[([\d,]*)\]", t) for t in (out_type, lhs_type)]
+    if contracting is None or None in shapes:
+        return 0
+    out_dims, lhs_dims = ([int(d) for d in m.group(1).split(",") if d] for m in shapes)
+    depth = math.prod(lhs_dims[int(c.strip('"'))] for c in contracting.group(1).split(",") if c)
+    return 2 * math.prod(out_dims) * depth
+
+
+def count_kernels(hlo: str) -> dict:
+    """Launches in optimized HLO text: fusions (by name stem), custom calls (by target) and copies in the entry
+    computation and in while/conditional/call bodies; fused computations are one launch each, loop bodies count
+    once. Also a model of what each launch moves and computes: bytes = every operand read whole (only its slices or
+    gathered rows where the fusion reads it only that way) plus the output written, caches ignored; FLOPs = the
+    dots inside fusions and the cuBLAS GEMM calls (other library calls, such as cuDNN convolutions, count 0).
+
+    Returns {"kernels": n, "by_kind": {kind: n}, "bytes": total, "flops": total,
+    "launches": [(kind, bytes, flops) of each launch], "by_name": {instruction name: {"bytes", "flops", "type",
+    "operand_types"}} (the name as the instruction's, e.g. "input_reduce_fusion.22")}.
+    """
+    bodies, entry = _computations(hlo)
     kinds, launches, by_name = collections.Counter(), [], {}
     seen, todo = set(), [entry]
     while todo:
@@ -198,7 +216,8 @@ def count_kernels(hlo: str) -> dict:
                 sliced, flops = _sliced_parameter_bytes(fused), _dot_flops(fused)
             elif op == "custom-call":
                 kind = "custom-call:" + re.search(r'custom_call_target="([^"]+)"', line).group(1)
-                sliced, flops = {}, 0
+                is_gemm = "cublas" in kind and operands
+                sliced, flops = {}, _cublas_flops(line, hlo_type, types.get(operands[0], "")) if is_gemm else 0
             elif op == "copy":
                 kind, sliced, flops = "copy", {}, 0
             else:
@@ -247,6 +266,11 @@ def top_kernels(summary: dict, hlo: str) -> list[dict]:
 MODEL = {"bytes_per_s": 3.0e12, "flops_per_s": 790e12, "launch_s": 4e-6}
 
 
+def _launch_seconds(nbytes: int, flops: int) -> float:
+    """The model's time of one launch: the longest of its bytes, its FLOPs and the launch cost."""
+    return max(nbytes / MODEL["bytes_per_s"], flops / MODEL["flops_per_s"], MODEL["launch_s"])
+
+
 def kernel_model(hlo: str) -> dict:
     """count_kernels' launch counts of optimized HLO text plus the model's figures: total GB and TFLOP, modeled ms
     (each launch the longest of bytes / bandwidth, FLOPs / rate and the launch cost), how many launches cost only
@@ -255,7 +279,7 @@ def kernel_model(hlo: str) -> dict:
     by_kind = collections.Counter()
     at_floor = 0
     for kind, nbytes, flops in counted["launches"]:
-        seconds = max(nbytes / MODEL["bytes_per_s"], flops / MODEL["flops_per_s"], MODEL["launch_s"])
+        seconds = _launch_seconds(nbytes, flops)
         by_kind[kind] += seconds * 1e3
         at_floor += seconds == MODEL["launch_s"]
     return {
@@ -266,4 +290,45 @@ def kernel_model(hlo: str) -> dict:
         "modeled_ms": sum(by_kind.values()),
         "launches_at_launch_cost": at_floor,
         "modeled_ms_by_kind": dict(by_kind.most_common(8)),
+    }
+
+
+def critical_path(hlo: str) -> dict:
+    """The model's launch times (kernel_model's) summed in program order, and along the longest chain of data and
+    control dependencies: the entry computation as a graph whose kernels start once their operands are ready, as a
+    CUDA graph with dependency-only edges would run them. Every resource is taken as unlimited (SMs, bandwidth), so
+    the chain is a bound no concurrent schedule of these kernels beats under the model. A while, call or
+    conditional costs its bodies' own chains (a loop body once; a conditional its longest branch).
+
+    Returns {"serial_ms", "critical_path_ms", "concurrency_bound": serial / critical path}."""
+    bodies, entry = _computations(hlo)
+    launch_ms = {
+        name: _launch_seconds(info["bytes"], info["flops"]) * 1e3
+        for name, info in count_kernels(hlo)["by_name"].items()
+    }
+
+    def chain(comp: str) -> float:
+        finish = {}
+        for name, _, op, operands, line in _instructions(bodies.get(comp, [])):
+            control = re.search(r"control-predecessors=\{([^}]*)\}", line)
+            deps = operands + (re.findall(r"%([\w.\-]+)", control.group(1)) if control else [])
+            start = max((finish[d] for d in deps if d in finish), default=0.0)
+            if op == "while":
+                cost = sum(chain(c) for c in re.findall(r"(?:body|condition)=%?([\w.\-]+)", line))
+            elif op == "call":
+                cost = chain(re.search(r"to_apply=%?([\w.\-]+)", line).group(1))
+            elif op == "conditional":
+                branches = line.split("branch_computations=")[1].split("}")[0]
+                cost = max(chain(c) for c in re.findall(r"%([\w.\-]+)", branches))
+            else:
+                cost = launch_ms.get(name, 0.0)
+            finish[name] = start + cost
+        return max(finish.values(), default=0.0)
+
+    serial = sum(launch_ms.values())
+    longest = chain(entry)
+    return {
+        "serial_ms": serial,
+        "critical_path_ms": longest,
+        "concurrency_bound": serial / longest if longest else None,
     }

@@ -159,3 +159,68 @@ ENTRY %main (a: bf16[1024,4096], w: bf16[4096,4096]) -> bf16[1024,4096] {
     tiny = kernel_model(HLO)
     assert tiny["launches_at_launch_cost"] == 5
     assert abs(tiny["modeled_ms"] - 5 * MODEL["launch_s"] * 1e3) < 1e-12
+
+
+def test_cublas_gemm_calls_count_their_flops_from_the_backend_config():
+    from benchmarks.trace_summary import count_kernels
+
+    gemm = """HloModule c
+
+ENTRY %main (a: bf16[8,64,32], b: bf16[8,16,64]) -> (f32[8,32,16], s8[1024]) {
+  %a = bf16[8,64,32]{2,1,0} parameter(0)
+  %b = bf16[8,16,64]{2,1,0} parameter(1)
+  ROOT %custom-call.2 = (f32[8,32,16]{2,1,0}, s8[1024]{0}) custom-call(%a, %b), custom_call_target="__cublas$lt$matmul", backend_config={"gemm_backend_config":{"dot_dimension_numbers":{"lhs_contracting_dimensions":["1"],"rhs_contracting_dimensions":["2"],"lhs_batch_dimensions":["0"],"rhs_batch_dimensions":["0"]}}}
+}
+"""
+    # 8 batches of a (32 x 64) @ (64 x 16) product: 2 FLOPs a multiply-add.
+    assert count_kernels(gemm)["flops"] == 2 * 8 * 32 * 16 * 64
+    assert count_kernels(HLO)["flops"] == 0  # a cuBLAS call without a backend config counts none
+
+
+def test_critical_path_follows_the_longest_dependency_chain_not_the_program_order():
+    from benchmarks.trace_summary import MODEL, critical_path
+
+    # Two independent branches from %a: a 3-launch chain (x1 -> x2 -> x3) and one big elementwise launch (%big,
+    # 48 MB of bytes), joined by %join; %after waits on %x1 only through a control edge.
+    big = 6_000_000  # f32 elements: 24 MB read + 24 MB written
+    chain_hlo = f"""HloModule p
+
+%f (p0: f32[4]) -> f32[4] {{
+  %p0 = f32[4]{{0}} parameter(0)
+  ROOT %n = f32[4]{{0}} negate(%p0)
+}}
+
+%g (p0: f32[{big}]) -> f32[{big}] {{
+  %p0 = f32[{big}]{{0}} parameter(0)
+  ROOT %n = f32[{big}]{{0}} negate(%p0)
+}}
+
+%h (p0: f32[4], p1: f32[{big}]) -> f32[4] {{
+  %p0 = f32[4]{{0}} parameter(0)
+  %p1 = f32[{big}]{{0}} parameter(1)
+  ROOT %n = f32[4]{{0}} negate(%p0)
+}}
+
+ENTRY %main (a: f32[4], b: f32[{big}]) -> f32[4] {{
+  %a = f32[4]{{0}} parameter(0)
+  %b = f32[{big}]{{0}} parameter(1)
+  %x1 = f32[4]{{0}} fusion(%a), kind=kLoop, calls=%f
+  %big = f32[{big}]{{0}} fusion(%b), kind=kLoop, calls=%g
+  %x2 = f32[4]{{0}} fusion(%x1), kind=kLoop, calls=%f
+  %x3 = f32[4]{{0}} fusion(%x2), kind=kLoop, calls=%f
+  %join = f32[4]{{0}} fusion(%x3, %big), kind=kLoop, calls=%h
+  ROOT %after = f32[4]{{0}} fusion(%a), kind=kLoop, calls=%f, control-predecessors={{%join}}
+}}
+"""
+    launch, big_ms = MODEL["launch_s"] * 1e3, 2 * 4 * big / MODEL["bytes_per_s"] * 1e3
+    assert big_ms > 3 * launch  # the big launch, not the 3-launch chain, is the longer branch
+    result = critical_path(chain_hlo)
+    # join reads the big operand (24 MB) too, so it is bytes-bound as well.
+    join_ms = (16 + 4 * big + 16) / MODEL["bytes_per_s"] * 1e3
+    assert result["serial_ms"] == pytest.approx(4 * launch + big_ms + join_ms)
+    assert result["critical_path_ms"] == pytest.approx(big_ms + join_ms + launch)  # big, join, then after
+    assert result["concurrency_bound"] == pytest.approx(result["serial_ms"] / result["critical_path_ms"])
+    # HLO above: the loop waits on the copy, and its body's two launches run in a chain: 3 of its 5 launches.
+    looped = critical_path(HLO)
+    assert looped["critical_path_ms"] == pytest.approx(3 * launch)
+    assert looped["serial_ms"] == pytest.approx(5 * launch)
