@@ -85,24 +85,33 @@ def perf_rows(jax_result: dict, torch_result: dict, limits: dict) -> list[dict]:
     return rows
 
 
-def two_view_row(latency: dict) -> dict | None:
-    """The fastest batch-1 row (by p50) of the two-view 96x96 policy with DDIM 16 steps."""
-    rows = [
-        r for r in latency["rows"] if r["image_size"] == [96, 96] and r["sampler"] == "ddim" and r["steps"] == 16
+def two_view_ddim16_rows(latency: dict | None) -> list[dict]:
+    """infer_latency.py's rows of the two-view 96x96 policy with DDIM 16 steps (none without a file)."""
+    rows = latency["rows"] if latency else []
+    return [r for r in rows if r["image_size"] == [96, 96] and r["sampler"] == "ddim" and r["steps"] == 16]
+
+
+def baseline_two_view_ddim16_rows(torch_result: dict, kind: str, figure: str) -> list[dict]:
+    """bench.py's two-view DDIM-16 inference rows of one kind ("latency" or "throughput") that have `figure`."""
+    return [
+        r
+        for r in torch_result.get("infer_rows", [])
+        if r["config"] == "robomimic_two_view_image_cnn"
+        and r["kind"] == kind
+        and r["sampler"] == "ddim16"
+        and r.get(figure)
     ]
+
+
+def two_view_row(latency: dict | None) -> dict | None:
+    """The fastest batch-1 row (by p50) of the two-view 96x96 policy with DDIM 16 steps."""
+    rows = two_view_ddim16_rows(latency)
     return min(rows, key=lambda r: r["p50_ms"]) if rows else None
 
 
 def baseline_two_view_latency(torch_result: dict) -> dict:
     """The baseline's batch-1 two-view DDIM-16 p50 (ms) at default precision and in its fastest mode."""
-    rows = [
-        r
-        for r in torch_result.get("infer_rows", [])
-        if r["config"] == "robomimic_two_view_image_cnn"
-        and r["kind"] == "latency"
-        and r["sampler"] == "ddim16"
-        and r.get("p50_ms")
-    ]
+    rows = baseline_two_view_ddim16_rows(torch_result, "latency", "p50_ms")
     default = [r["p50_ms"] for r in rows if r["mode"] == DEFAULT_MODE]
     best = min(rows, key=lambda r: r["p50_ms"]) if rows else None
     return {
@@ -115,17 +124,8 @@ def baseline_two_view_latency(torch_result: dict) -> dict:
 def throughput(latency: dict | None, torch_result: dict) -> dict:
     """Batch-256 (evaluation) DDIM-16 actions/s of the two-view 96x96 policy: dp_jax's fastest row with its floor,
     the baseline's at default precision and in its fastest mode, and the two speedups."""
-    ours = [
-        r
-        for r in (latency["rows"] if latency else [])
-        if r.get("throughput_actions_per_s") and r["image_size"] == [96, 96] and r["sampler"] == "ddim"
-        and r["steps"] == 16
-    ]  # fmt: skip
-    theirs = [
-        r
-        for r in torch_result.get("infer_rows", [])
-        if r["config"] == "robomimic_two_view_image_cnn" and r["kind"] == "throughput" and r.get("actions_per_s")
-    ]
+    ours = [r for r in two_view_ddim16_rows(latency) if r.get("throughput_actions_per_s")]
+    theirs = baseline_two_view_ddim16_rows(torch_result, "throughput", "actions_per_s")
     fastest = max(ours, key=lambda r: r["throughput_actions_per_s"]) if ours else None
     rate = fastest["throughput_actions_per_s"] if fastest else None
     default = [r["actions_per_s"] for r in theirs if r["mode"] == DEFAULT_MODE]
@@ -160,7 +160,7 @@ def report(jax_result: dict, torch_result: dict, latency: dict | None, limits: d
             "ratios need both from the same card (the same run)"
         )
     latency = latency if latency and latency["device"] == jax_result["device"] else None  # ratios need one card
-    fastest = two_view_row(latency) if latency else None
+    fastest = two_view_row(latency)
     p50 = fastest["p50_ms"] if fastest else None
     floor = fastest.get("floor_ms") if fastest else None  # infer_latency.py rows since session 47
     baseline = baseline_two_view_latency(torch_result)
