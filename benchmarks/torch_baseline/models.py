@@ -321,7 +321,10 @@ class TransformerDenoiser(nn.Module):
         memory = torch.cat([step_token, self.cond_obs_emb(cond)], dim=1) + self.cond_pos_emb
         memory = self.encoder(self.drop(memory))
         x = self.drop(self.input_emb(sample) + self.pos_emb)
-        x = self.decoder(x, memory, tgt_mask=self.tgt_mask, memory_mask=self.memory_mask)
+        # tgt_is_causal states what torch would otherwise check at every call (tgt_mask is the causal mask): the
+        # check is a Tensor.item() that syncs the host and breaks torch.compile's graph.
+        causal = self.tgt_mask is not None
+        x = self.decoder(x, memory, tgt_mask=self.tgt_mask, memory_mask=self.memory_mask, tgt_is_causal=causal)
         return self.head(self.ln_f(x))
 
     def param_groups(self, weight_decay: float) -> list[dict]:
