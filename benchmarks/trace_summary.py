@@ -32,8 +32,11 @@ def trace_summary(run, calls: int = 2, top: int = 25) -> dict:
     """Runs run() `calls` times under jax.profiler and sums device-event time per line and per kernel name.
 
     Returns {"lines": {line: ms}, "events": {line: kernels}, "kinds": {kind: {"ms", "count"}},
-    "top": [{"line", "name", "ms", "count"}]}, all per call (divided by calls); busy ms well under the call's
-    wall-clock time means the device waits on launches. "kinds" sums every kernel by `kernel_kind`.
+    "top": [{"line", "name", "ms", "count"}], "concurrency": {device: ratio}}, all per call (divided by calls);
+    busy ms well under the call's wall-clock time means the device waits on launches. "kinds" sums every kernel by
+    `kernel_kind`. "concurrency" is a device's summed kernel time over the time at least one of its kernels ran
+    (`covered_ns`): 1.0 when kernels ran one at a time, more when they overlapped. It tests overlap whatever stream
+    lines the profiler gives a CUDA graph's kernels.
     """
     with tempfile.TemporaryDirectory(prefix="dp_jax_trace_") as trace_dir:
         with jax.profiler.trace(trace_dir):
@@ -42,9 +45,11 @@ def trace_summary(run, calls: int = 2, top: int = 25) -> dict:
         (path,) = Path(trace_dir).rglob("*.xplane.pb")
         profile = jax.profiler.ProfileData.from_file(str(path))  # read into memory
     lines, events, kernels, counts = (collections.Counter() for _ in range(4))
+    concurrency = {}
     for plane in profile.planes:
         if not plane.name.startswith("/device:"):
             continue
+        spans = []
         for line in plane.lines:
             for event in line.events:
                 ms = event.duration_ns / 1e6 / calls
@@ -52,6 +57,9 @@ def trace_summary(run, calls: int = 2, top: int = 25) -> dict:
                 events[line.name] += 1
                 kernels[(line.name, event.name)] += ms
                 counts[(line.name, event.name)] += 1
+                spans.append((event.start_ns, event.end_ns))
+        if spans:
+            concurrency[plane.name] = sum(end - start for start, end in spans) / max(covered_ns(spans), 1e-9)
     return {
         "lines": dict(lines.most_common()),
         "events": {name: n // calls for name, n in events.most_common()},
@@ -60,7 +68,18 @@ def trace_summary(run, calls: int = 2, top: int = 25) -> dict:
             {"line": ln, "name": name, "ms": ms, "count": counts[(ln, name)] // calls}
             for (ln, name), ms in kernels.most_common(top)
         ],
+        "concurrency": concurrency,
     }
+
+
+def covered_ns(spans) -> float:
+    """Time covered by at least one of the (start_ns, end_ns) spans, overlaps counted once."""
+    covered, reach = 0.0, -math.inf
+    for start, end in sorted(spans):
+        if end > reach:
+            covered += end - max(start, reach)
+            reach = end
+    return covered
 
 
 def kinds_summary(kernels: dict, counts: dict, calls: int) -> dict:
@@ -74,8 +93,11 @@ def kinds_summary(kernels: dict, counts: dict, calls: int) -> dict:
 
 
 def kinds_line(summary: dict) -> str:
-    """One printable line of a trace_summary's kinds: 'matmul 3.72 ms x454 | reduction 0.42 ms x304 | ...'."""
-    return " | ".join(f"{kind} {v['ms']:.2f} ms x{v['count']}" for kind, v in summary["kinds"].items())
+    """One printable line of a trace_summary's kinds and concurrency: 'matmul 3.72 ms x454 | reduction 0.42 ms x304 |
+    ... | concurrency 1.00'."""
+    parts = [f"{kind} {v['ms']:.2f} ms x{v['count']}" for kind, v in summary["kinds"].items()]
+    parts += [f"concurrency {c:.2f}" for c in summary.get("concurrency", {}).values()]
+    return " | ".join(parts)
 
 
 _ELEMENT_BYTES = {

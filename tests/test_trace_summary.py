@@ -2,7 +2,7 @@
 
 import pytest
 
-from benchmarks.trace_summary import kernel_kind, kinds_summary
+from benchmarks.trace_summary import covered_ns, kernel_kind, kinds_line, kinds_summary
 
 
 @pytest.mark.parametrize(
@@ -35,6 +35,24 @@ def test_kinds_summary_sums_time_and_launches_per_call_over_streams():
     kinds = kinds_summary(kernels, counts, calls=2)
     assert list(kinds) == ["matmul", "reduction"]  # most time first
     assert kinds["matmul"] == {"ms": 3.0, "count": 6} and kinds["reduction"] == {"ms": 0.5, "count": 1}
+
+
+@pytest.mark.parametrize(
+    "spans, covered",
+    [
+        ([(0, 10), (20, 25)], 15),  # one at a time, with a gap
+        ([(0, 10), (5, 12), (2, 4)], 12),  # overlapping and nested
+        ([(20, 30), (0, 10), (10, 20)], 30),  # unsorted, touching
+        ([], 0),
+    ],
+)
+def test_covered_ns_counts_overlapping_time_once(spans, covered):
+    assert covered_ns(spans) == covered
+
+
+def test_kinds_line_reports_each_devices_concurrency():
+    summary = {"kinds": {"matmul": {"ms": 1.5, "count": 3}}, "concurrency": {"/device:GPU:0": 1.25}}
+    assert kinds_line(summary) == "matmul 1.50 ms x3 | concurrency 1.25"
 
 
 HLO = """HloModule m
