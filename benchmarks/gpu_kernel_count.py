@@ -2,7 +2,7 @@ r"""Kernels XLA emits for an H100, counted on a machine without a GPU (deviceles
 
   python3 -m venv /tmp/cudavenv && /tmp/cudavenv/bin/pip install -e ".[cuda]" h5py   # tested: jax[cuda12]==0.10.2
   /tmp/cudavenv/bin/python benchmarks/gpu_kernel_count.py --dataset_dir=.carry --variants=keypoint,image,two_view \
-      [--nodenoise] [--policy_call] [--kernel_prelude] [--out=benchmarks/results/gpu_kernel_counts.json]
+      [--nodenoise] [--policy_call] [--kernel_prelude] [--buffer_conflicts] [--out=benchmarks/results/gpu_kernel_counts.json]
 
 The CUDA plugin goes in its own virtual environment: no GPU or driver is needed to compile, but in the dev
 environment it would make every JAX process probe for a GPU. At small batch a step's time on the GPU follows its
@@ -22,7 +22,9 @@ longest of its bytes at the copy bandwidth, its dot FLOPs at the bf16 matrix rat
 (trace_summary.MODEL), and the step the sum. It ignores caches, overlap and cuDNN's FLOPs, so it ranks where time
 goes rather than predicting it. `critical_path_ms` is the same launches' longest chain of dependencies
 (trace_summary.critical_path): what the step would take under the model if every kernel started as soon as its
-operands were ready, however many ran at once.
+operands were ready, however many ran at once. --buffer_conflicts adds `critical_path_with_buffers_ms`: the same chain
+with an edge wherever two kernels touch overlapping bytes of one buffer and one of them writes, from XLA's buffer
+assignment, which is how XLA derives the edges of a concurrent command buffer.
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ from jax.experimental import topologies
 from jax.experimental.layout import Format, Layout
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
-from trace_summary import MODEL, critical_path, kernel_model
+from trace_summary import MODEL, buffer_accesses, critical_path, kernel_model
 from train_throughput import _COMMIT, _DTYPES, _OUT, _SET, _VARIANTS, override, variant_config
 from two_view_policy import two_view_policy
 
@@ -59,6 +61,11 @@ _DENOISE = flags.DEFINE_bool(
 )
 _POLICY_CALL = flags.DEFINE_bool(
     "policy_call", False, "Also count the whole batch-1 call of the two-view bf16 DDIM-16 policy."
+)
+_BUFFER_CONFLICTS = flags.DEFINE_bool(
+    "buffer_conflicts",
+    False,
+    "Also give each training step's longest chain with the edges buffer reuse adds (critical_path's buffers).",
 )
 _KERNEL_PRELUDE = flags.DEFINE_bool(
     "kernel_prelude",
@@ -99,7 +106,8 @@ def on_mesh(tree, mesh):
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), tree)
 
 
-def train_step_hlo(variant: str, dtype: str, mesh) -> str:
+def train_step_hlo(variant: str, dtype: str, mesh) -> tuple[str, dict | None]:
+    """The compiled step's HLO text, and with --buffer_conflicts its buffer_accesses (else None)."""
     with tempfile.TemporaryDirectory() as tmp:
         config = variant_config(variant, dtype, tmp)
         config.train.steps_per_call = 1
@@ -109,7 +117,14 @@ def train_step_hlo(variant: str, dtype: str, mesh) -> str:
     init = lambda r: training.create_train_state(policy, optimizer, r, data.example_obs)
     state = jax.eval_shape(init, jax.random.PRNGKey(0))
     step = training.make_train_step(policy, optimizer, config, mesh)
-    return step.lower(on_mesh(state, mesh), on_mesh(data.device_data, mesh)).compile().as_text()
+    lowered = step.lower(on_mesh(state, mesh), on_mesh(data.device_data, mesh))
+    if not _BUFFER_CONFLICTS.value:
+        return lowered.compile().as_text(), None
+    with tempfile.TemporaryDirectory() as dump:
+        hlo = lowered.compile(compiler_options={"xla_dump_to": dump}).as_text()
+        (assignment,) = Path(dump).glob("*after_optimizations-buffer-assignment.txt")
+        (values,) = Path(dump).glob("*after_optimizations-buffer-assignment-values.txt")
+        return hlo, buffer_accesses(assignment.read_text(), values.read_text())
 
 
 def two_view_policy_config():
@@ -190,8 +205,11 @@ def kernel_prelude_hlo(mesh, batch_views: bool, pack: str = "none") -> str:
     return jax.jit(prelude).lower(*on_mesh((weights, obs, key), mesh)).compile().as_text()
 
 
-def row(what: str, dtype: str, hlo: str) -> dict:
-    return {"what": what, "dtype": dtype, **kernel_model(hlo), **critical_path(hlo)}
+def row(what: str, dtype: str, hlo: str, buffers: dict | None = None) -> dict:
+    r = {"what": what, "dtype": dtype, **kernel_model(hlo), **critical_path(hlo)}
+    if buffers is not None:
+        r["critical_path_with_buffers_ms"] = critical_path(hlo, buffers)["critical_path_ms"]
+    return r
 
 
 def print_row(r: dict) -> None:
@@ -199,7 +217,12 @@ def print_row(r: dict) -> None:
     print(
         f"{r['what']:28s} {r['dtype']:9s} {r['kernels']:5d} kernels {r['gb']:6.2f} GB {r['tflop']:6.3f} TFLOP "
         f"model {r['modeled_ms']:6.2f} ms ({r['launches_at_launch_cost']} at the launch cost; {top}); "
-        f"longest dependency chain {r['critical_path_ms']:.2f} ms",
+        f"longest dependency chain {r['critical_path_ms']:.2f} ms"
+        + (
+            f", {r['critical_path_with_buffers_ms']:.2f} with buffer reuse"
+            if "critical_path_with_buffers_ms" in r
+            else ""
+        ),
         flush=True,
     )
 
@@ -210,7 +233,7 @@ def main(argv):
     rows = []
     for variant in _VARIANTS.value:
         for dtype in _DTYPES.value:
-            rows.append(row(f"train step {variant}", dtype, train_step_hlo(variant, dtype, mesh)))
+            rows.append(row(f"train step {variant}", dtype, *train_step_hlo(variant, dtype, mesh)))
             print_row(rows[-1])
     if _POLICY_CALL.value:
         rows.append(row("policy call two_view b=1", "bfloat16", policy_call_hlo(mesh)))

@@ -315,12 +315,47 @@ def kernel_model(hlo: str) -> dict:
     }
 
 
-def critical_path(hlo: str) -> dict:
+def buffer_accesses(assignment: str, values: str) -> dict:
+    """The bytes each instruction reads and writes, from XLA's buffer-assignment dumps (`xla_dump_to`'s
+    `*-buffer-assignment.txt` and `*-buffer-assignment-values.txt` texts).
+
+    Returns {"reads": {name: [(allocation, start, end)]}, "writes": {name: [...]}}: "reads" lists the slices of every
+    value that `name` holds (an instruction, a get-tuple-element or bitcast of one, ...), what an instruction
+    taking `name` as operand reads; "writes" the slices of the values `name` defines. Constant and thread-local
+    allocations are left out: nothing on the device writes them."""
+    slices, allocation, skip = {}, None, False
+    for line in assignment.splitlines():
+        if m := re.match(r"allocation (\d+): size \d+, (.*)", line):
+            allocation, skip = int(m.group(1)), "constant" in m.group(2) or "thread-local" in m.group(2)
+        elif (m := re.match(r"\s*value: <(\d+) \S+ @\d+> \(size=(\d+),offset=(\d+)\)", line)) and not skip:
+            start = int(m.group(3))
+            slices[int(m.group(1))] = (allocation, start, start + int(m.group(2)))
+    reads, writes = collections.defaultdict(list), collections.defaultdict(list)
+    value, in_positions = None, False
+    for line in values.splitlines():
+        if m := re.match(r"<(\d+) (\S+) @\d+>", line):
+            value, in_positions = int(m.group(1)), False
+            if value in slices:
+                writes[re.sub(r"\{.*\}$", "", m.group(2))].append(slices[value])
+        elif line.startswith(" positions:"):
+            in_positions = True
+        elif not line.startswith("  "):
+            in_positions = False
+        elif in_positions and value in slices:
+            reads[line.split()[0]].append(slices[value])
+    return {"reads": dict(reads), "writes": dict(writes)}
+
+
+def critical_path(hlo: str, buffers: dict | None = None) -> dict:
     """The model's launch times (kernel_model's) summed in program order, and along the longest chain of data and
     control dependencies: the entry computation as a graph whose kernels start once their operands are ready, as a
     CUDA graph with dependency-only edges would run them. Every resource is taken as unlimited (SMs, bandwidth), so
     the chain is a bound no concurrent schedule of these kernels beats under the model. A while, call or
     conditional costs its bodies' own chains (a loop body once; a conditional its longest branch).
+
+    buffers (`buffer_accesses` of the same compilation) adds the edges that buffer reuse makes: a kernel also waits
+    for every earlier kernel of its computation that touched overlapping bytes of an allocation, where either of the
+    two writes. XLA's concurrent command buffers derive their edges from such buffer conflicts.
 
     Returns {"serial_ms", "critical_path_ms", "concurrency_bound": serial / critical path}."""
     bodies, entry = _computations(hlo)
@@ -329,12 +364,27 @@ def critical_path(hlo: str) -> dict:
         for name, info in count_kernels(hlo)["by_name"].items()
     }
 
+    def conflicts_start(name: str, operands: list[str], touched: dict, finish: dict) -> float:
+        """When every earlier kernel that conflicts with this one's reads and writes is done; records its own."""
+        accesses = [(s, False) for o in operands for s in buffers["reads"].get(o, [])]
+        accesses += [(s, True) for s in buffers["writes"].get(name, [])]
+        start = max(
+            (finish[other] for (a, lo, hi), w in accesses for olo, ohi, other, ow in touched[a]
+             if olo < hi and lo < ohi and (w or ow)),
+            default=0.0,
+        )  # fmt: skip
+        for (a, lo, hi), w in accesses:
+            touched[a].append((lo, hi, name, w))
+        return start
+
     def chain(comp: str) -> float:
-        finish = {}
+        finish, touched = {}, collections.defaultdict(list)
         for name, _, op, operands, line in _instructions(bodies.get(comp, [])):
             control = re.search(r"control-predecessors=\{([^}]*)\}", line)
             deps = operands + (re.findall(r"%([\w.\-]+)", control.group(1)) if control else [])
             start = max((finish[d] for d in deps if d in finish), default=0.0)
+            if buffers is not None and name in launch_ms:
+                start = max(start, conflicts_start(name, operands, touched, finish))
             if op == "while":
                 cost = sum(chain(c) for c in re.findall(r"(?:body|condition)=%?([\w.\-]+)", line))
             elif op == "call":

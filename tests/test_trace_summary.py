@@ -242,3 +242,49 @@ ENTRY %main (a: f32[4], b: f32[{big}]) -> f32[4] {{
     looped = critical_path(HLO)
     assert looped["critical_path_ms"] == pytest.approx(3 * launch)
     assert looped["serial_ms"] == pytest.approx(5 * launch)
+
+
+def test_critical_path_with_buffers_waits_for_the_kernels_whose_bytes_a_launch_reuses():
+    from benchmarks.trace_summary import MODEL, buffer_accesses, critical_path
+
+    # x1 -> y is one chain, z (from b) another; z's output reuses x1's bytes after y has read them (a write after
+    # a read), so with the buffers z must wait for y. The parameters' allocations are only read, and the
+    # constant's allocation is left out.
+    hlo = """HloModule b
+
+%f (p0: f32[4]) -> f32[4] {
+  %p0 = f32[4]{0} parameter(0)
+  ROOT %n = f32[4]{0} negate(%p0)
+}
+
+ENTRY %main (a: f32[4], b: f32[4]) -> (f32[4], f32[4]) {
+  %a = f32[4]{0} parameter(0)
+  %b = f32[4]{0} parameter(1)
+  %x1 = f32[4]{0} fusion(%a), kind=kLoop, calls=%f
+  %y = f32[4]{0} fusion(%x1), kind=kLoop, calls=%f
+  %z = f32[4]{0} fusion(%b), kind=kLoop, calls=%f
+  ROOT %t = (f32[4]{0}, f32[4]{0}) tuple(%y, %z)
+}
+"""
+    assignment = """BufferAssignment:
+allocation 0: size 16, parameter 0, shape |f32[4]| at ShapeIndex {}:
+ value: <1 a @0> (size=16,offset=0): f32[4]{0}
+allocation 1: size 16, parameter 1, shape |f32[4]| at ShapeIndex {}:
+ value: <2 b @0> (size=16,offset=0): f32[4]{0}
+allocation 2: size 4, constant:
+ value: <6 c @0> (size=4,offset=0): f32[]
+allocation 3: size 32, preallocated-temp:
+ value: <3 x1 @0> (size=16,offset=0): f32[4]{0}
+ value: <4 y @0> (size=16,offset=16): f32[4]{0}
+ value: <5 z @0> (size=16,offset=0): f32[4]{0}
+"""
+    values = "".join(
+        f"<{i} {name} @0>\n positions:\n  {name}\n uses:\n  t, operand 0\n from instruction: %{name} = ...\n"
+        for i, name in ((1, "a"), (2, "b"), (6, "c"), (3, "x1"), (4, "y"), (5, "z"))
+    )
+    buffers = buffer_accesses(assignment, values)
+    assert buffers["writes"]["z"] == [(3, 0, 16)] and buffers["reads"]["x1"] == [(3, 0, 16)]
+    assert "c" not in buffers["writes"] and "c" not in buffers["reads"]
+    launch = MODEL["launch_s"] * 1e3
+    assert critical_path(hlo)["critical_path_ms"] == pytest.approx(2 * launch)  # x1 -> y beside z
+    assert critical_path(hlo, buffers)["critical_path_ms"] == pytest.approx(3 * launch)  # x1 -> y -> z
