@@ -15,7 +15,7 @@ SHA=$1; shift
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl_min/*.whl \
   && export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 || exit
 nvidia-smi --query-gpu=name --format=csv,noheader
-CMDBUF=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL
+source benchmarks/gpu/xla_flags.sh  # CMDBUF
 declare -A SETS=(  # name -> XLA_FLAGS. The fusion flags that merge reductions with their neighbours were checked by
   # deviceless compilation instead (benchmarks/gpu_kernel_count.py, NOTES.md session 8): none cuts the kernel count.
   [default]=""
